@@ -1,0 +1,196 @@
+"""Experiment configuration: the base ConfigDict, config-file loading and command-line overrides.
+
+Every experiment file under `configs/` defines `get_config(arg=None)` that starts from
+`base_config()` and changes what the experiment changes, so every key below always exists and a
+mistyped override fails with the list of valid keys.
+"""
+
+from __future__ import annotations
+
+import ast
+import importlib.util
+import os
+
+import ml_collections
+
+CATEGORIES = ('car', 'van', 'truck', 'pedestrian', 'cyclist')
+
+
+def base_config() -> ml_collections.ConfigDict:
+  """Every key of an experiment with its default (the paper's YOLACT settings at 550x550)."""
+  c = ml_collections.ConfigDict()
+  c.seed = 0
+
+  # Data. `datasets` maps a name to a canonical root; tasks name the dataset they train on.
+  c.data = ml_collections.ConfigDict()
+  c.data.height = 550
+  c.data.width = 550
+  c.data.categories = CATEGORIES           # semantic labels 1..C follow this order (by name)
+  c.data.flow_scale = 8.0                  # model sees flow (px at input resolution) / flow_scale
+  c.data.max_instances = 32                # instances padded/truncated to this per frame
+  c.data.flow_source = 'file'              # 'file' (flow_file_name) or a compute method, e.g. 'dis-medium'
+  c.data.num_workers = 0                   # grain worker processes (0: in-process)
+  c.data.augment = ml_collections.ConfigDict()
+  c.data.augment.enabled = True
+  c.data.augment.photometric_prob = 0.5    # each photometric change (RGB only) with this probability
+  c.data.augment.expand_prob = 0.5
+  c.data.augment.expand_max_ratio = 4.0
+  c.data.augment.crop_prob = 0.5           # SSD random sample crop; may produce negative frames
+  c.data.augment.mirror_prob = 0.5
+  c.data.augment.min_box_px = 4.0          # boxes smaller than this (at input size) are dropped
+  c.datasets = ml_collections.ConfigDict()
+  c.datasets.main = ml_collections.ConfigDict()
+  c.datasets.main.root = ''                # '' = generate the synthetic set into the cache dir
+  c.datasets.main.train_split = 'train'
+  c.datasets.main.val_split = 'val'
+  c.datasets.main.synthetic = ml_collections.ConfigDict()
+  c.datasets.main.synthetic.num_train = 1000
+  c.datasets.main.synthetic.num_val = 200
+  c.datasets.main.synthetic.height = 256
+  c.datasets.main.synthetic.width = 256
+  c.datasets.main.synthetic.seed = 0
+  c.datasets.main.synthetic.negative_fraction = 0.2
+
+  # Model.
+  c.model = ml_collections.ConfigDict()
+  c.model.backbone = 'resnet101'           # resnet50|resnet101|mobilenet_v2|shufflenet_v2|efficientnet_b0..b3
+  c.model.width_multiplier = 1.0           # backbone width (1.0 = the published network)
+  c.model.motion_mode = 'rgb_of'           # 'rgb' (RGB-only) | 'rgb_rgb' (frame + paired frame) | 'rgb_of'
+  c.model.shared_streams = False           # WS: both inputs through one backbone and FPN
+  c.model.fusion = 'sum_fpn'               # 'sum_fpn' | 'concat_fpn' | 'sum_features' | 'concat_features'
+  c.model.heads = ('motion',)              # subset of ('motion', 'semantic'), in training order
+  c.model.fpn_channels = 256
+  c.model.num_prototypes = 32
+  c.model.protonet_channels = 256
+  c.model.head_channels = 256
+  c.model.segm_aux = True                  # semantic-segmentation auxiliary conv on P3 (training only)
+  c.model.frozen_bn = True                 # BatchNorm uses running statistics, never updates them
+  c.model.freeze_stages = 0                # backbone stages (from the stem) excluded from training
+  c.model.anchors = ml_collections.ConfigDict()
+  c.model.anchors.scales = (24, 48, 96, 192, 384)   # px at the reference size, P3..P7
+  c.model.anchors.reference_size = 550              # scales are relative to this input size
+  c.model.anchors.aspect_ratios = (1.0, 0.5, 2.0)
+  c.model.anchors.square_quirk = False     # True: YOLACT's h = w bug (three squares per location)
+
+  # Loss (YOLACT weights; false-positive suppression on frames with no positives).
+  c.loss = ml_collections.ConfigDict()
+  c.loss.pos_iou = 0.5
+  c.loss.neg_iou = 0.4
+  c.loss.crowd_ioa = 0.7
+  c.loss.neg_pos_ratio = 3
+  c.loss.conf_weight = 1.0
+  c.loss.box_weight = 1.5
+  c.loss.mask_weight = 6.125
+  c.loss.segm_weight = 1.0
+  c.loss.max_masks = 100
+  c.loss.fp_suppression = True             # negative frames push down their most confident anchors
+  c.loss.fp_num_negatives = 16             # hardest negatives kept per frame with no positives
+  c.loss.fp_max_share = 0.5                # cap on negative frames' share of the confidence loss
+
+  # Training.
+  c.train = ml_collections.ConfigDict()
+  c.train.batch_size = 4                   # global batch
+  c.train.num_steps = 800_000
+  c.train.optimizer = 'sgd'
+  c.train.lr = 1e-4
+  c.train.momentum = 0.9
+  c.train.weight_decay = 5e-4
+  c.train.warmup_steps = 500
+  c.train.warmup_init = 1e-5
+  c.train.lr_steps = (280_000, 600_000)
+  c.train.lr_decay = 0.1
+  c.train.grad_clip = 0.0                  # global-norm clip (0 = off)
+  c.train.tasks = ml_collections.ConfigDict()  # one entry per head in model.heads
+  c.train.tasks.motion = ml_collections.ConfigDict(dict(dataset='main', steps=1))
+  c.train.tasks.semantic = ml_collections.ConfigDict(dict(dataset='main', steps=1))
+  c.train.max_nonfinite = 10               # consecutive non-finite losses before the run stops
+  c.train.log_every = 20
+  c.train.ckpt_every = 1000
+  c.train.keep_checkpoints = 3
+  c.train.eval_every = 0                   # 0 = only at the end
+  c.train.eval_max_images = 0              # 0 = whole split
+  c.train.num_overlays = 8                 # sample overlays written after training
+
+  # Post-processing and evaluation.
+  c.eval = ml_collections.ConfigDict()
+  c.eval.score_threshold = 0.05
+  c.eval.nms_iou = 0.5
+  c.eval.nms_top_k = 200
+  c.eval.max_detections = 100
+  c.eval.mask_threshold = 0.5
+  c.eval.moving_score = 0.5                # motion instances above this form the pixel moving mask
+  c.eval.batch_size = 4
+  return c
+
+
+def load_config(spec: str) -> ml_collections.ConfigDict:
+  """Loads `path/to/config.py[:arg]` by calling its `get_config(arg)`."""
+  path, _, arg = spec.partition(':')
+  if not os.path.isfile(path):
+    raise FileNotFoundError(f'config file {path!r} does not exist')
+  module_spec = importlib.util.spec_from_file_location('_imseg_config', path)
+  module = importlib.util.module_from_spec(module_spec)
+  module_spec.loader.exec_module(module)
+  if not hasattr(module, 'get_config'):
+    raise ValueError(f'config file {path!r} defines no get_config(arg)')
+  cfg = module.get_config(arg or None)
+  cfg.lock()
+  return cfg
+
+
+def _leaf_keys(cfg, prefix=''):
+  for key, value in cfg.items():
+    if isinstance(value, ml_collections.ConfigDict):
+      yield from _leaf_keys(value, f'{prefix}{key}.')
+    else:
+      yield f'{prefix}{key}'
+
+
+def _parse_value(text: str, current):
+  if isinstance(current, str):
+    return text
+  if isinstance(current, bool):
+    if text.lower() in ('true', '1', 'yes'):
+      return True
+    if text.lower() in ('false', '0', 'no'):
+      return False
+    raise ValueError(f'expected a boolean, got {text!r}')
+  try:
+    value = ast.literal_eval(text)
+  except (ValueError, SyntaxError) as e:
+    raise ValueError(f'cannot parse {text!r}') from e
+  if isinstance(current, float) and isinstance(value, int):
+    value = float(value)
+  if isinstance(current, tuple) and isinstance(value, (list, tuple)):
+    value = tuple(value)
+  if isinstance(current, tuple) and isinstance(value, (str, int, float)):
+    value = (value,)
+  if current is not None and not isinstance(value, type(current)):
+    raise ValueError(f'expected {type(current).__name__}, got {text!r}')
+  return value
+
+
+def apply_override(cfg: ml_collections.ConfigDict, assignment: str) -> None:
+  """Applies `a.b.c=value` in place; an unknown key raises with the list of valid keys."""
+  key, sep, text = assignment.partition('=')
+  if not sep:
+    raise ValueError(f'override {assignment!r} is not of the form key=value')
+  key = key.removeprefix('config.')
+  node = cfg
+  parts = key.split('.')
+  for part in parts[:-1]:
+    child = node.get(part) if isinstance(node, ml_collections.ConfigDict) else None
+    if not isinstance(child, ml_collections.ConfigDict):
+      node = None
+      break
+    node = child
+  if node is None or parts[-1] not in node:
+    valid = '\n  '.join(_leaf_keys(cfg))
+    raise KeyError(f'unknown config key {key!r}; valid keys:\n  {valid}')
+  current = node[parts[-1]]
+  try:
+    value = _parse_value(text, current)
+  except ValueError as e:
+    raise ValueError(f'config key {key!r}: {e}') from None
+  with node.unlocked():
+    node[parts[-1]] = value
