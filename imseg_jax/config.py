@@ -158,7 +158,9 @@ def _parse_value(text: str, current):
   try:
     value = ast.literal_eval(text)
   except (ValueError, SyntaxError) as e:
-    raise ValueError(f'cannot parse {text!r}') from e
+    if not isinstance(current, tuple):
+      raise ValueError(f'cannot parse {text!r}') from e
+    value = tuple(item.strip() for item in text.strip('()[]').split(',') if item.strip())
   if isinstance(current, float) and isinstance(value, int):
     value = float(value)
   if isinstance(current, tuple) and isinstance(value, (list, tuple)):

@@ -1,0 +1,296 @@
+"""Optical flow: Middlebury .flo and KITTI 16-bit PNG I/O, OpenCV flow, warping, colour coding.
+
+Convention (DESIGN.md): `flow[y, x] = (dx, dy)` means pixel (x, y) of the annotated frame is found at
+(x + dx, y + dy) in the paired frame, so `warp(pair, flow)` reproduces the annotated frame.
+
+Command line: precompute flow for every frame of a canonical root (parallel, resumable) and record
+it in the split JSON files:
+
+  python -m imseg_jax.data.flow ROOT [--method dis-medium] [--workers N] [--splits train val]
+      [--format flo|png]
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import os
+import pathlib
+import sys
+import time
+
+import cv2
+import numpy as np
+import tqdm
+
+from imseg_jax.data import format as fmt
+
+FLOW_METHODS = ('dis-ultrafast', 'dis-fast', 'dis-medium', 'farneback')
+
+_FLO_MAGIC = np.float32(202021.25)
+_DIS_PRESETS = {
+    'dis-ultrafast': cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+    'dis-fast': cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    'dis-medium': cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
+_KITTI_OFFSET = 2.0**15
+_KITTI_SCALE = 64.0
+
+# Middlebury colour wheel: segment lengths red->yellow->green->cyan->blue->magenta->red.
+_WHEEL_SEGMENTS = (15, 6, 4, 11, 13, 6)
+
+
+def _check_flow(flow, what) -> np.ndarray:
+  flow = np.asarray(flow)
+  if flow.ndim != 3 or flow.shape[2] != 2:
+    raise ValueError(f'{what}: flow must be [H, W, 2], got shape {flow.shape}')
+  return flow.astype(np.float32, copy=False)
+
+
+# Middlebury .flo.
+
+
+def read_flo(path) -> np.ndarray:
+  """Reads a Middlebury .flo file: float32 [H, W, 2]."""
+  raw = fmt.read_bytes(path)
+  if len(raw) < 12 or np.frombuffer(raw, '<f4', 1)[0] != _FLO_MAGIC:
+    raise fmt.DataError(f'{path}: not a .flo file (bad magic number)')
+  width, height = (int(v) for v in np.frombuffer(raw, '<i4', 2, offset=4))
+  if width <= 0 or height <= 0:
+    raise fmt.DataError(f'{path}: bad .flo size {width}x{height}')
+  expected = 12 + width * height * 8
+  if len(raw) != expected:
+    raise fmt.DataError(f'{path}: .flo of {width}x{height} needs {expected} bytes, file has '
+                        f'{len(raw)} (truncated or corrupt)')
+  return np.frombuffer(raw, '<f4', offset=12).reshape(height, width, 2).copy()
+
+
+def write_flo(path, flow) -> None:
+  """Writes float32 [H, W, 2] flow as a Middlebury .flo file."""
+  flow = _check_flow(flow, path)
+  h, w = flow.shape[:2]
+  header = np.array([_FLO_MAGIC], '<f4').tobytes() + np.array([w, h], '<i4').tobytes()
+  fmt.write_bytes(path, header + flow.astype('<f4').tobytes())
+
+
+# KITTI 16-bit PNG.
+
+
+def read_kitti_flow(path) -> tuple[np.ndarray, np.ndarray]:
+  """Reads a KITTI flow PNG: (flow float32 [H, W, 2], valid bool [H, W]); invalid flow is 0."""
+  raw = fmt.read_bytes(path)
+  image = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED)
+  if image is None:
+    raise fmt.DataError(f'{path}: corrupt or unsupported PNG file')
+  if image.dtype != np.uint16 or image.ndim != 3 or image.shape[2] != 3:
+    raise fmt.DataError(f'{path}: KITTI flow must be a 16-bit 3-channel PNG, got {image.dtype} '
+                        f'{image.shape}')
+  bgr = image.astype(np.float32)                # OpenCV order on disk: B = valid, G = v, R = u
+  valid = image[..., 0] > 0
+  flow = (bgr[..., [2, 1]] - _KITTI_OFFSET) / _KITTI_SCALE  # [H, W, 2]
+  flow[~valid] = 0.0
+  return flow, valid
+
+
+def write_kitti_flow(path, flow, valid=None) -> None:
+  """Writes flow as a KITTI PNG (1/64 px steps, +-512 px range); `valid` defaults to finite pixels."""
+  flow = _check_flow(flow, path)
+  valid = np.isfinite(flow).all(-1) if valid is None else np.asarray(valid, bool)
+  if valid.shape != flow.shape[:2]:
+    raise ValueError(f'{path}: valid mask {valid.shape} does not match flow {flow.shape[:2]}')
+  coded = np.nan_to_num(flow) * _KITTI_SCALE + _KITTI_OFFSET
+  coded = np.clip(np.rint(coded), 0, 65535).astype(np.uint16)
+  bgr = np.stack([valid.astype(np.uint16), coded[..., 1], coded[..., 0]], axis=-1)
+  if pathlib.Path(path).suffix.lower() != '.png':
+    raise ValueError(f'{path}: KITTI flow files must end in .png')
+  ok, data = cv2.imencode('.png', bgr)
+  if not ok:
+    raise fmt.DataError(f'{path}: OpenCV could not encode the flow PNG')
+  fmt.write_bytes(path, data.tobytes())
+
+
+def read_flow(path) -> np.ndarray:
+  """Reads .flo or KITTI .png flow: float32 [H, W, 2]."""
+  ext = pathlib.Path(path).suffix.lower()
+  if ext == '.flo':
+    return read_flo(path)
+  if ext == '.png':
+    return read_kitti_flow(path)[0]
+  raise fmt.DataError(f'{path}: unknown flow file type (expected .flo or .png)')
+
+
+def write_flow(path, flow) -> None:
+  """Writes flow as .flo or KITTI .png, by extension."""
+  ext = pathlib.Path(path).suffix.lower()
+  if ext == '.flo':
+    write_flo(path, flow)
+  elif ext == '.png':
+    write_kitti_flow(path, flow)
+  else:
+    raise ValueError(f'{path}: unknown flow file type (expected .flo or .png)')
+
+
+# Computing, warping and showing flow.
+
+
+def compute_flow(frame_rgb: np.ndarray, pair_rgb: np.ndarray, method: str = 'dis-medium'
+                 ) -> np.ndarray:
+  """Dense flow from the annotated frame to its pair (float32 [H, W, 2], DESIGN.md convention)."""
+  if method not in FLOW_METHODS:
+    raise ValueError(f'unknown flow method {method!r}; choose one of {", ".join(FLOW_METHODS)}')
+  if frame_rgb.shape != pair_rgb.shape:
+    raise ValueError(f'frame {frame_rgb.shape} and pair {pair_rgb.shape} differ in shape')
+  frame = cv2.cvtColor(frame_rgb, cv2.COLOR_RGB2GRAY)
+  pair = cv2.cvtColor(pair_rgb, cv2.COLOR_RGB2GRAY)
+  # Both OpenCV methods return flow with prev(y, x) ~ next(y + v, x + u): our convention.
+  if method == 'farneback':
+    flow = cv2.calcOpticalFlowFarneback(frame, pair, None, pyr_scale=0.5, levels=5, winsize=15,
+                                        iterations=3, poly_n=5, poly_sigma=1.2, flags=0)
+  else:
+    flow = cv2.DISOpticalFlow_create(_DIS_PRESETS[method]).calc(frame, pair, None)
+  return flow.astype(np.float32, copy=False)
+
+
+def warp(image: np.ndarray, flow: np.ndarray) -> np.ndarray:
+  """Backward warp: out[y, x] = image[y + dy, x + dx] (bilinear, edges replicated)."""
+  flow = _check_flow(flow, 'warp')
+  h, w = flow.shape[:2]
+  if image.shape[:2] != (h, w):
+    raise ValueError(f'image {image.shape[:2]} and flow {(h, w)} differ in size')
+  ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+  return cv2.remap(image, xs + flow[..., 0], ys + flow[..., 1], cv2.INTER_LINEAR,
+                   borderMode=cv2.BORDER_REPLICATE)
+
+
+def _colour_wheel() -> np.ndarray:
+  """The Middlebury wheel, float [55, 3] RGB in [0, 1]: hues ramp linearly within each segment."""
+  ry, yg, gc, cb, bm, mr = _WHEEL_SEGMENTS
+  ramp = lambda n: np.arange(n) / n
+  zeros, ones = np.zeros, np.ones
+  segments = [
+      (ones(ry), ramp(ry), zeros(ry)),              # red -> yellow
+      (1 - ramp(yg), ones(yg), zeros(yg)),          # yellow -> green
+      (zeros(gc), ones(gc), ramp(gc)),              # green -> cyan
+      (zeros(cb), 1 - ramp(cb), ones(cb)),          # cyan -> blue
+      (ramp(bm), zeros(bm), ones(bm)),              # blue -> magenta
+      (ones(mr), zeros(mr), 1 - ramp(mr)),          # magenta -> red
+  ]
+  return np.concatenate([np.stack(s, axis=-1) for s in segments])
+
+
+def flow_to_color(flow: np.ndarray, max_magnitude: float | None = None) -> np.ndarray:
+  """Middlebury colour coding (hue = direction, saturation = magnitude): uint8 RGB [H, W, 3].
+
+  Magnitudes at or above `max_magnitude` (default: the field's largest) are fully saturated;
+  non-finite flow is black.
+  """
+  flow = _check_flow(flow, 'flow_to_color')
+  finite = np.isfinite(flow).all(-1)
+  u = np.where(finite, flow[..., 0], 0.0)
+  v = np.where(finite, flow[..., 1], 0.0)
+  magnitude = np.hypot(u, v)
+  if max_magnitude is None:
+    max_magnitude = float(magnitude.max(initial=0.0))
+  radius = np.clip(magnitude / max(max_magnitude, 1e-9), 0.0, 1.0)[..., None]
+  wheel = _colour_wheel()
+  n = len(wheel)
+  position = (np.arctan2(-v, -u) / np.pi + 1) / 2 * (n - 1)   # 0 .. n-1 around the wheel
+  k0 = np.floor(position).astype(np.int64)
+  frac = (position - k0)[..., None]
+  colour = (1 - frac) * wheel[k0 % n] + frac * wheel[(k0 + 1) % n]
+  colour = 1 - radius * (1 - colour)            # white at zero motion
+  rgb = np.floor(255 * colour).astype(np.uint8)
+  rgb[~finite] = 0
+  return rgb
+
+
+# Command line: precompute flow for a canonical root.
+
+
+def _flow_job(job: tuple) -> tuple:
+  """Computes (or keeps) one frame's flow file; returns (key, flow_file_name, status, seconds)."""
+  root, key, image, method, ext = job
+  flow_name = str(pathlib.PurePosixPath(image['file_name']).with_suffix(ext))
+  target = os.path.join(root, fmt.FLOW_DIR, flow_name)
+  start = time.perf_counter()
+  try:
+    if os.path.exists(target):
+      try:
+        if read_flow(target).shape[:2] == (image['height'], image['width']):
+          return key, flow_name, 'skipped', 0.0
+      except fmt.DataError:
+        pass                                    # unreadable leftover: compute it again
+    frames = fmt.read_frame(root, image)
+    write_flow(target, compute_flow(frames['image'], frames['pair'], method))
+  except (fmt.DataError, ValueError) as e:
+    return key, None, str(e), 0.0
+  return key, flow_name, 'computed', time.perf_counter() - start
+
+
+def _init_worker() -> None:
+  cv2.setNumThreads(1)                          # parallelism comes from the processes
+
+
+def precompute_flow(root, method: str = 'dis-medium', workers: int = 1, splits=None,
+                    file_format: str = 'flo') -> dict:
+  """Computes flow for every frame of the splits and records `flow_file_name` in their JSON.
+
+  Frames whose flow file exists with the right size are kept (so an interrupted run resumes).
+  Returns counts of computed, skipped and failed frames, the errors and compute seconds per frame.
+  """
+  if method not in FLOW_METHODS:
+    raise ValueError(f'unknown flow method {method!r}; choose one of {", ".join(FLOW_METHODS)}')
+  root = str(root)
+  splits = list(splits) if splits else fmt.list_splits(root)
+  data = {split: fmt.read_split_json(root, split) for split in splits}
+  ext = '.' + file_format
+  jobs = [(root, (split, i), image, method, ext)
+          for split in splits for i, image in enumerate(data[split].get('images', []))]
+  results = []
+  progress = dict(total=len(jobs), desc='flow', unit='frame')
+  if workers > 1:
+    with multiprocessing.get_context('spawn').Pool(workers, initializer=_init_worker) as pool:
+      results = list(tqdm.tqdm(pool.imap_unordered(_flow_job, jobs, chunksize=4), **progress))
+  else:
+    results = [_flow_job(job) for job in tqdm.tqdm(jobs, **progress)]
+  errors, seconds, counts = [], 0.0, {'computed': 0, 'skipped': 0}
+  for (split, i), flow_name, status, elapsed in results:
+    if flow_name is None:
+      errors.append(status)
+      continue
+    counts[status] += 1
+    seconds += elapsed
+    data[split]['images'][i]['flow_file_name'] = flow_name
+  for split in splits:
+    fmt.write_split_json(root, split, data[split])
+  return {**counts, 'failed': len(errors), 'errors': errors,
+          'seconds_per_frame': seconds / max(counts['computed'], 1)}
+
+
+def main(argv=None) -> int:
+  parser = argparse.ArgumentParser(
+      prog='python -m imseg_jax.data.flow',
+      description='Precompute optical flow for a canonical root and record it in the split JSON.')
+  parser.add_argument('root')
+  parser.add_argument('--method', default='dis-medium', choices=FLOW_METHODS)
+  parser.add_argument('--workers', type=int, default=os.cpu_count() or 1)
+  parser.add_argument('--splits', nargs='+', help='default: every split of the root')
+  parser.add_argument('--format', default='flo', choices=('flo', 'png'),
+                      help='flo: exact float32; png: KITTI 16-bit (1/64 px, smaller)')
+  args = parser.parse_args(argv)
+  start = time.perf_counter()
+  try:
+    result = precompute_flow(args.root, args.method, args.workers, args.splits, args.format)
+  except fmt.DataError as e:
+    print(f'error: {e}', file=sys.stderr)
+    return 1
+  for error in result['errors']:
+    print(f'error: {error}', file=sys.stderr)
+  print(f'computed {result["computed"]}, skipped {result["skipped"]}, failed {result["failed"]} '
+        f'frames in {time.perf_counter() - start:.1f} s; '
+        f'{1000 * result["seconds_per_frame"]:.1f} ms per computed frame ({args.method})')
+  return 1 if result['failed'] else 0
+
+
+if __name__ == '__main__':
+  sys.exit(main())

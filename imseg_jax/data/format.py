@@ -1,0 +1,350 @@
+"""The canonical dataset format: COCO instances JSON extended for motion, images, pairs and flow.
+
+A root holds `annotations/<split>.json` and three file trees. Every file name in the JSON is
+relative to its tree, as COCO's `file_name` is relative to the image folder:
+
+  images[i].file_name       -> <root>/images/<file_name>       annotated frame (PNG/JPEG, 8-bit RGB)
+  images[i].pair_file_name  -> <root>/pairs/<pair_file_name>   its paired frame (by default t-1)
+  images[i].flow_file_name  -> <root>/flow/<flow_file_name>    optional flow (.flo or KITTI .png)
+
+Images also carry `sequence` (str) and `frame_index` (int); annotations carry `moving` (0 or 1).
+Flow convention: `flow[y, x] = (dx, dy)` means pixel (x, y) of the annotated frame is found at
+(x + dx, y + dy) in the paired frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import tempfile
+
+import cv2
+import numpy as np
+from pycocotools import mask as mask_util
+
+IMAGE_DIR = 'images'
+PAIR_DIR = 'pairs'
+FLOW_DIR = 'flow'
+ANNOTATION_DIR = 'annotations'
+
+IMAGE_KEYS = ('id', 'file_name', 'width', 'height', 'pair_file_name')
+ANNOTATION_KEYS = ('id', 'image_id', 'category_id', 'bbox', 'segmentation', 'moving')
+CATEGORY_KEYS = ('id', 'name')
+
+_JPEG_QUALITY = 95
+
+
+class DataError(ValueError):
+  """A dataset file is missing, unreadable or does not follow the canonical format."""
+
+
+# Images.
+
+
+def write_image(path, rgb: np.ndarray) -> None:
+  """Writes an 8-bit RGB image as PNG or JPEG (by extension); PNG bytes depend only on pixels."""
+  rgb = np.asarray(rgb)
+  if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+    raise ValueError(f'{path}: expected uint8 [H, W, 3] RGB, got {rgb.dtype} {rgb.shape}')
+  ext = pathlib.Path(path).suffix.lower()
+  if ext == '.png':
+    params = [cv2.IMWRITE_PNG_COMPRESSION, 3]
+  elif ext in ('.jpg', '.jpeg'):
+    params = [cv2.IMWRITE_JPEG_QUALITY, _JPEG_QUALITY]
+  else:
+    raise ValueError(f'{path}: image extension must be .png, .jpg or .jpeg')
+  ok, data = cv2.imencode(ext, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params)
+  if not ok:
+    raise DataError(f'{path}: OpenCV could not encode the image')
+  write_bytes(path, data.tobytes())
+
+
+def read_image(path) -> np.ndarray:
+  """Reads an 8-bit 3-channel image (alpha dropped) as RGB uint8 [H, W, 3]."""
+  raw = read_bytes(path)
+  image = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED)
+  if image is None:
+    raise DataError(f'{path}: corrupt or unsupported image file')
+  if image.dtype != np.uint8:
+    raise DataError(f'{path}: image must be 8-bit, got {image.dtype}')
+  if image.ndim != 3 or image.shape[2] not in (3, 4):
+    channels = 1 if image.ndim == 2 else image.shape[2]
+    raise DataError(f'{path}: image must have 3 channels (RGB), got {channels}')
+  return cv2.cvtColor(image, cv2.COLOR_BGR2RGB if image.shape[2] == 3 else cv2.COLOR_BGRA2RGB)
+
+
+def read_bytes(path) -> bytes:
+  """Reads a whole file; a missing or unreadable file is a DataError naming it."""
+  try:
+    with open(path, 'rb') as f:
+      return f.read()
+  except OSError as e:
+    raise DataError(f'{path}: cannot read file ({e.strerror or e})') from e
+
+
+def write_bytes(path, data: bytes) -> None:
+  """Writes a file atomically (temporary file in the same folder, then rename), making parents."""
+  path = pathlib.Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f'.{path.name}.', suffix='.tmp')
+  try:
+    with os.fdopen(fd, 'wb') as f:
+      f.write(data)
+    os.replace(tmp, path)
+  except BaseException:
+    os.unlink(tmp)
+    raise
+
+
+# Masks.
+
+
+def mask_to_rle(mask: np.ndarray) -> dict:
+  """Encodes a binary mask [H, W] as COCO compressed RLE with `counts` as str."""
+  mask = np.asarray(mask)
+  if mask.ndim != 2:
+    raise ValueError(f'mask must be [H, W], got shape {mask.shape}')
+  rle = mask_util.encode(np.asfortranarray(mask != 0, dtype=np.uint8))
+  return {'size': [int(rle['size'][0]), int(rle['size'][1])], 'counts': rle['counts'].decode('ascii')}
+
+
+def _compressed_counts(counts: str) -> np.ndarray:
+  """Parses COCO's compressed RLE string (5 bits per char, continuation bit, deltas from i-2)."""
+  c = np.frombuffer(counts.encode('ascii', 'replace'), np.uint8).astype(np.int64) - 48
+  if c.size == 0:
+    raise DataError('empty RLE counts string')
+  if c.min() < 0 or c.max() > 63:
+    raise DataError('RLE counts string has characters outside the COCO alphabet')
+  more = (c & 0x20) != 0
+  if more[-1]:
+    raise DataError('RLE counts string is truncated')
+  ends = np.flatnonzero(~more)                 # last char of each number
+  starts = np.concatenate([[0], ends[:-1] + 1])
+  lengths = ends - starts + 1
+  if lengths.max() > 12:
+    raise DataError('RLE counts string has a number too long to be a pixel count')
+  position = np.arange(c.size) - np.repeat(starts, lengths)
+  values = np.add.reduceat((c & 0x1f) << (5 * position), starts)
+  negative = (c[ends] & 0x10) != 0
+  values = values - (negative.astype(np.int64) << (5 * lengths))
+  values[1::2] = np.cumsum(values[1::2])       # counts[i] += counts[i - 2] for i > 2
+  values[2::2] = np.cumsum(values[2::2])
+  return values
+
+
+def _rle_counts(segmentation: dict, h: int, w: int) -> np.ndarray:
+  """Checks an RLE dict against the image size and returns its run lengths (int64)."""
+  size = segmentation.get('size')
+  if not isinstance(size, (list, tuple)) or list(size) != [h, w]:
+    raise DataError(f'RLE size {size} does not match the image size [{h}, {w}]')
+  counts = segmentation.get('counts')
+  if isinstance(counts, bytes):
+    counts = counts.decode('ascii', 'replace')
+  if isinstance(counts, str):
+    values = _compressed_counts(counts)
+  elif isinstance(counts, (list, tuple)):
+    if not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in counts):
+      raise DataError('uncompressed RLE counts must be integers')
+    values = np.asarray(counts, np.int64).reshape(-1)
+  else:
+    raise DataError(f'RLE counts must be a str or a list, got {type(counts).__name__}')
+  if values.size and values.min() < 0:
+    raise DataError('RLE has negative run lengths')
+  if int(values.sum()) != h * w:
+    raise DataError(f'RLE run lengths cover {int(values.sum())} pixels, the image has {h * w}')
+  return values
+
+
+def _check_polygons(polygons: list) -> None:
+  if not polygons:
+    raise DataError('empty polygon list')
+  for poly in polygons:
+    if not isinstance(poly, (list, tuple)) or len(poly) < 6 or len(poly) % 2:
+      raise DataError('a polygon must be a flat list of at least 3 (x, y) points')
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+               for v in poly):
+      raise DataError('polygon coordinates must be finite numbers')
+
+
+def check_segmentation(segmentation, h: int, w: int) -> None:
+  """Raises DataError unless `segmentation` is an RLE of size [h, w] or a list of polygons."""
+  if isinstance(segmentation, dict):
+    _rle_counts(segmentation, h, w)
+  elif isinstance(segmentation, list):
+    _check_polygons(segmentation)
+  else:
+    raise DataError(
+        f'segmentation must be an RLE dict or polygons, got {type(segmentation).__name__}')
+
+
+def decode_segmentation(segmentation, h: int, w: int) -> np.ndarray:
+  """Decodes an RLE (str or list counts) or polygon segmentation to a uint8 {0, 1} mask [H, W]."""
+  if isinstance(segmentation, list):
+    _check_polygons(segmentation)
+    rle = mask_util.merge(mask_util.frPyObjects([list(map(float, p)) for p in segmentation], h, w))
+    segmentation = {'size': [h, w], 'counts': rle['counts']}
+  if not isinstance(segmentation, dict):
+    raise DataError(
+        f'segmentation must be an RLE dict or polygons, got {type(segmentation).__name__}')
+  counts = _rle_counts(segmentation, h, w)
+  values = (np.arange(counts.size) % 2).astype(np.uint8)
+  return np.ascontiguousarray(np.repeat(values, counts).reshape(w, h).T)  # RLE is column-major
+
+
+def annotation_masks(anns: list[dict], h: int, w: int) -> np.ndarray:
+  """Decodes every annotation's segmentation: uint8 [N, H, W]."""
+  masks = np.zeros((len(anns), h, w), np.uint8)
+  for i, ann in enumerate(anns):
+    try:
+      masks[i] = decode_segmentation(ann['segmentation'], h, w)
+    except (DataError, KeyError) as e:
+      raise DataError(f'annotation {ann.get("id")}: bad segmentation: {e}') from e
+  return masks
+
+
+def is_moving(ann: dict) -> bool:
+  """True for an independently moving object (`moving == 1`); DataError unless 0 or 1."""
+  value = ann.get('moving')
+  if isinstance(value, bool) or not isinstance(value, int) or value not in (0, 1):
+    raise DataError(f'annotation {ann.get("id")}: moving must be 0 or 1, got {value!r}')
+  return value == 1
+
+
+# Split JSON files.
+
+
+@dataclasses.dataclass
+class Split:
+  """One split of a canonical root, with annotations grouped by image (every image present)."""
+  root: str
+  split: str
+  images: list[dict]
+  anns_by_image: dict[int, list[dict]]
+  categories: list[dict]
+
+
+def split_path(root, split: str) -> str:
+  return os.path.join(root, ANNOTATION_DIR, f'{split}.json')
+
+
+def image_path(root, image: dict) -> str:
+  return os.path.join(root, IMAGE_DIR, image['file_name'])
+
+
+def pair_path(root, image: dict) -> str:
+  return os.path.join(root, PAIR_DIR, image['pair_file_name'])
+
+
+def flow_path(root, image: dict) -> str:
+  """Path of the image's flow file; DataError if the image has no `flow_file_name`."""
+  if not image.get('flow_file_name'):
+    raise DataError(f'image {image.get("id")} ({image.get("file_name")}): no flow_file_name')
+  return os.path.join(root, FLOW_DIR, image['flow_file_name'])
+
+
+def list_splits(root) -> list[str]:
+  """Names of the splits of a root (the stems of annotations/*.json), sorted."""
+  folder = pathlib.Path(root, ANNOTATION_DIR)
+  return sorted(p.stem for p in folder.glob('*.json')) if folder.is_dir() else []
+
+
+def _to_json(value):
+  if isinstance(value, np.integer):
+    return int(value)
+  if isinstance(value, np.floating):
+    return float(value)
+  if isinstance(value, np.ndarray):
+    return value.tolist()
+  raise TypeError(f'{type(value).__name__} is not JSON serialisable')
+
+
+def read_split_json(root, split: str) -> dict:
+  """The raw JSON object of a split; DataError naming the file if missing or unparsable."""
+  path = split_path(root, split)
+  try:
+    data = json.loads(read_bytes(path))
+  except (json.JSONDecodeError, UnicodeDecodeError) as e:
+    raise DataError(f'{path}: not valid JSON ({e})') from e
+  if not isinstance(data, dict):
+    raise DataError(f'{path}: top level must be a JSON object')
+  return data
+
+
+def write_split_json(root, split: str, data: dict) -> str:
+  """Writes a split's JSON object deterministically (sorted keys, compact) and atomically."""
+  path = split_path(root, split)
+  text = json.dumps(data, sort_keys=True, separators=(',', ':'), default=_to_json)
+  write_bytes(path, text.encode('utf-8'))
+  return path
+
+
+def _check_keys(path: str, kind: str, items, keys: tuple[str, ...]) -> None:
+  if not isinstance(items, list):
+    raise DataError(f'{path}: "{kind}" must be a list')
+  for item in items:
+    missing = [k for k in keys if not isinstance(item, dict) or k not in item]
+    if missing:
+      ident = item.get('id') if isinstance(item, dict) else item
+      raise DataError(f'{path}: {kind} entry {ident!r} lacks required keys {missing}')
+
+
+def write_split(root, split: str, images: list[dict], annotations: list[dict],
+                categories: list[dict]) -> str:
+  """Writes `root/annotations/<split>.json` (COCO instances + motion extensions); returns its path."""
+  path = split_path(root, split)
+  _check_keys(path, 'images', images, IMAGE_KEYS)
+  _check_keys(path, 'annotations', annotations, ANNOTATION_KEYS)
+  _check_keys(path, 'categories', categories, CATEGORY_KEYS)
+  return write_split_json(root, split, {
+      'images': list(images), 'annotations': list(annotations), 'categories': list(categories)})
+
+
+def load_split(root, split: str) -> Split:
+  """Reads one split; DataError with the JSON path on missing keys, duplicate or dangling ids."""
+  path = split_path(root, split)
+  data = read_split_json(root, split)
+  images = data.get('images')
+  annotations = data.get('annotations')
+  categories = data.get('categories')
+  _check_keys(path, 'images', images, IMAGE_KEYS)
+  _check_keys(path, 'annotations', annotations, ANNOTATION_KEYS)
+  _check_keys(path, 'categories', categories, CATEGORY_KEYS)
+  anns_by_image = {}
+  for image in images:
+    if image['id'] in anns_by_image:
+      raise DataError(f'{path}: duplicate image id {image["id"]}')
+    anns_by_image[image['id']] = []
+  for ann in annotations:
+    if ann['image_id'] not in anns_by_image:
+      raise DataError(f'{path}: annotation {ann["id"]} points to unknown image {ann["image_id"]}')
+    anns_by_image[ann['image_id']].append(ann)
+  return Split(root=str(root), split=split, images=images, anns_by_image=anns_by_image,
+               categories=categories)
+
+
+# Frames.
+
+
+def read_frame(root, image: dict, need_flow: bool = False) -> dict:
+  """Reads an image entry's frame and pair (RGB uint8 [H, W, 3]) and, if asked, its flow [H, W, 2]."""
+  from imseg_jax.data import flow as flow_io  # flow.py imports this module
+  frame_file, pair_file = image_path(root, image), pair_path(root, image)
+  frame, pair = read_image(frame_file), read_image(pair_file)
+  expected = (image['height'], image['width'])
+  if frame.shape[:2] != expected:
+    raise DataError(f'{frame_file}: size {frame.shape[1]}x{frame.shape[0]} differs from the JSON '
+                    f'width x height {expected[1]}x{expected[0]} of image {image["id"]}')
+  if pair.shape != frame.shape:
+    raise DataError(f'{frame_file} ({frame.shape[1]}x{frame.shape[0]}) and its pair {pair_file} '
+                    f'({pair.shape[1]}x{pair.shape[0]}) differ in size')
+  out = {'image': frame, 'pair': pair}
+  if need_flow:
+    flow_file = flow_path(root, image)
+    flow = flow_io.read_flow(flow_file)
+    if flow.shape[:2] != frame.shape[:2]:
+      raise DataError(f'{frame_file} ({frame.shape[1]}x{frame.shape[0]}) and its flow {flow_file} '
+                      f'({flow.shape[1]}x{flow.shape[0]}) differ in size')
+    out['flow'] = flow
+  return out

@@ -1,0 +1,147 @@
+"""TFDS builder turning a canonical root into array_record files, usable without TensorFlow.
+
+Every feature is a `Tensor` (the `Image` feature needs TensorFlow): frames and pairs are their
+PNG/JPEG file bytes, flow (when every frame has a flow file) a zlib-compressed float32 [H, W, 2],
+and per instance the COCO fields with the mask as a compressed RLE string. Records keep the JSON
+order. Read back with `builder.as_data_source(split)` or `tfds.builder_from_directory(dir)`; the
+input pipeline's `TfdsFrameSource` decodes a record into the same raw sample as its canonical
+`FrameSource`.
+
+  builder = build_tfds('/data/kitti_canonical', '/data/tfds', name='kitti_instancemotseg')
+  source = builder.as_data_source('train')
+
+Dataset-specific builders convert their release into a canonical root and then either call
+`build_tfds` with their own name or subclass `CanonicalBuilder` with a `name` attribute.
+"""
+
+from __future__ import annotations
+
+import os
+
+import cv2
+import numpy as np
+import tensorflow_datasets as tfds
+
+from imseg_jax.data import format as fmt
+
+
+def decode_image(data: bytes, what: str) -> np.ndarray:
+  """Decodes stored PNG/JPEG bytes to RGB uint8 [H, W, 3]; `what` names the record in errors."""
+  image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+  if image is None or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+    raise fmt.DataError(f'{what}: stored image bytes are not an 8-bit 3-channel PNG/JPEG')
+  return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def _image_bytes(path: str) -> bytes:
+  """The file's bytes if they decode to `fmt.read_image`'s pixels, else a lossless PNG of them."""
+  rgb = fmt.read_image(path)
+  raw = fmt.read_bytes(path)
+  try:
+    if np.array_equal(decode_image(raw, path), rgb):
+      return raw
+  except fmt.DataError:
+    pass                                        # e.g. an alpha channel: store the RGB as PNG
+  ok, png = cv2.imencode('.png', cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+  if not ok:
+    raise fmt.DataError(f'{path}: OpenCV could not re-encode the image as PNG')
+  return png.tobytes()
+
+
+def _string():
+  return tfds.features.Tensor(shape=(), dtype=np.object_)
+
+
+class CanonicalBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
+  """Array_record TFDS dataset of every (or the chosen) split of one canonical root."""
+
+  name = 'canonical'
+  VERSION = tfds.core.Version('1.0.0')
+  RELEASE_NOTES = {'1.0.0': 'Canonical imseg-jax root as array_record Tensor features.'}
+  disable_shuffling = True                      # records in JSON order
+
+  def __init__(self, *, root, splits=None, **kwargs):
+    self._root = str(root)
+    names = list(splits) if splits else fmt.list_splits(self._root)
+    if not names:
+      raise fmt.DataError(f'{self._root}: no annotations/<split>.json files')
+    self._splits = {name: fmt.load_split(self._root, name) for name in names}
+    self._with_flow = all(image.get('flow_file_name')
+                          for split in self._splits.values() for image in split.images)
+    kwargs.setdefault('file_format', 'array_record')
+    super().__init__(**kwargs)
+
+  def _info(self) -> tfds.core.DatasetInfo:
+    features = {
+        'image': _string(),                     # PNG/JPEG bytes of the annotated frame
+        'pair': _string(),                      # PNG/JPEG bytes of its paired frame
+        'image_id': tfds.features.Tensor(shape=(), dtype=np.int64),
+        'file_name': _string(),
+        'height': tfds.features.Tensor(shape=(), dtype=np.int64),
+        'width': tfds.features.Tensor(shape=(), dtype=np.int64),
+        'objects': tfds.features.Sequence({
+            'id': tfds.features.Tensor(shape=(), dtype=np.int64),
+            'bbox': tfds.features.Tensor(shape=(4,), dtype=np.float64),   # COCO [x, y, w, h] px
+            'category': _string(),              # category name
+            'moving': tfds.features.Tensor(shape=(), dtype=np.int64),
+            'crowd': tfds.features.Tensor(shape=(), dtype=np.bool_),
+            'rle': _string(),                   # COCO compressed RLE counts at [height, width]
+        }),
+    }
+    if self._with_flow:
+      features['flow'] = tfds.features.Tensor(shape=(None, None, 2), dtype=np.float32,
+                                              encoding=tfds.features.Encoding.ZLIB)
+    return tfds.core.DatasetInfo(
+        builder=self, description=f'Canonical imseg-jax dataset built from {self._root}.',
+        features=tfds.features.FeaturesDict(features))
+
+  def _split_generators(self, dl_manager):
+    del dl_manager                              # everything is local
+    return {name: self._generate_examples(split) for name, split in self._splits.items()}
+
+  def _generate_examples(self, split: fmt.Split):
+    from imseg_jax.data import flow as flow_io
+    categories = {c['id']: c['name'] for c in split.categories}
+    json_path = fmt.split_path(split.root, split.split)
+    for key, image in enumerate(split.images):
+      h, w = image['height'], image['width']
+      anns = split.anns_by_image[image['id']]
+      for ann in anns:
+        if ann['category_id'] not in categories:
+          raise fmt.DataError(f'{json_path}: annotation {ann["id"]} has unknown category_id '
+                              f'{ann["category_id"]}')
+      masks = fmt.annotation_masks(anns, h, w)
+      example = {
+          'image': _image_bytes(fmt.image_path(split.root, image)),
+          'pair': _image_bytes(fmt.pair_path(split.root, image)),
+          'image_id': image['id'],
+          'file_name': image['file_name'],
+          'height': h,
+          'width': w,
+          'objects': {
+              'id': [ann['id'] for ann in anns],
+              'bbox': np.array([ann['bbox'] for ann in anns], np.float64).reshape(-1, 4),
+              'category': [categories[ann['category_id']] for ann in anns],
+              'moving': [int(fmt.is_moving(ann)) for ann in anns],
+              'crowd': [bool(ann.get('iscrowd', 0)) for ann in anns],
+              'rle': [fmt.mask_to_rle(mask)['counts'] for mask in masks],
+          },
+      }
+      if self._with_flow:
+        example['flow'] = flow_io.read_flow(fmt.flow_path(split.root, image))
+      yield key, example
+
+
+def build_tfds(root, data_dir, name: str = CanonicalBuilder.name, splits=None
+               ) -> CanonicalBuilder:
+  """Builds (or reuses, if already prepared) `data_dir/<name>/<version>` from a canonical root.
+
+  Flow is stored only when every frame of the chosen splits has a flow file. A prepared dataset
+  is reused as it is: delete its folder to rebuild after the root changed.
+  """
+  cls = CanonicalBuilder
+  if name != cls.name:
+    cls = type(f'{name}_builder', (CanonicalBuilder,), {'name': name}, skip_registration=True)
+  builder = cls(root=root, splits=splits, data_dir=os.fspath(data_dir))
+  builder.download_and_prepare()
+  return builder

@@ -1,0 +1,262 @@
+"""Checks a canonical root (DESIGN.md) and summarises it: every problem with its file and reason.
+
+  python -m imseg_jax.data.validate ROOT [--splits train val] [--no-check-images]
+
+Prints per split the frames, objects per class (moving/static), negative frames (no moving
+object) and frames with flow, then every error and warning; exits with 1 on any error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import concurrent.futures
+import dataclasses
+import math
+import os
+import sys
+
+from imseg_jax.data import flow as flow_io
+from imseg_jax.data import format as fmt
+
+_BBOX_TOLERANCE = 1e-3  # px: boxes may touch the border up to float rounding
+
+
+@dataclasses.dataclass
+class Report:
+  """Validation result: `summary[split]` holds the counts printed by the CLI."""
+  errors: list[str] = dataclasses.field(default_factory=list)
+  warnings: list[str] = dataclasses.field(default_factory=list)
+  summary: dict = dataclasses.field(default_factory=dict)
+
+
+def _is_int(value) -> bool:
+  return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value) -> bool:
+  return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _size(array) -> str:
+  return f'{array.shape[1]}x{array.shape[0]}'
+
+
+def _check_files(root: str, image: dict, check_images: bool) -> list[str]:
+  """Problems with one frame's image, pair and flow files (each decoded once if checked)."""
+  where = f'(image {image["id"]})'
+  files = {'image': fmt.image_path(root, image), 'pair': fmt.pair_path(root, image)}
+  if image.get('flow_file_name'):
+    files['flow'] = fmt.flow_path(root, image)
+  missing = [f'{path}: missing {kind} file {where}' for kind, path in files.items()
+             if not os.path.isfile(path)]
+  if missing or not check_images:
+    return missing
+  errors, arrays = [], {}
+  for kind, path in files.items():
+    try:
+      arrays[kind] = flow_io.read_flow(path) if kind == 'flow' else fmt.read_image(path)
+    except fmt.DataError as e:
+      errors.append(f'{e} {where}')
+  frame = arrays.get('image')
+  if frame is not None and frame.shape[:2] != (image['height'], image['width']):
+    errors.append(f'{files["image"]}: size {_size(frame)} differs from the JSON width x height '
+                  f'{image["width"]}x{image["height"]} {where}')
+  for kind in ('pair', 'flow'):
+    other = arrays.get(kind)
+    if frame is not None and other is not None and other.shape[:2] != frame.shape[:2]:
+      errors.append(f'{files["image"]} ({_size(frame)}) and its {kind} {files[kind]} '
+                    f'({_size(other)}) differ in size {where}')
+  return errors
+
+
+def _entries(data: dict, key: str, json_file: str, errors: list[str]) -> list:
+  entries = data.get(key)
+  if not isinstance(entries, list):
+    errors.append(f'{json_file}: "{key}" must be a list of objects')
+    return []
+  good = [e for e in entries if isinstance(e, dict)]
+  if len(good) != len(entries):
+    errors.append(f'{json_file}: "{key}" has {len(entries) - len(good)} entries that are not objects')
+  return good
+
+
+def _check_categories(categories: list[dict], json_file: str, report: Report) -> dict[int, str]:
+  names, seen_names = {}, set()
+  for cat in categories:
+    if not _is_int(cat.get('id')) or not isinstance(cat.get('name'), str):
+      report.errors.append(f'{json_file}: category {cat!r} needs an integer id and a string name')
+      continue
+    if cat['id'] in names:
+      report.errors.append(f'{json_file}: duplicate category id {cat["id"]}')
+    if cat['name'] in seen_names:
+      report.warnings.append(f'{json_file}: category name {cat["name"]!r} used twice')
+    names[cat['id']] = cat['name']
+    seen_names.add(cat['name'])
+  return names
+
+
+def _check_images(images: list[dict], json_file: str, report: Report) -> dict[int, dict]:
+  """Checks image entries; returns the well-formed ones by id."""
+  by_id = {}
+  for image in images:
+    ident = image.get('id')
+    missing = [k for k in fmt.IMAGE_KEYS if k not in image]
+    if missing:
+      report.errors.append(f'{json_file}: image {ident!r} lacks required keys {missing}')
+      continue
+    if not _is_int(ident):
+      report.errors.append(f'{json_file}: image id {ident!r} is not an integer')
+      continue
+    if ident in by_id:
+      report.errors.append(f'{json_file}: duplicate image id {ident}')
+      continue
+    w, h = image['width'], image['height']
+    if not (_is_int(w) and _is_int(h) and w > 0 and h > 0):
+      report.errors.append(f'{json_file}: image {ident} has bad width x height {w!r} x {h!r}')
+      continue
+    names = [image['file_name'], image['pair_file_name'], image.get('flow_file_name', '')]
+    if not all(isinstance(n, str) for n in names):
+      report.errors.append(f'{json_file}: image {ident} file names must be strings')
+      continue
+    by_id[ident] = image
+  return by_id
+
+
+def _bbox_problem(bbox, w: int, h: int) -> str | None:
+  if not isinstance(bbox, (list, tuple)) or len(bbox) != 4 or not all(map(_is_number, bbox)):
+    return f'bbox {bbox!r} must be 4 finite numbers [x, y, w, h]'
+  x, y, bw, bh = bbox
+  if bw <= 0 or bh <= 0:
+    return f'bbox {list(bbox)} has a non-positive size'
+  tol = _BBOX_TOLERANCE
+  if x < -tol or y < -tol or x + bw > w + tol or y + bh > h + tol:
+    return f'bbox {list(bbox)} lies outside the {w}x{h} image'
+  return None
+
+
+def _check_annotation(ann: dict, images: dict, categories: dict) -> list[str]:
+  """Problems of one annotation entry (without the JSON file name)."""
+  where = f'annotation {ann.get("id")!r}'
+  problems = [f'{where} lacks required key {k!r}' for k in fmt.ANNOTATION_KEYS
+              if k not in ann and k != 'moving']
+  problems += [f'{where}: {k} {ann[k]!r} is not an integer'
+               for k in ('id', 'image_id', 'category_id') if k in ann and not _is_int(ann[k])]
+  moving = ann.get('moving')
+  if not (_is_int(moving) or isinstance(moving, bool)) or moving not in (0, 1):
+    problems.append(f'{where} has no valid moving flag (0 or 1), got {moving!r}')
+  if _is_int(ann.get('category_id')) and ann['category_id'] not in categories:
+    problems.append(f'{where} has unknown category {ann["category_id"]}')
+  image = images.get(ann['image_id']) if _is_int(ann.get('image_id')) else None
+  if _is_int(ann.get('image_id')) and image is None:
+    problems.append(f'{where} points to unknown image {ann["image_id"]}')
+  if image is not None:
+    w, h = image['width'], image['height']
+    if 'bbox' in ann:
+      bbox_problem = _bbox_problem(ann['bbox'], w, h)
+      if bbox_problem:
+        problems.append(f'{where}: {bbox_problem}')
+    if 'segmentation' in ann:
+      try:
+        fmt.check_segmentation(ann['segmentation'], h, w)
+      except fmt.DataError as e:
+        problems.append(f'{where}: malformed segmentation: {e}')
+  return problems
+
+
+def _validate_split(root: str, split: str, check_images: bool, pool, report: Report) -> None:
+  json_file = fmt.split_path(root, split)
+  try:
+    data = fmt.read_split_json(root, split)
+  except fmt.DataError as e:
+    report.errors.append(str(e))
+    return
+  errors = report.errors
+  categories = _check_categories(_entries(data, 'categories', json_file, errors), json_file, report)
+  images = _check_images(_entries(data, 'images', json_file, errors), json_file, report)
+  annotations = _entries(data, 'annotations', json_file, errors)
+
+  seen, good = set(), []
+  for ann in annotations:
+    ident = ann.get('id')
+    if _is_int(ident):
+      if ident in seen:
+        errors.append(f'{json_file}: duplicate annotation id {ident}')
+      seen.add(ident)
+    problems = _check_annotation(ann, images, categories)
+    errors.extend(f'{json_file}: {p}' for p in problems)
+    if not problems:
+      good.append(ann)
+  for file_errors in pool.map(lambda im: _check_files(root, im, check_images), images.values()):
+    errors.extend(file_errors)
+
+  classes = {name: collections.Counter() for name in categories.values()}
+  moving_frames = set()
+  for ann in good:
+    state = 'moving' if fmt.is_moving(ann) else 'static'
+    classes[categories[ann['category_id']]].update(['objects', state])
+    if state == 'moving':
+      moving_frames.add(ann['image_id'])
+  with_flow = sum(1 for image in images.values() if image.get('flow_file_name'))
+  report.summary[split] = {
+      'frames': len(images),
+      'annotations': len(annotations),
+      'negative_frames': len(images.keys() - moving_frames),
+      'frames_with_flow': with_flow,
+      'classes': {name: {k: c[k] for k in ('objects', 'moving', 'static')}
+                  for name, c in classes.items()},
+  }
+  if not images:
+    report.warnings.append(f'{json_file}: the split has no frames')
+  if 0 < with_flow < len(images):
+    report.warnings.append(f'{json_file}: only {with_flow} of {len(images)} frames have flow')
+
+
+def validate_root(root, splits=None, check_images: bool = True) -> Report:
+  """Validates the splits (default: all) of a canonical root; `check_images` decodes every file."""
+  root = str(root)
+  report = Report()
+  splits = list(splits) if splits else fmt.list_splits(root)
+  if not splits:
+    report.errors.append(f'{os.path.join(root, fmt.ANNOTATION_DIR)}: no split JSON files found')
+  # Decoding releases the GIL, so threads read several frames at once.
+  with concurrent.futures.ThreadPoolExecutor(min(8, os.cpu_count() or 1)) as pool:
+    for split in splits:
+      _validate_split(root, split, check_images, pool, report)
+  return report
+
+
+def format_summary(summary: dict) -> str:
+  """The per-split counts as a readable table."""
+  lines = []
+  for split, s in summary.items():
+    lines.append(f'split {split}: {s["frames"]} frames, {s["annotations"]} objects, '
+                 f'{s["negative_frames"]} negative frames (no moving object), '
+                 f'{s["frames_with_flow"]} with flow')
+    lines.append(f'  {"class":<16}{"objects":>9}{"moving":>9}{"static":>9}')
+    for name, c in s['classes'].items():
+      lines.append(f'  {name:<16}{c["objects"]:>9}{c["moving"]:>9}{c["static"]:>9}')
+  return '\n'.join(lines)
+
+
+def main(argv=None) -> int:
+  parser = argparse.ArgumentParser(prog='python -m imseg_jax.data.validate',
+                                   description='Validate a canonical dataset root.')
+  parser.add_argument('root')
+  parser.add_argument('--splits', nargs='+', help='default: every split of the root')
+  parser.add_argument('--check-images', action=argparse.BooleanOptionalAction, default=True,
+                      help='decode every image, pair and flow file (default) or only check they exist')
+  args = parser.parse_args(argv)
+  report = validate_root(args.root, args.splits, args.check_images)
+  if report.summary:
+    print(format_summary(report.summary))
+  for warning in report.warnings:
+    print(f'warning: {warning}')
+  for error in report.errors:
+    print(f'error: {error}')
+  print(f'{len(report.errors)} errors, {len(report.warnings)} warnings')
+  return 1 if report.errors else 0
+
+
+if __name__ == '__main__':
+  sys.exit(main())

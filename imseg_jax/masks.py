@@ -1,0 +1,66 @@
+"""Instance masks from prototypes and coefficients: assembly, box crop, resize, threshold.
+
+All functions work on one image (vmap them over the batch) and are pure jnp with static shapes.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def mask_logits(prototypes: jax.Array, coeffs: jax.Array) -> jax.Array:
+  """Linear combination P @ c^T: prototypes [Hp, Wp, K], coeffs [D, K] -> logits [D, Hp, Wp]."""
+  return jnp.einsum('hwk,dk->dhw', prototypes, coeffs)
+
+
+def assemble_masks(prototypes: jax.Array, coeffs: jax.Array) -> jax.Array:
+  """sigmoid(P @ c^T): prototypes [Hp, Wp, K], coeffs [D, K] -> soft masks [D, Hp, Wp]."""
+  return jax.nn.sigmoid(mask_logits(prototypes, coeffs))
+
+
+def box_window(boxes: jax.Array, height: int, width: int, padding: int = 1) -> jax.Array:
+  """Pixels of an H x W grid inside each normalised corner box grown by `padding` pixels.
+
+  boxes [D, 4] -> bool [D, H, W]. As in YOLACT's crop: with x1 <= x2 after sorting, column j is
+  inside when floor(x1 W - padding) <= j < floor(x2 W + padding); rows likewise.
+  """
+  x1 = jnp.minimum(boxes[:, 0], boxes[:, 2]) * width
+  x2 = jnp.maximum(boxes[:, 0], boxes[:, 2]) * width
+  y1 = jnp.minimum(boxes[:, 1], boxes[:, 3]) * height
+  y2 = jnp.maximum(boxes[:, 1], boxes[:, 3]) * height
+  cols = jnp.arange(width)[None, :]                                     # [1, W]
+  rows = jnp.arange(height)[None, :]                                    # [1, H]
+  in_cols = (cols >= jnp.floor(x1 - padding)[:, None]) & (cols < jnp.floor(x2 + padding)[:, None])
+  in_rows = (rows >= jnp.floor(y1 - padding)[:, None]) & (rows < jnp.floor(y2 + padding)[:, None])
+  return in_rows[:, :, None] & in_cols[:, None, :]                      # [D, H, W]
+
+
+def crop_masks(masks: jax.Array, boxes: jax.Array, padding: int = 1) -> jax.Array:
+  """Zeroes masks [D, H, W] outside their boxes [D, 4] (normalised corner) grown by `padding` px."""
+  window = box_window(boxes, masks.shape[1], masks.shape[2], padding)
+  return jnp.where(window, masks, jnp.zeros((), masks.dtype))
+
+
+def resize_masks(masks: jax.Array, out_hw) -> jax.Array:
+  """Bilinear resize (half-pixel centres, no antialiasing) of masks [D, H, W] -> [D, oh, ow]."""
+  out_h, out_w = out_hw
+  masks = masks.astype(jnp.float32)
+  return jax.image.resize(masks, (masks.shape[0], out_h, out_w), 'bilinear', antialias=False)
+
+
+def binarize(masks: jax.Array, threshold: float = 0.5) -> jax.Array:
+  """Hard masks: value > threshold -> bool, same shape."""
+  return masks > threshold
+
+
+def detection_masks(prototypes: jax.Array, coeffs: jax.Array, boxes: jax.Array, out_hw,
+                    threshold: float = 0.5) -> jax.Array:
+  """Final masks of one image's detections (REFERENCE.md section 4).
+
+  prototypes [Hp, Wp, K], coeffs [D, K], predicted corner boxes [D, 4] -> bool [D, oh, ow]:
+  sigmoid(P @ c^T) at prototype resolution, cropped with the box (1 px padding), bilinear to
+  `out_hw`, thresholded.
+  """
+  masks = crop_masks(assemble_masks(prototypes, coeffs), boxes, padding=1)
+  return binarize(resize_masks(masks, out_hw), threshold)

@@ -1,0 +1,198 @@
+"""Convolution, pooling and BatchNorm layers with fast XLA:CPU formulations.
+
+On XLA:CPU a grouped `conv_general_dilated` is very slow for depthwise convolutions (77 ms for
+1x138x138x144, backward ~11x forward) and a 1x1 convolution is 2.5x faster as a matmul
+(REFERENCE.md section 7). So depthwise convolutions and max pooling are computed as k*k shifted
+(strided) slices of the padded input, and 1x1 convolutions as `x @ W`; dense k x k convolutions
+stay on `conv_general_dilated`, which runs near the machine's peak.
+
+Padding is always explicit and symmetric like PyTorch (k // 2 on each side by default, never flax
+'SAME', which pads stride-2 layers bottom/right), so an odd kernel with stride 2 maps n pixels to
+ceil(n / 2) and PyTorch weights give PyTorch's outputs. Parameters have flax `nn.Conv` shapes
+(kernel [kh, kw, in / groups, out], bias [out]) and `nn.BatchNorm` names (params `scale`, `bias`;
+batch_stats `mean`, `var`), so one init and one weight-import path serve every backbone.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Iterator
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+# torchvision's conv init: kaiming_normal_(mode='fan_out', nonlinearity='relu').
+KERNEL_INIT = nn.initializers.variance_scaling(2.0, 'fan_out', 'normal')
+
+
+def make_divisible(value: float, divisor: int = 8) -> int:
+  """torchvision's channel rounding: nearest multiple of divisor, at least divisor, >= 90%."""
+  rounded = max(divisor, int(value + divisor / 2) // divisor * divisor)
+  if rounded < 0.9 * value:
+    rounded += divisor
+  return rounded
+
+
+def _pad_hw(x: jax.Array, padding: int, value: float = 0.0) -> jax.Array:
+  return jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)),
+                 constant_values=value)
+
+
+def _out_size(size: int, kernel_size: int, strides: int, padding: int) -> int:
+  out = (size + 2 * padding - kernel_size) // strides + 1
+  if out < 1:
+    raise ValueError(f'imseg_jax/models/layers.py: input size {size} is too small for a '
+                     f'{kernel_size}x{kernel_size} window with padding {padding}')
+  return out
+
+
+def _shifted_windows(x: jax.Array, kernel_size: int, strides: int, padding: int,
+                     pad_value: float = 0.0) -> Iterator[tuple[int, int, jax.Array]]:
+  """Yields (i, j, x_ij) with x_ij [B, Ho, Wo, C] the input seen by kernel tap (i, j)."""
+  b, h, w, c = x.shape
+  ho = _out_size(h, kernel_size, strides, padding)
+  wo = _out_size(w, kernel_size, strides, padding)
+  xp = _pad_hw(x, padding, pad_value)
+  for i in range(kernel_size):
+    for j in range(kernel_size):
+      yield i, j, jax.lax.slice(
+          xp, (0, i, j, 0), (b, i + strides * (ho - 1) + 1, j + strides * (wo - 1) + 1, c),
+          (1, strides, strides, 1))
+
+
+def depthwise_conv(x: jax.Array, kernel: jax.Array, strides: int = 1,
+                   padding: int | None = None) -> jax.Array:
+  """[B, H, W, C] depthwise-convolved with kernel [k, k, 1, C]: k*k shifted multiply-adds."""
+  kernel_size = kernel.shape[0]
+  padding = kernel_size // 2 if padding is None else padding
+  out = None
+  for i, j, window in _shifted_windows(x, kernel_size, strides, padding):
+    term = window * kernel[i, j, 0]
+    out = term if out is None else out + term
+  return out
+
+
+def max_pool(x: jax.Array, kernel_size: int = 3, strides: int = 2,
+             padding: int | None = None) -> jax.Array:
+  """PyTorch MaxPool2d (padding with -inf, k // 2 by default) as a max over shifted slices."""
+  padding = kernel_size // 2 if padding is None else padding
+  out = None
+  for _, _, window in _shifted_windows(x, kernel_size, strides, padding, -jnp.inf):
+    out = window if out is None else jnp.maximum(out, window)
+  return out
+
+
+def conv(x: jax.Array, kernel: jax.Array, strides: int = 1,
+         padding: int | None = None) -> jax.Array:
+  """Dense convolution of [B, H, W, Cin] with kernel [k, k, Cin, Cout]; 1x1 runs as a matmul."""
+  kernel_size = kernel.shape[0]
+  padding = kernel_size // 2 if padding is None else padding
+  if kernel_size == 1:
+    x = _pad_hw(x, padding)[:, ::strides, ::strides]
+    return x @ kernel[0, 0]
+  return jax.lax.conv_general_dilated(
+      x, kernel, (strides, strides), ((padding, padding), (padding, padding)),
+      dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
+
+
+class Conv(nn.Module):
+  """Dense k x k convolution with symmetric padding (default k // 2); 1x1 runs as a matmul."""
+  features: int
+  kernel_size: int = 3
+  strides: int = 1
+  padding: int | None = None
+  use_bias: bool = False
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array) -> jax.Array:
+    kernel = self.param('kernel', KERNEL_INIT,
+                        (self.kernel_size, self.kernel_size, x.shape[-1], self.features))
+    y = conv(x.astype(self.dtype), kernel.astype(self.dtype), self.strides, self.padding)
+    if self.use_bias:
+      y = y + self.param('bias', nn.initializers.zeros, (self.features,)).astype(self.dtype)
+    return y
+
+
+class PointwiseConv(Conv):
+  """1x1 convolution as `x @ W` (strides subsample the input first, as PyTorch's 1x1 does)."""
+  kernel_size: int = 1
+
+
+class DepthwiseConv(nn.Module):
+  """Depthwise k x k convolution (groups = channels) as k*k shifted multiply-adds."""
+  kernel_size: int = 3
+  strides: int = 1
+  padding: int | None = None
+  use_bias: bool = False
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array) -> jax.Array:
+    channels = x.shape[-1]
+    kernel = self.param('kernel', KERNEL_INIT, (self.kernel_size, self.kernel_size, 1, channels))
+    y = depthwise_conv(x.astype(self.dtype), kernel.astype(self.dtype), self.strides,
+                       self.padding)
+    if self.use_bias:
+      y = y + self.param('bias', nn.initializers.zeros, (channels,)).astype(self.dtype)
+    return y
+
+
+class BatchNorm(nn.Module):
+  """BatchNorm over [B, H, W, C] with a frozen switch.
+
+  frozen: always normalise with the running statistics and never update them (train or not).
+  Otherwise training normalises with the batch statistics and updates `batch_stats` (the caller
+  passes mutable=['batch_stats']) like PyTorch: running = momentum * running + (1 - momentum) *
+  batch, with the unbiased batch variance; momentum 0.9 here is PyTorch's 0.1.
+  """
+  frozen: bool = True
+  momentum: float = 0.9
+  epsilon: float = 1e-5
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+    channels = x.shape[-1]
+    scale = self.param('scale', nn.initializers.ones, (channels,))
+    bias = self.param('bias', nn.initializers.zeros, (channels,))
+    running_mean = self.variable('batch_stats', 'mean', jnp.zeros, (channels,), jnp.float32)
+    running_var = self.variable('batch_stats', 'var', jnp.ones, (channels,), jnp.float32)
+    if train and not self.frozen:
+      xf = x.astype(jnp.float32)
+      mean = xf.mean(axis=(0, 1, 2))
+      var = jnp.square(xf - mean).mean(axis=(0, 1, 2))
+      if not self.is_initializing():
+        count = x.size // channels
+        unbiased = var * (count / max(count - 1, 1))
+        running_mean.value = self.momentum * running_mean.value + (1 - self.momentum) * mean
+        running_var.value = self.momentum * running_var.value + (1 - self.momentum) * unbiased
+    else:
+      mean, var = running_mean.value, running_var.value
+    mul = scale * jax.lax.rsqrt(var + self.epsilon)  # [C]
+    add = bias - mean * mul
+    return x.astype(self.dtype) * mul.astype(self.dtype) + add.astype(self.dtype)
+
+
+class ConvBN(nn.Module):
+  """Conv (dense, or depthwise when `depthwise`) + BatchNorm + optional activation."""
+  features: int
+  kernel_size: int = 3
+  strides: int = 1
+  depthwise: bool = False
+  act: Callable[[jax.Array], jax.Array] | None = None
+  frozen_bn: bool = True
+  bn_epsilon: float = 1e-5
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+    if self.depthwise:
+      if self.features != x.shape[-1]:
+        raise ValueError(f'imseg_jax/models/layers.py: depthwise ConvBN keeps channels, got '
+                         f'{x.shape[-1]} in and {self.features} out')
+      x = DepthwiseConv(self.kernel_size, self.strides, dtype=self.dtype, name='conv')(x)
+    else:
+      x = Conv(self.features, self.kernel_size, self.strides, dtype=self.dtype, name='conv')(x)
+    x = BatchNorm(self.frozen_bn, epsilon=self.bn_epsilon, dtype=self.dtype, name='bn')(x, train)
+    return x if self.act is None else self.act(x)

@@ -1,0 +1,75 @@
+"""Config loading and command-line overrides."""
+
+import pytest
+
+from imseg_jax import config as config_lib
+from imseg_jax import train
+
+
+def _write_config(tmp_path):
+  path = tmp_path / 'exp.py'
+  path.write_text(
+      'from imseg_jax import config\n'
+      'def get_config(arg=None):\n'
+      '  c = config.base_config()\n'
+      '  c.model.backbone = arg or "mobilenet_v2"\n'
+      '  return c\n')
+  return str(path)
+
+
+def test_load_config_with_arg(tmp_path):
+  path = _write_config(tmp_path)
+  assert config_lib.load_config(path).model.backbone == 'mobilenet_v2'
+  assert config_lib.load_config(path + ':resnet50').model.backbone == 'resnet50'
+
+
+def test_missing_config_file(tmp_path):
+  with pytest.raises(FileNotFoundError, match='does not exist'):
+    config_lib.load_config(str(tmp_path / 'nope.py'))
+
+
+def test_overrides_parse_types():
+  cfg = config_lib.base_config()
+  config_lib.apply_override(cfg, 'train.lr=0.01')
+  config_lib.apply_override(cfg, 'config.train.batch_size=8')
+  config_lib.apply_override(cfg, 'model.heads=motion,semantic')
+  config_lib.apply_override(cfg, 'model.frozen_bn=false')
+  config_lib.apply_override(cfg, 'model.backbone=shufflenet_v2')
+  config_lib.apply_override(cfg, 'train.lr_steps=(10, 20)')
+  assert cfg.train.lr == 0.01 and cfg.train.batch_size == 8
+  assert cfg.model.heads == ('motion', 'semantic')
+  assert cfg.model.frozen_bn is False
+  assert cfg.model.backbone == 'shufflenet_v2'
+  assert cfg.train.lr_steps == (10, 20)
+
+
+def test_unknown_key_lists_valid_keys():
+  cfg = config_lib.base_config()
+  with pytest.raises(KeyError) as info:
+    config_lib.apply_override(cfg, 'train.learning_rate=0.1')
+  message = info.value.args[0]
+  assert "unknown config key 'train.learning_rate'" in message
+  assert 'train.lr' in message and 'model.backbone' in message
+
+
+def test_bad_value_type():
+  cfg = config_lib.base_config()
+  with pytest.raises(ValueError, match='train.batch_size'):
+    config_lib.apply_override(cfg, 'train.batch_size=abc')
+
+
+def test_cli_parses_overrides_in_both_forms():
+  args, overrides = train.parse_args(['--config', 'x.py:a', '--config.train.lr=0.1',
+                                      '--config.model.backbone', 'resnet50'])
+  assert args.config == 'x.py:a'
+  assert overrides == ['config.train.lr=0.1', 'config.model.backbone=resnet50']
+
+
+def test_cli_reports_mistyped_key(capsys):
+  assert train.main(['--config.train.lrr=1']) == 2
+  assert 'valid keys' in capsys.readouterr().err
+
+
+def test_default_workdir():
+  assert train.default_workdir('configs/kitti/rgbof_mobilenet_v2.py:fast') == (
+      'workdirs/kitti_rgbof_mobilenet_v2-fast')

@@ -1,0 +1,125 @@
+"""Fast CPU layers equal the reference XLA convolutions, in values and gradients."""
+
+import functools
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from imseg_jax.models import layers
+
+
+def _reference_conv(x, kernel, strides, padding, groups=1):
+  return jax.lax.conv_general_dilated(
+      x, kernel, (strides, strides), ((padding, padding), (padding, padding)),
+      dimension_numbers=('NHWC', 'HWIO', 'NHWC'), feature_group_count=groups)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _values_and_grads(fn, x, kernel):
+  """fn(x, kernel), and the gradients of <fn(x, kernel), g> for a fixed random g."""
+  out, vjp = jax.vjp(fn, x, kernel)
+  return out, vjp(jax.random.normal(jax.random.key(1), out.shape))
+
+
+def _assert_same(fast, reference, x, kernel):
+  out, (gx, gk) = _values_and_grads(fast, x, kernel)
+  ref, (rx, rk) = _values_and_grads(reference, x, kernel)
+  assert out.shape == ref.shape
+  np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(gx, rx, rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(gk, rk, rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize('size', [(11, 8), (10, 13)])
+@pytest.mark.parametrize('kernel_size', [3, 5])
+@pytest.mark.parametrize('strides', [1, 2])
+def test_depthwise_matches_grouped_conv(size, kernel_size, strides):
+  channels = 6
+  kx, kk = jax.random.split(jax.random.key(0))
+  x = jax.random.normal(kx, (2, *size, channels))
+  kernel = jax.random.normal(kk, (kernel_size, kernel_size, 1, channels))
+  pad = kernel_size // 2
+  _assert_same(lambda a, b: layers.depthwise_conv(a, b, strides),
+               lambda a, b: _reference_conv(a, b, strides, pad, channels), x, kernel)
+  out = layers.depthwise_conv(x, kernel, strides)
+  assert out.shape[1:3] == tuple(-(-n // strides) for n in size)  # ceil(n / strides)
+
+
+def test_depthwise_explicit_padding():
+  x = jax.random.normal(jax.random.key(0), (1, 9, 7, 4))
+  kernel = jax.random.normal(jax.random.key(1), (3, 3, 1, 4))
+  _assert_same(lambda a, b: layers.depthwise_conv(a, b, 2, padding=0),
+               lambda a, b: _reference_conv(a, b, 2, 0, 4), x, kernel)
+
+
+@pytest.mark.parametrize('strides', [1, 2])
+def test_pointwise_matches_conv(strides):
+  x = jax.random.normal(jax.random.key(0), (2, 9, 6, 5))
+  kernel = jax.random.normal(jax.random.key(1), (1, 1, 5, 7))
+  _assert_same(lambda a, b: layers.conv(a, b, strides),
+               lambda a, b: _reference_conv(a, b, strides, 0), x, kernel)
+
+
+def test_dense_conv_pads_symmetrically():
+  x = jax.random.normal(jax.random.key(0), (1, 9, 8, 3))
+  kernel = jax.random.normal(jax.random.key(1), (3, 3, 3, 4))
+  out = layers.conv(x, kernel, 2)
+  assert out.shape == (1, 5, 4, 4)
+  # Output (0, 0) sees input rows/cols -1..1: the top-left 2x2 of x with the kernel's last 2x2.
+  expected = jnp.einsum('hwc,hwco->o', x[0, :2, :2], kernel[1:, 1:])
+  np.testing.assert_allclose(out[0, 0, 0], expected, rtol=1e-5, atol=1e-5)
+
+
+def test_param_shapes_match_flax_conv():
+  x = jnp.zeros((1, 8, 8, 6))
+  for ours, theirs in [
+      (layers.Conv(5, 3, use_bias=True), nn.Conv(5, (3, 3), use_bias=True)),
+      (layers.PointwiseConv(5), nn.Conv(5, (1, 1), use_bias=False)),
+      (layers.DepthwiseConv(5), nn.Conv(6, (5, 5), feature_group_count=6, use_bias=False)),
+  ]:
+    a = jax.eval_shape(ours.init, jax.random.key(0), x)['params']
+    b = jax.eval_shape(theirs.init, jax.random.key(0), x)['params']
+    assert jax.tree.map(lambda s: s.shape, a) == jax.tree.map(lambda s: s.shape, b)
+
+
+def test_max_pool_matches_flax():
+  x = jax.random.normal(jax.random.key(0), (2, 11, 8, 3))
+  out = layers.max_pool(x, 3, 2)
+  ref = nn.max_pool(x, (3, 3), (2, 2), padding=((1, 1), (1, 1)))
+  assert out.shape == (2, 6, 4, 3)
+  np.testing.assert_array_equal(out, ref)
+
+
+def test_batchnorm_frozen_and_training():
+  x = 3.0 + 2.0 * jax.random.normal(jax.random.key(0), (4, 5, 5, 3))
+  count = x.size // 3
+  for frozen in (True, False):
+    bn = layers.BatchNorm(frozen=frozen)
+    variables = bn.init(jax.random.key(0), x)
+    out, updates = bn.apply(variables, x, train=True, mutable=['batch_stats'])
+    stats = updates['batch_stats']
+    if frozen:
+      np.testing.assert_array_equal(stats['mean'], variables['batch_stats']['mean'])
+      np.testing.assert_array_equal(stats['var'], variables['batch_stats']['var'])
+      np.testing.assert_allclose(out, x / np.sqrt(1 + 1e-5), rtol=1e-6)
+    else:
+      mean, var = x.mean(axis=(0, 1, 2)), x.var(axis=(0, 1, 2))
+      np.testing.assert_allclose(stats['mean'], 0.1 * mean, rtol=1e-5)
+      np.testing.assert_allclose(stats['var'], 0.9 + 0.1 * var * count / (count - 1), rtol=1e-5)
+      np.testing.assert_allclose(out.mean(axis=(0, 1, 2)), 0.0, atol=1e-5)
+      np.testing.assert_allclose(out.std(axis=(0, 1, 2)), 1.0, rtol=1e-3)
+      # Not training: the running statistics normalise.
+      eval_out = bn.apply({'params': variables['params'], 'batch_stats': stats}, x)
+      np.testing.assert_allclose(
+          eval_out, (x - stats['mean']) / np.sqrt(stats['var'] + 1e-5), rtol=1e-5, atol=1e-5)
+
+
+def test_make_divisible():
+  assert layers.make_divisible(32) == 32
+  assert layers.make_divisible(32 * 0.35) == 16  # 8 would lose more than 10%
+  assert layers.make_divisible(1280 * 1.1) == 1408
+  assert layers.make_divisible(320 * 1.2) == 384
+  assert layers.make_divisible(2) == 8
