@@ -66,6 +66,7 @@ def test_write_image_rejects_bad_input(tmp_path):
     fmt.write_image(tmp_path / 'x.bmp', _rgb())
 
 
+@pytest.mark.filterwarnings('ignore::DeprecationWarning')  # pycocotools vs NumPy 2
 def test_rle_round_trip_matches_pycocotools():
   rng = np.random.default_rng(0)
   for i in range(20):

@@ -1,0 +1,173 @@
+"""The InstanceMotSeg network: YOLACT with a two-stream encoder and one head per task.
+
+image (+ motion) -> backbone(s) -> FPN(s) -> fused P3..P7 -> shared protonet on P3 and, per task,
+a prediction head over P3..P7 (REFERENCE.md section 2; fusion variants in `two_stream.py`).
+
+Parameter tree (top level): `backbone`, `fpn`, and for two streams `motion_backbone`,
+`motion_fpn` (not with shared streams, nor `motion_fpn` when fusing features) and `fusion`
+(concatenation only); `protonet`; `motion_head` and/or `semantic_head`, each holding all of its
+head including the auxiliary segmentation conv. Everything but the heads is the shared trunk.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from imseg_jax import anchors
+from imseg_jax.models import backbones
+from imseg_jax.models import two_stream
+from imseg_jax.models.fpn import FPN
+from imseg_jax.models.heads import SEGM_AUX_NAME
+from imseg_jax.models.heads import PredictionHead
+from imseg_jax.models.protonet import Protonet
+
+MOTION_CHANNELS = {'rgb': 0, 'rgb_rgb': 3, 'rgb_of': 2}
+HEADS = ('motion', 'semantic')
+
+level_shapes = anchors.level_shapes
+
+
+def prototype_shape(height: int, width: int) -> tuple[int, int]:
+  """Prototype resolution: twice P3's, i.e. 2 ceil(n / 8) per side (138x138 at 550)."""
+  h3, w3 = level_shapes(height, width)[0]
+  return 2 * h3, 2 * w3
+
+
+def motion_channels(model_cfg) -> int:
+  """Channels of the model's `motion` input: 0 (RGB-only), 3 (paired frame) or 2 (flow)."""
+  if model_cfg.motion_mode not in MOTION_CHANNELS:
+    raise ValueError(f'imseg_jax/models/yolact.py: unknown model.motion_mode '
+                     f'{model_cfg.motion_mode!r}; valid: {", ".join(MOTION_CHANNELS)}')
+  return MOTION_CHANNELS[model_cfg.motion_mode]
+
+
+class Yolact(nn.Module):
+  """image [B, H, W, 3], motion [B, H, W, c] or None -> prototypes and one output dict per head."""
+  backbone_name: str
+  width_multiplier: float
+  frozen_bn: bool
+  motion_mode: str
+  shared_streams: bool
+  fusion_name: str
+  heads: tuple[str, ...]
+  num_semantic_classes: int
+  fpn_channels: int
+  num_prototypes: int
+  protonet_channels: int
+  head_channels: int
+  num_anchors: int
+  segm_aux: bool
+
+  def setup(self):
+    make_backbone = functools.partial(backbones.get_backbone, self.backbone_name,
+                                      width_multiplier=self.width_multiplier,
+                                      frozen_bn=self.frozen_bn)
+    self.backbone = make_backbone()
+    self.fpn = FPN(self.fpn_channels)
+    if self.motion_mode != 'rgb':
+      method, point = two_stream.parse_fusion(self.fusion_name)
+      if not self.shared_streams:
+        self.motion_backbone = make_backbone()
+        if point == 'fpn':
+          self.motion_fpn = FPN(self.fpn_channels)
+      self.fusion = two_stream.Fusion(method)
+    self.protonet = Protonet(self.protonet_channels, self.num_prototypes)
+    head = functools.partial(PredictionHead, num_prototypes=self.num_prototypes,
+                             num_anchors=self.num_anchors, channels=self.head_channels,
+                             segm_aux=self.segm_aux)
+    if 'motion' in self.heads:
+      self.motion_head = head(num_classes=1)
+    if 'semantic' in self.heads:
+      self.semantic_head = head(num_classes=self.num_semantic_classes)
+
+  def _pyramid(self, image, motion, train):
+    if self.motion_mode == 'rgb':
+      return self.fpn(self.backbone(image, train))
+    _, point = two_stream.parse_fusion(self.fusion_name)
+    if self.shared_streams:
+      if motion.shape[-1] == 2:
+        motion = two_stream.with_magnitude(motion)
+      stream_backbones, stream_fpns = [self.backbone], [self.fpn]
+    else:
+      stream_backbones = [self.backbone, self.motion_backbone]
+      stream_fpns = [self.fpn, self.motion_fpn] if point == 'fpn' else [self.fpn]
+    return two_stream.fused_pyramid(image, motion, backbones=stream_backbones, fpns=stream_fpns,
+                                    fusion=self.fusion, point=point, train=train)
+
+  def _check_inputs(self, image, motion):
+    if image.ndim != 4 or image.shape[-1] != 3:
+      raise ValueError(f'imseg_jax/models/yolact.py: image must be [B, H, W, 3], '
+                       f'got {image.shape}')
+    channels = MOTION_CHANNELS[self.motion_mode]
+    if channels == 0:
+      if motion is not None:
+        raise ValueError("imseg_jax/models/yolact.py: motion_mode 'rgb' takes no motion input")
+      return
+    if motion is None or motion.shape != image.shape[:3] + (channels,):
+      got = None if motion is None else motion.shape
+      raise ValueError(f'imseg_jax/models/yolact.py: motion_mode {self.motion_mode!r} needs '
+                       f'motion {image.shape[:3] + (channels,)}, got {got}')
+
+  def __call__(self, image: jax.Array, motion: jax.Array | None = None,
+               train: bool = False) -> dict:
+    self._check_inputs(image, motion)
+    pyramid = self._pyramid(image, motion, train)                   # P3..P7
+    out = {'prototypes': self.protonet(pyramid['P3'])}              # [B, Hp, Wp, K]
+    if 'motion' in self.heads:
+      out['motion'] = self.motion_head(pyramid, train)
+    if 'semantic' in self.heads:
+      out['semantic'] = self.semantic_head(pyramid, train)
+    return out
+
+
+def build_model(model_cfg, num_semantic_classes: int) -> Yolact:
+  """The network described by `config.model`; num_semantic_classes is C of the semantic head."""
+  motion_channels(model_cfg)
+  two_stream.parse_fusion(model_cfg.fusion)
+  heads = tuple(model_cfg.heads)
+  if not heads or any(h not in HEADS for h in heads) or len(set(heads)) != len(heads):
+    raise ValueError(f'imseg_jax/models/yolact.py: model.heads must be distinct names from '
+                     f'{HEADS}, got {heads}')
+  if 'semantic' in heads and num_semantic_classes < 1:
+    raise ValueError(f'imseg_jax/models/yolact.py: the semantic head needs at least one class, '
+                     f'got num_semantic_classes={num_semantic_classes}')
+  return Yolact(
+      backbone_name=model_cfg.backbone,
+      width_multiplier=float(model_cfg.width_multiplier),
+      frozen_bn=bool(model_cfg.frozen_bn),
+      motion_mode=model_cfg.motion_mode,
+      shared_streams=bool(model_cfg.shared_streams),
+      fusion_name=model_cfg.fusion,
+      heads=heads,
+      num_semantic_classes=int(num_semantic_classes),
+      fpn_channels=int(model_cfg.fpn_channels),
+      num_prototypes=int(model_cfg.num_prototypes),
+      protonet_channels=int(model_cfg.protonet_channels),
+      head_channels=int(model_cfg.head_channels),
+      num_anchors=len(model_cfg.anchors.aspect_ratios),
+      segm_aux=bool(model_cfg.segm_aux))
+
+
+def init_variables(model: Yolact, rng: jax.Array, height: int, width: int,
+                   motion_channels: int) -> dict:
+  """{'params', 'batch_stats'} for inputs of height x width (jitted; wrap in jax.eval_shape for
+  shapes only)."""
+  image = jnp.zeros((1, height, width, 3), jnp.float32)
+  motion = jnp.zeros((1, height, width, motion_channels), jnp.float32) if motion_channels else None
+  return jax.jit(functools.partial(model.init, train=False))(rng, image, motion)
+
+
+def count_params(params, exclude_aux: bool = True) -> int:
+  """Number of parameters in a tree (arrays or shape structs), by default without the auxiliary
+  segmentation convs (they only serve training, as in YOLACT's published counts)."""
+  total = 0
+  for path, leaf in jax.tree_util.tree_leaves_with_path(params):
+    if exclude_aux and any(getattr(k, 'key', None) == SEGM_AUX_NAME for k in path):
+      continue
+    total += math.prod(leaf.shape)
+  return total

@@ -1,0 +1,200 @@
+"""Training: loss goes down, task alternation and head isolation, NaN skipping, exact resume,
+checkpoint robustness, and data-parallel equality (4 fake CPU devices, jit sharding and pmap)."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from imseg_jax import config as config_lib
+from imseg_jax import trainer
+
+TINY = 'configs/synthetic/tiny.py'
+
+
+def tiny_config(repo_root, arg='rgb_of', **overrides):
+  cfg = config_lib.load_config(str(repo_root / TINY) + ':' + arg)
+  for key, value in overrides.items():
+    config_lib.apply_override(cfg, f'{key}={value}')
+  return cfg
+
+
+@pytest.fixture(scope='module')
+def cache(tmp_path_factory):
+  path = tmp_path_factory.mktemp('cache')
+  old = os.environ.get('IMSEG_JAX_CACHE')
+  os.environ['IMSEG_JAX_CACHE'] = str(path)
+  yield path
+  if old is None:
+    os.environ.pop('IMSEG_JAX_CACHE')
+  else:
+    os.environ['IMSEG_JAX_CACHE'] = old
+
+
+@pytest.fixture(scope='module')
+def multitask(repo_root, cache):
+  """A resolved multi-task config, its setup, runner and a batch per task."""
+  cfg = trainer.resolve_datasets(tiny_config(repo_root, 'multitask'))
+  setup = trainer.make_setup(cfg)
+  runner = trainer.Runner(setup)
+  iterators = trainer.make_train_iterators(cfg)
+  batches = {h: runner.shard_batch(trainer.model_batch(next(it))) for h, it in iterators.items()}
+  return cfg, setup, runner, batches
+
+
+def _leaves_equal(a, b):
+  return all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a),
+                                                  jax.tree_util.tree_leaves(b)))
+
+
+def test_task_schedule_alternates_k_steps(repo_root):
+  cfg = tiny_config(repo_root, 'multitask')
+  cfg.model.heads = ('semantic', 'motion')
+  cfg.train.tasks.semantic.steps = 2
+  cfg.train.tasks.motion.steps = 3
+  assert trainer.task_schedule(cfg) == ['semantic'] * 2 + ['motion'] * 3
+  cfg.train.tasks.motion.steps = 0
+  with pytest.raises(ValueError, match='steps must be >= 1'):
+    trainer.task_schedule(cfg)
+
+
+def test_lr_schedule_warmup_and_decay():
+  cfg = config_lib.base_config().train
+  cfg.lr, cfg.warmup_init, cfg.warmup_steps, cfg.lr_steps = 1e-3, 1e-4, 10, (20, 30)
+  lr = trainer.lr_schedule(cfg)
+  assert np.isclose(lr(0), 1e-4) and np.isclose(lr(5), 5.5e-4)
+  assert np.isclose(lr(15), 1e-3) and np.isclose(lr(25), 1e-4) and np.isclose(lr(35), 1e-5)
+
+
+def test_step_updates_trunk_and_own_head_only(multitask):
+  cfg, setup, runner, batches = multitask
+  state = runner.replicate(trainer.init_state(setup, jax.random.key(0)))
+  before = jax.device_get(state)
+  for task, other in (('motion', 'semantic_head'), ('semantic', 'motion_head')):
+    new_state, metrics = runner.step(jax.device_put(before, runner.replicated), batches[task],
+                                     jax.random.key(1), task)
+    after = jax.device_get(new_state)
+    assert int(metrics['nonfinite']) == 0
+    own = trainer.HEAD_PARTS[task]
+    assert not _leaves_equal(after.params['trunk'], before.params['trunk'])
+    assert not _leaves_equal(after.params[own], before.params[own])
+    # The other head: parameters and optimiser state (momentum, weight decay) exactly unchanged.
+    assert _leaves_equal(after.params[other], before.params[other])
+    assert _leaves_equal(after.opt_state[other], before.opt_state[other])
+    assert int(after.step) == 1
+
+
+def test_nonfinite_loss_skips_update(multitask):
+  cfg, setup, runner, batches = multitask
+  state = runner.replicate(trainer.init_state(setup, jax.random.key(0)))
+  before = jax.device_get(state)
+  bad = dict(batches['motion'])
+  bad['image'] = bad['image'] * jnp.nan
+  new_state, metrics = runner.step(state, runner.shard_batch(jax.device_get(bad)),
+                                   jax.random.key(1), 'motion')
+  after = jax.device_get(new_state)
+  assert int(metrics['nonfinite']) == 1 and int(after.nonfinite_streak) == 1
+  assert _leaves_equal(after.params, before.params)
+  assert _leaves_equal(after.opt_state, before.opt_state)
+
+
+def test_loss_goes_down_on_repeated_batch(multitask):
+  cfg, setup, runner, batches = multitask
+  state = runner.replicate(trainer.init_state(setup, jax.random.key(0)))
+  losses = []
+  for i in range(12):
+    state, metrics = runner.step(state, batches['motion'], jax.random.key(i), 'motion')
+    losses.append(float(metrics['loss']))
+  assert np.all(np.isfinite(losses))
+  assert np.mean(losses[-3:]) < 0.8 * np.mean(losses[:3]), losses
+
+
+def test_resume_equals_uninterrupted(repo_root, cache, tmp_path):
+  overrides = {'train.num_steps': 6, 'train.ckpt_every': 100, 'train.eval_max_images': 2}
+  full = tiny_config(repo_root, **overrides)
+  trainer.train_and_evaluate(full, str(tmp_path / 'full'), progress=False)
+  interrupted = tiny_config(repo_root, **overrides)
+  assert trainer.train_and_evaluate(interrupted, str(tmp_path / 'resumed'), progress=False,
+                                    stop_after=3) == {}
+  results = trainer.train_and_evaluate(interrupted, str(tmp_path / 'resumed'), progress=False)
+  assert 'motion/mask_AP50' in results
+  _, _, full_vars = trainer.load_for_inference(str(tmp_path / 'full'))
+  _, _, resumed_vars = trainer.load_for_inference(str(tmp_path / 'resumed'))
+  for a, b in zip(jax.tree_util.tree_leaves(full_vars), jax.tree_util.tree_leaves(resumed_vars)):
+    np.testing.assert_allclose(a, b, atol=1e-6, rtol=0)
+  lines = (tmp_path / 'resumed' / 'metrics.jsonl').read_text().splitlines()
+  assert any('val/motion/mask_AP50' in json.loads(line) for line in lines)
+  config = json.loads((tmp_path / 'resumed' / 'config.json').read_text())
+  assert config['datasets']['main']['root'].startswith(str(cache))
+
+
+def test_interrupted_save_leaves_previous_checkpoint_loadable(repo_root, cache, tmp_path):
+  cfg = tiny_config(repo_root, **{'train.num_steps': 2, 'train.eval_max_images': 1})
+  workdir = tmp_path / 'run'
+  trainer.train_and_evaluate(cfg, str(workdir), progress=False)
+  # A save killed before its atomic rename leaves only a temporary directory behind.
+  partial = workdir / 'checkpoints' / '7.orbax-checkpoint-tmp-1234'
+  (partial / 'state').mkdir(parents=True)
+  (partial / 'state' / 'garbage').write_bytes(b'\0' * 10)
+  _, _, variables = trainer.load_for_inference(str(workdir))
+  assert jax.tree_util.tree_leaves(variables)
+  manager = trainer.checkpoint_manager(str(workdir), trainer.read_config(str(workdir)),
+                                       read_only=True)
+  assert manager.latest_step() == 2
+
+
+def test_load_for_inference_errors(tmp_path):
+  with pytest.raises(FileNotFoundError, match='config.json'):
+    trainer.load_for_inference(str(tmp_path))
+
+
+DATA_PARALLEL_SCRIPT = textwrap.dedent('''
+    import functools, json, sys
+    import jax
+    jax.config.update('jax_num_cpu_devices', 4)
+    import numpy as np
+    from imseg_jax import config as config_lib, trainer
+    cfg = config_lib.load_config(sys.argv[1])
+    cfg.train.batch_size = 4
+    cfg = trainer.resolve_datasets(cfg)
+    setup = trainer.make_setup(cfg)
+    local = trainer.model_batch(next(trainer.make_train_iterators(cfg)['motion']))
+    state0 = trainer.init_state(setup, jax.random.key(0))
+    rng = jax.random.key(3)
+    results = {}
+    for n in (1, 4):
+      runner = trainer.Runner(setup, jax.sharding.Mesh(np.array(jax.devices()[:n]), ('data',)))
+      state, _ = runner.step(runner.replicate(state0), runner.shard_batch(local), rng, 'motion')
+      results[n] = jax.device_get(state.params)
+    step = jax.pmap(functools.partial(trainer.train_step, setup, task='motion',
+                                      axis_name='data'), axis_name='data')
+    stack = lambda t: jax.tree_util.tree_map(lambda x: np.stack([x] * 4), t)
+    shards = jax.tree_util.tree_map(lambda x: x.reshape((4, -1) + x.shape[1:]), local)
+    state, _ = step(stack(state0), shards, jax.random.split(rng, 1).repeat(4, 0).reshape(4))
+    results['pmap'] = jax.tree_util.tree_map(lambda x: x[0], jax.device_get(state.params))
+    err = lambda a, b: max(float(np.max(np.abs(x - y))) for x, y in zip(
+        jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+    moved = err(results[1], jax.device_get(state0.params))
+    print(json.dumps({'devices': len(jax.devices()), 'sharded': err(results[1], results[4]),
+                      'pmap': err(results[1], results['pmap']), 'moved': moved}))
+''')
+
+
+def test_data_parallel_equals_single_device(repo_root, cache, tmp_path):
+  script = tmp_path / 'dp.py'
+  script.write_text(DATA_PARALLEL_SCRIPT)
+  env = dict(os.environ, IMSEG_JAX_CACHE=str(cache))
+  out = subprocess.run([sys.executable, str(script), str(repo_root / TINY) + ':rgb_of'],
+                       capture_output=True, text=True, env=env, cwd=repo_root, timeout=600)
+  assert out.returncode == 0, out.stderr[-3000:]
+  result = json.loads(out.stdout.strip().splitlines()[-1])
+  assert result['devices'] == 4
+  assert result['moved'] > 1e-4            # the step really changed the parameters
+  assert result['sharded'] < 1e-5, result
+  assert result['pmap'] < 1e-5, result
