@@ -167,6 +167,7 @@ def coefficient_grid(coeffs: np.ndarray, tile_hw: tuple[int, int] = (96, 96),
     color = diverging_color(c, vmax)
     cell = np.empty((th, tw, 3), np.uint8)
     cell[:] = color
+    cv2.rectangle(cell, (0, 0), (tw - 1, th - 1), (170, 170, 170), 1)
     put_label(cell, str(i), 0, 0, _BLACK, index_scale, below=True)
     text = f'{c:+.2f}'
     (text_w, text_h), _ = cv2.getTextSize(text, _FONT, value_scale, thickness)
@@ -205,28 +206,34 @@ def prototype_figure(frame: np.ndarray, prototypes: np.ndarray, motion_coeffs: n
     tile: longer side of one prototype tile in pixels.
 
   Returns:
-    uint8 RGB: panels side by side with titles.
+    uint8 RGB: panels side by side with titles. Both coefficient grids share one colour scale,
+    saturating at the instance's largest absolute coefficient; the values are printed.
   """
-  shown = np.array(frame, np.uint8, copy=True)
-  h, w = shown.shape[:2]
-  if mask is not None:
-    _fill(shown, np.asarray(mask, bool), MOTION_COLOR, 0.45)
-  if box is not None:
-    x1, y1, x2, y2 = _box_px(box, h, w)
-    cv2.rectangle(shown, (x1, y1), (x2, y2), MOTION_COLOR, max(1, round(_text_scale(h, w) * 3)))
-    if label:
-      put_label(shown, label, x1, y1, MOTION_COLOR, _text_scale(h, w))
   proto = prototype_grid(prototypes, tile)
   tile_hw = prototype_tile_hw(np.asarray(prototypes).shape[:2], tile)
   k = np.asarray(prototypes).shape[-1]
   cols, _ = _grid_shape(k, tile_hw, None)
   grid_h = proto.shape[0]
-  frame_w = max(1, round(frame.shape[1] * grid_h / frame.shape[0]))
-  panels = [(cv2.resize(shown, (frame_w, grid_h), interpolation=cv2.INTER_AREA), 'input frame'),
-            (proto, f'prototypes (k={k})'),
-            (coefficient_grid(motion_coeffs, tile_hw, cols), 'motion coefficients')]
+  h, w = frame.shape[:2]
+  zoom = grid_h / h                                               # frame drawn at panel size
+  shown = cv2.resize(np.asarray(frame, np.uint8), (max(1, round(w * zoom)), grid_h),
+                     interpolation=cv2.INTER_AREA if zoom < 1 else cv2.INTER_LINEAR)
+  if mask is not None:
+    _fill(shown, cv2.resize(np.asarray(mask, np.uint8), shown.shape[1::-1],
+                            interpolation=cv2.INTER_NEAREST) > 0, MOTION_COLOR, 0.45)
+  if box is not None:
+    x1, y1, x2, y2 = _box_px(np.asarray(box, np.float64) * zoom, *shown.shape[:2])
+    scale = _text_scale(*shown.shape[:2])
+    cv2.rectangle(shown, (x1, y1), (x2, y2), MOTION_COLOR, max(1, round(scale * 3)))
+    if label:
+      put_label(shown, label, x1, y1, MOTION_COLOR, scale)
+  coeffs = [np.asarray(c, np.float32) for c in (motion_coeffs, semantic_coeffs) if c is not None]
+  vmax = max(float(np.abs(c).max(initial=0.0)) for c in coeffs) or 1.0
+  panels = [(shown, 'input frame'), (proto, f'prototypes (k={k})'),
+            (coefficient_grid(motion_coeffs, tile_hw, cols, vmax), 'motion coefficients')]
   if semantic_coeffs is not None:
-    panels.append((coefficient_grid(semantic_coeffs, tile_hw, cols), 'semantic coefficients'))
+    panels.append((coefficient_grid(semantic_coeffs, tile_hw, cols, vmax),
+                   'semantic coefficients'))
   scale = max(0.5, grid_h / 500.0)
   height = grid_h + 60
   titled = [_titled(p, t, height, scale) for p, t in panels]

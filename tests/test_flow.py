@@ -182,3 +182,12 @@ def test_flow_cli_reports_missing_pairs(tmp_path, capsys):
   assert 'pairs/train/seq/000.png' in captured.err
   images = fmt.load_split(tmp_path, 'train').images
   assert 'flow_file_name' not in images[0] and images[1]['flow_file_name'] == 'train/seq/001.flo'
+
+
+def test_flow_cli_rejects_bad_roots(tmp_path, capsys):
+  assert flow.main([str(tmp_path), '--workers', '1']) == 1
+  assert 'no split JSON files' in capsys.readouterr().err
+  (tmp_path / 'annotations').mkdir()
+  (tmp_path / 'annotations' / 'train.json').write_text('{"images": [{"id": 1}]}')
+  assert flow.main([str(tmp_path), '--workers', '1']) == 1
+  assert 'train.json: images entry 1 lacks required keys' in capsys.readouterr().err

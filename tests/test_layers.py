@@ -17,11 +17,15 @@ def _reference_conv(x, kernel, strides, padding, groups=1):
       dimension_numbers=('NHWC', 'HWIO', 'NHWC'), feature_group_count=groups)
 
 
+def _normal(shape, seed=0):
+  return np.random.default_rng(seed).standard_normal(shape).astype(np.float32)
+
+
 @functools.partial(jax.jit, static_argnums=0)
 def _values_and_grads(fn, x, kernel):
   """fn(x, kernel), and the gradients of <fn(x, kernel), g> for a fixed random g."""
   out, vjp = jax.vjp(fn, x, kernel)
-  return out, vjp(jax.random.normal(jax.random.key(1), out.shape))
+  return out, vjp(jnp.cos(jnp.arange(out.size, dtype=out.dtype)).reshape(out.shape))
 
 
 def _assert_same(fast, reference, x, kernel):
@@ -31,6 +35,7 @@ def _assert_same(fast, reference, x, kernel):
   np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-5)
   np.testing.assert_allclose(gx, rx, rtol=1e-5, atol=1e-5)
   np.testing.assert_allclose(gk, rk, rtol=1e-5, atol=1e-4)
+  return out.shape
 
 
 @pytest.mark.parametrize('size', [(11, 8), (10, 13)])
@@ -38,34 +43,32 @@ def _assert_same(fast, reference, x, kernel):
 @pytest.mark.parametrize('strides', [1, 2])
 def test_depthwise_matches_grouped_conv(size, kernel_size, strides):
   channels = 6
-  kx, kk = jax.random.split(jax.random.key(0))
-  x = jax.random.normal(kx, (2, *size, channels))
-  kernel = jax.random.normal(kk, (kernel_size, kernel_size, 1, channels))
+  x = _normal((2, *size, channels))
+  kernel = _normal((kernel_size, kernel_size, 1, channels), seed=1)
   pad = kernel_size // 2
-  _assert_same(lambda a, b: layers.depthwise_conv(a, b, strides),
-               lambda a, b: _reference_conv(a, b, strides, pad, channels), x, kernel)
-  out = layers.depthwise_conv(x, kernel, strides)
-  assert out.shape[1:3] == tuple(-(-n // strides) for n in size)  # ceil(n / strides)
+  shape = _assert_same(lambda a, b: layers.depthwise_conv(a, b, strides),
+                       lambda a, b: _reference_conv(a, b, strides, pad, channels), x, kernel)
+  assert shape[1:3] == tuple(-(-n // strides) for n in size)  # ceil(n / strides)
 
 
 def test_depthwise_explicit_padding():
-  x = jax.random.normal(jax.random.key(0), (1, 9, 7, 4))
-  kernel = jax.random.normal(jax.random.key(1), (3, 3, 1, 4))
+  x = _normal((1, 9, 7, 4))
+  kernel = _normal((3, 3, 1, 4), seed=1)
   _assert_same(lambda a, b: layers.depthwise_conv(a, b, 2, padding=0),
                lambda a, b: _reference_conv(a, b, 2, 0, 4), x, kernel)
 
 
 @pytest.mark.parametrize('strides', [1, 2])
 def test_pointwise_matches_conv(strides):
-  x = jax.random.normal(jax.random.key(0), (2, 9, 6, 5))
-  kernel = jax.random.normal(jax.random.key(1), (1, 1, 5, 7))
+  x = _normal((2, 9, 6, 5))
+  kernel = _normal((1, 1, 5, 7), seed=1)
   _assert_same(lambda a, b: layers.conv(a, b, strides),
                lambda a, b: _reference_conv(a, b, strides, 0), x, kernel)
 
 
 def test_dense_conv_pads_symmetrically():
-  x = jax.random.normal(jax.random.key(0), (1, 9, 8, 3))
-  kernel = jax.random.normal(jax.random.key(1), (3, 3, 3, 4))
+  x = _normal((1, 9, 8, 3))
+  kernel = _normal((3, 3, 3, 4), seed=1)
   out = layers.conv(x, kernel, 2)
   assert out.shape == (1, 5, 4, 4)
   # Output (0, 0) sees input rows/cols -1..1: the top-left 2x2 of x with the kernel's last 2x2.
@@ -86,35 +89,44 @@ def test_param_shapes_match_flax_conv():
 
 
 def test_max_pool_matches_flax():
-  x = jax.random.normal(jax.random.key(0), (2, 11, 8, 3))
+  x = _normal((2, 11, 8, 3))
   out = layers.max_pool(x, 3, 2)
   ref = nn.max_pool(x, (3, 3), (2, 2), padding=((1, 1), (1, 1)))
   assert out.shape == (2, 6, 4, 3)
   np.testing.assert_array_equal(out, ref)
 
 
-def test_batchnorm_frozen_and_training():
-  x = 3.0 + 2.0 * jax.random.normal(jax.random.key(0), (4, 5, 5, 3))
+def _batchnorm_train_step(frozen, x):
+  """Init, set running statistics (mean 1, var 4), apply once in training mode."""
+  bn = layers.BatchNorm(frozen=frozen)
+  params = bn.init(jax.random.key(0), x)['params']
+  stats = {'mean': jnp.ones(3), 'var': jnp.full(3, 4.0)}
+  out, updates = jax.jit(lambda p, s, x: bn.apply(
+      {'params': p, 'batch_stats': s}, x, train=True, mutable=['batch_stats']))(params, stats, x)
+  return bn, params, out, updates['batch_stats']
+
+
+def test_batchnorm_frozen_uses_running_stats_in_training():
+  x = 3.0 + 2.0 * _normal((4, 5, 5, 3))
+  _, _, out, stats = _batchnorm_train_step(True, x)
+  np.testing.assert_array_equal(stats['mean'], np.ones(3))
+  np.testing.assert_array_equal(stats['var'], np.full(3, 4.0))
+  np.testing.assert_allclose(out, (x - 1) / np.sqrt(4 + 1e-5), rtol=1e-5, atol=1e-6)
+
+
+def test_batchnorm_training_updates_running_stats():
+  x = 3.0 + 2.0 * _normal((4, 5, 5, 3))
   count = x.size // 3
-  for frozen in (True, False):
-    bn = layers.BatchNorm(frozen=frozen)
-    variables = bn.init(jax.random.key(0), x)
-    out, updates = bn.apply(variables, x, train=True, mutable=['batch_stats'])
-    stats = updates['batch_stats']
-    if frozen:
-      np.testing.assert_array_equal(stats['mean'], variables['batch_stats']['mean'])
-      np.testing.assert_array_equal(stats['var'], variables['batch_stats']['var'])
-      np.testing.assert_allclose(out, x / np.sqrt(1 + 1e-5), rtol=1e-6)
-    else:
-      mean, var = x.mean(axis=(0, 1, 2)), x.var(axis=(0, 1, 2))
-      np.testing.assert_allclose(stats['mean'], 0.1 * mean, rtol=1e-5)
-      np.testing.assert_allclose(stats['var'], 0.9 + 0.1 * var * count / (count - 1), rtol=1e-5)
-      np.testing.assert_allclose(out.mean(axis=(0, 1, 2)), 0.0, atol=1e-5)
-      np.testing.assert_allclose(out.std(axis=(0, 1, 2)), 1.0, rtol=1e-3)
-      # Not training: the running statistics normalise.
-      eval_out = bn.apply({'params': variables['params'], 'batch_stats': stats}, x)
-      np.testing.assert_allclose(
-          eval_out, (x - stats['mean']) / np.sqrt(stats['var'] + 1e-5), rtol=1e-5, atol=1e-5)
+  bn, params, out, stats = _batchnorm_train_step(False, x)
+  mean, var = x.mean(axis=(0, 1, 2)), x.var(axis=(0, 1, 2))
+  np.testing.assert_allclose(stats['mean'], 0.9 + 0.1 * mean, rtol=1e-5)
+  np.testing.assert_allclose(stats['var'], 3.6 + 0.1 * var * count / (count - 1), rtol=1e-5)
+  np.testing.assert_allclose(out.mean(axis=(0, 1, 2)), 0.0, atol=1e-5)
+  np.testing.assert_allclose(out.std(axis=(0, 1, 2)), 1.0, rtol=1e-3)
+  # Not training: the running statistics normalise.
+  eval_out = jax.jit(bn.apply)({'params': params, 'batch_stats': stats}, x)
+  np.testing.assert_allclose(
+      eval_out, (x - stats['mean']) / np.sqrt(stats['var'] + 1e-5), rtol=1e-5, atol=1e-5)
 
 
 def test_make_divisible():

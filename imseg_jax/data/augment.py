@@ -22,7 +22,6 @@ FRAME_KEYS = ('image', 'pair')
 _CROP_MODES = (None, (0.1, None), (0.3, None), (0.7, None), (0.9, None), (None, None))
 _CROP_TRIALS = 50        # crop windows tried per mode (SSD)
 _CROP_MODE_TRIES = 20    # modes tried before giving up and keeping the frame
-_CV_MAX_CHANNELS = 512   # OpenCV's channel limit for one resize call
 
 
 def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, int]) -> dict:
@@ -70,15 +69,12 @@ def resize_sample(sample: dict, out_hw: tuple[int, int]) -> dict:
 def _resize_masks(masks: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
   """Bilinear resize of binary masks [N, H, W] thresholded at one half."""
   out_h, out_w = out_hw
-  if masks.shape[0] == 0:
-    return np.zeros((0, out_h, out_w), np.uint8)
-  scaled = (masks > 0).astype(np.uint8) * 255
-  chunks = []
-  for start in range(0, scaled.shape[0], _CV_MAX_CHANNELS):
-    chunk = np.ascontiguousarray(scaled[start:start + _CV_MAX_CHANNELS].transpose(1, 2, 0))
-    resized = cv2.resize(chunk, (out_w, out_h), interpolation=cv2.INTER_LINEAR)
-    chunks.append(resized.reshape(out_h, out_w, -1))
-  return (np.concatenate(chunks, axis=-1).transpose(2, 0, 1) > 127).astype(np.uint8)
+  resized = np.zeros((masks.shape[0], out_h, out_w), np.uint8)
+  for i, mask in enumerate(masks):
+    scaled = cv2.resize((mask > 0).view(np.uint8) * np.uint8(255), (out_w, out_h),
+                        interpolation=cv2.INTER_LINEAR)
+    np.greater(scaled, 127, out=resized[i].view(bool))
+  return resized
 
 
 def _select(s: dict, keep: np.ndarray) -> dict:
@@ -210,10 +206,10 @@ def _mirror(s: dict) -> dict:
   s = dict(s)
   for key in FRAME_KEYS:
     if key in s:
-      s[key] = np.ascontiguousarray(s[key][:, ::-1])
+      s[key] = cv2.flip(s[key], 1)
   if 'flow' in s:
-    s['flow'] = np.ascontiguousarray(s['flow'][:, ::-1] * np.array([-1, 1], np.float32))
-  s['masks'] = np.ascontiguousarray(s['masks'][:, :, ::-1])
+    s['flow'] = cv2.flip(s['flow'], 1) * np.array([-1, 1], np.float32)
+  s['masks'] = np.stack([cv2.flip(mask, 1) for mask in s['masks']]) if len(s['masks']) else s['masks']
   boxes = s['boxes']
   s['boxes'] = np.stack([w - boxes[:, 2], boxes[:, 1], w - boxes[:, 0], boxes[:, 3]], axis=1)
   return s

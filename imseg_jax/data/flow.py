@@ -38,6 +38,7 @@ _KITTI_SCALE = 64.0
 
 # Middlebury colour wheel: segment lengths red->yellow->green->cyan->blue->magenta->red.
 _WHEEL_SEGMENTS = (15, 6, 4, 11, 13, 6)
+_WHEEL_STOPS = ((1, 0, 0), (1, 1, 0), (0, 1, 0), (0, 1, 1), (0, 0, 1), (1, 0, 1), (1, 0, 0))
 
 
 def _check_flow(flow, what) -> np.ndarray:
@@ -94,6 +95,8 @@ def read_kitti_flow(path) -> tuple[np.ndarray, np.ndarray]:
 
 def write_kitti_flow(path, flow, valid=None) -> None:
   """Writes flow as a KITTI PNG (1/64 px steps, +-512 px range); `valid` defaults to finite pixels."""
+  if pathlib.Path(path).suffix.lower() != '.png':
+    raise ValueError(f'{path}: KITTI flow files must end in .png')
   flow = _check_flow(flow, path)
   valid = np.isfinite(flow).all(-1) if valid is None else np.asarray(valid, bool)
   if valid.shape != flow.shape[:2]:
@@ -101,8 +104,6 @@ def write_kitti_flow(path, flow, valid=None) -> None:
   coded = np.nan_to_num(flow) * _KITTI_SCALE + _KITTI_OFFSET
   coded = np.clip(np.rint(coded), 0, 65535).astype(np.uint16)
   bgr = np.stack([valid.astype(np.uint16), coded[..., 1], coded[..., 0]], axis=-1)
-  if pathlib.Path(path).suffix.lower() != '.png':
-    raise ValueError(f'{path}: KITTI flow files must end in .png')
   ok, data = cv2.imencode('.png', bgr)
   if not ok:
     raise fmt.DataError(f'{path}: OpenCV could not encode the flow PNG')
@@ -133,11 +134,18 @@ def write_flow(path, flow) -> None:
 # Computing, warping and showing flow.
 
 
+def _check_method(method: str) -> None:
+  if method not in FLOW_METHODS:
+    raise ValueError(f'unknown flow method {method!r}; choose one of {", ".join(FLOW_METHODS)}')
+
+
 def compute_flow(frame_rgb: np.ndarray, pair_rgb: np.ndarray, method: str = 'dis-medium'
                  ) -> np.ndarray:
   """Dense flow from the annotated frame to its pair (float32 [H, W, 2], DESIGN.md convention)."""
-  if method not in FLOW_METHODS:
-    raise ValueError(f'unknown flow method {method!r}; choose one of {", ".join(FLOW_METHODS)}')
+  _check_method(method)
+  for name, rgb in (('frame', frame_rgb), ('pair', pair_rgb)):
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+      raise ValueError(f'{name} must be uint8 [H, W, 3] RGB, got {rgb.dtype} {rgb.shape}')
   if frame_rgb.shape != pair_rgb.shape:
     raise ValueError(f'frame {frame_rgb.shape} and pair {pair_rgb.shape} differ in shape')
   frame = cv2.cvtColor(frame_rgb, cv2.COLOR_RGB2GRAY)
@@ -163,19 +171,12 @@ def warp(image: np.ndarray, flow: np.ndarray) -> np.ndarray:
 
 
 def _colour_wheel() -> np.ndarray:
-  """The Middlebury wheel, float [55, 3] RGB in [0, 1]: hues ramp linearly within each segment."""
-  ry, yg, gc, cb, bm, mr = _WHEEL_SEGMENTS
-  ramp = lambda n: np.arange(n) / n
-  zeros, ones = np.zeros, np.ones
-  segments = [
-      (ones(ry), ramp(ry), zeros(ry)),              # red -> yellow
-      (1 - ramp(yg), ones(yg), zeros(yg)),          # yellow -> green
-      (zeros(gc), ones(gc), ramp(gc)),              # green -> cyan
-      (zeros(cb), 1 - ramp(cb), ones(cb)),          # cyan -> blue
-      (ramp(bm), zeros(bm), ones(bm)),              # blue -> magenta
-      (ones(mr), zeros(mr), 1 - ramp(mr)),          # magenta -> red
-  ]
-  return np.concatenate([np.stack(s, axis=-1) for s in segments])
+  """The Middlebury wheel, float [55, 3] RGB in [0, 1]: linear ramps between the hue stops."""
+  segments = []
+  for n, start, end in zip(_WHEEL_SEGMENTS, _WHEEL_STOPS[:-1], _WHEEL_STOPS[1:]):
+    t = np.arange(n)[:, None] / n                 # [n, 1]
+    segments.append((1 - t) * np.array(start) + t * np.array(end))
+  return np.concatenate(segments)
 
 
 def flow_to_color(flow: np.ndarray, max_magnitude: float | None = None) -> np.ndarray:
@@ -238,15 +239,17 @@ def precompute_flow(root, method: str = 'dis-medium', workers: int = 1, splits=N
   Frames whose flow file exists with the right size are kept (so an interrupted run resumes).
   Returns counts of computed, skipped and failed frames, the errors and compute seconds per frame.
   """
-  if method not in FLOW_METHODS:
-    raise ValueError(f'unknown flow method {method!r}; choose one of {", ".join(FLOW_METHODS)}')
+  _check_method(method)
   root = str(root)
   splits = list(splits) if splits else fmt.list_splits(root)
-  data = {split: fmt.read_split_json(root, split) for split in splits}
+  if not splits:
+    raise fmt.DataError(f'{os.path.join(root, fmt.ANNOTATION_DIR)}: no split JSON files found')
+  for split in splits:
+    fmt.load_split(root, split)                 # fails early, naming the file, on a bad JSON
+  data = {split: fmt.read_split_json(root, split) for split in splits}  # rewritten with all keys
   ext = '.' + file_format
   jobs = [(root, (split, i), image, method, ext)
-          for split in splits for i, image in enumerate(data[split].get('images', []))]
-  results = []
+          for split in splits for i, image in enumerate(data[split]['images'])]
   progress = dict(total=len(jobs), desc='flow', unit='frame')
   if workers > 1:
     with multiprocessing.get_context('spawn').Pool(workers, initializer=_init_worker) as pool:

@@ -58,7 +58,6 @@ class CanonicalBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
   name = 'canonical'
   VERSION = tfds.core.Version('1.0.0')
   RELEASE_NOTES = {'1.0.0': 'Canonical imseg-jax root as array_record Tensor features.'}
-  disable_shuffling = True                      # records in JSON order
 
   def __init__(self, *, root, splits=None, **kwargs):
     self._root = str(root)
@@ -93,7 +92,7 @@ class CanonicalBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
                                               encoding=tfds.features.Encoding.ZLIB)
     return tfds.core.DatasetInfo(
         builder=self, description=f'Canonical imseg-jax dataset built from {self._root}.',
-        features=tfds.features.FeaturesDict(features))
+        features=tfds.features.FeaturesDict(features), disable_shuffling=True)
 
   def _split_generators(self, dl_manager):
     del dl_manager                              # everything is local

@@ -96,30 +96,34 @@ def _check_categories(categories: list[dict], json_file: str, report: Report) ->
   return names
 
 
-def _check_images(images: list[dict], json_file: str, report: Report) -> dict[int, dict]:
-  """Checks image entries; returns the well-formed ones by id."""
+def _image_problem(image: dict) -> str | None:
+  missing = [k for k in fmt.IMAGE_KEYS if k not in image]
+  if missing:
+    return f'lacks required keys {missing}'
+  w, h = image['width'], image['height']
+  if not (_is_int(w) and _is_int(h) and w > 0 and h > 0):
+    return f'has bad width x height {w!r} x {h!r}'
+  names = [image['file_name'], image['pair_file_name'], image.get('flow_file_name', '')]
+  if not all(isinstance(n, str) for n in names):
+    return 'has file names that are not strings'
+  return None
+
+
+def _check_images(images: list[dict], json_file: str, report: Report) -> dict[int, dict | None]:
+  """Checks image entries; returns them by id, None for a malformed entry with a valid id."""
   by_id = {}
   for image in images:
     ident = image.get('id')
-    missing = [k for k in fmt.IMAGE_KEYS if k not in image]
-    if missing:
-      report.errors.append(f'{json_file}: image {ident!r} lacks required keys {missing}')
-      continue
     if not _is_int(ident):
       report.errors.append(f'{json_file}: image id {ident!r} is not an integer')
       continue
     if ident in by_id:
       report.errors.append(f'{json_file}: duplicate image id {ident}')
       continue
-    w, h = image['width'], image['height']
-    if not (_is_int(w) and _is_int(h) and w > 0 and h > 0):
-      report.errors.append(f'{json_file}: image {ident} has bad width x height {w!r} x {h!r}')
-      continue
-    names = [image['file_name'], image['pair_file_name'], image.get('flow_file_name', '')]
-    if not all(isinstance(n, str) for n in names):
-      report.errors.append(f'{json_file}: image {ident} file names must be strings')
-      continue
-    by_id[ident] = image
+    problem = _image_problem(image)
+    if problem:
+      report.errors.append(f'{json_file}: image {ident} {problem}')
+    by_id[ident] = None if problem else image
   return by_id
 
 
@@ -147,9 +151,10 @@ def _check_annotation(ann: dict, images: dict, categories: dict) -> list[str]:
     problems.append(f'{where} has no valid moving flag (0 or 1), got {moving!r}')
   if _is_int(ann.get('category_id')) and ann['category_id'] not in categories:
     problems.append(f'{where} has unknown category {ann["category_id"]}')
-  image = images.get(ann['image_id']) if _is_int(ann.get('image_id')) else None
-  if _is_int(ann.get('image_id')) and image is None:
-    problems.append(f'{where} points to unknown image {ann["image_id"]}')
+  image_id = ann.get('image_id')
+  if _is_int(image_id) and image_id not in images:
+    problems.append(f'{where} points to unknown image {image_id}')
+  image = images.get(image_id) if _is_int(image_id) else None
   if image is not None:
     w, h = image['width'], image['height']
     if 'bbox' in ann:
@@ -164,7 +169,9 @@ def _check_annotation(ann: dict, images: dict, categories: dict) -> list[str]:
   return problems
 
 
-def _validate_split(root: str, split: str, check_images: bool, pool, report: Report) -> None:
+def _validate_split(root: str, split: str, check_images: bool, pool, checked: set,
+                    report: Report) -> None:
+  """Checks one split JSON and its frames (skipping frames in `checked`, then adding them)."""
   json_file = fmt.split_path(root, split)
   try:
     data = fmt.read_split_json(root, split)
@@ -173,7 +180,8 @@ def _validate_split(root: str, split: str, check_images: bool, pool, report: Rep
     return
   errors = report.errors
   categories = _check_categories(_entries(data, 'categories', json_file, errors), json_file, report)
-  images = _check_images(_entries(data, 'images', json_file, errors), json_file, report)
+  entries = _check_images(_entries(data, 'images', json_file, errors), json_file, report)
+  images = {ident: image for ident, image in entries.items() if image is not None}
   annotations = _entries(data, 'annotations', json_file, errors)
 
   seen, good = set(), []
@@ -183,11 +191,18 @@ def _validate_split(root: str, split: str, check_images: bool, pool, report: Rep
       if ident in seen:
         errors.append(f'{json_file}: duplicate annotation id {ident}')
       seen.add(ident)
-    problems = _check_annotation(ann, images, categories)
+    problems = _check_annotation(ann, entries, categories)
     errors.extend(f'{json_file}: {p}' for p in problems)
     if not problems:
       good.append(ann)
-  for file_errors in pool.map(lambda im: _check_files(root, im, check_images), images.values()):
+  frames = {}                                   # one check per frame, even if in several splits
+  for image in images.values():
+    key = (image['file_name'], image['pair_file_name'], image.get('flow_file_name'),
+           image['width'], image['height'])
+    if key not in checked:
+      checked.add(key)
+      frames[key] = image
+  for file_errors in pool.map(lambda im: _check_files(root, im, check_images), frames.values()):
     errors.extend(file_errors)
 
   classes = {name: collections.Counter() for name in categories.values()}
@@ -219,10 +234,11 @@ def validate_root(root, splits=None, check_images: bool = True) -> Report:
   splits = list(splits) if splits else fmt.list_splits(root)
   if not splits:
     report.errors.append(f'{os.path.join(root, fmt.ANNOTATION_DIR)}: no split JSON files found')
+  checked = set()
   # Decoding releases the GIL, so threads read several frames at once.
   with concurrent.futures.ThreadPoolExecutor(min(8, os.cpu_count() or 1)) as pool:
     for split in splits:
-      _validate_split(root, split, check_images, pool, report)
+      _validate_split(root, split, check_images, pool, checked, report)
   return report
 
 

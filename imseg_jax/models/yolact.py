@@ -153,6 +153,25 @@ def build_model(model_cfg, num_semantic_classes: int) -> Yolact:
       segm_aux=bool(model_cfg.segm_aux))
 
 
+def backbone_keys(model_cfg) -> tuple[str, ...]:
+  """Top-level parameter keys holding a backbone: 'backbone' and, for two unshared streams,
+  'motion_backbone'."""
+  if motion_channels(model_cfg) and not model_cfg.shared_streams:
+    return ('backbone', 'motion_backbone')
+  return ('backbone',)
+
+
+def frozen_stage_prefixes(model_cfg) -> tuple[str, ...]:
+  """'/'-joined parameter path prefixes of the first `model.freeze_stages` backbone stages (the
+  stem is stage 0, `stage{i}_{j}` is stage i; see `backbones.param_stage`) of every backbone."""
+  n = int(model_cfg.freeze_stages)
+  prefixes = []
+  for key in backbone_keys(model_cfg) if n > 0 else ():
+    prefixes.append(f'{key}/stem/')
+    prefixes.extend(f'{key}/stage{i}_' for i in range(1, n))
+  return tuple(prefixes)
+
+
 def init_variables(model: Yolact, rng: jax.Array, height: int, width: int,
                    motion_channels: int) -> dict:
   """{'params', 'batch_stats'} for inputs of height x width (jitted; wrap in jax.eval_shape for

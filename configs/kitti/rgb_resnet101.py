@@ -1,0 +1,17 @@
+"""KITTI InstanceMotSeg: RGB-only baseline, ResNet101 (paper: 49.6M parameters).
+
+  python -m imseg_jax.train --config configs/kitti/rgb_resnet101.py \
+      --workdir workdirs/kitti/rgb_resnet101
+  python -m imseg_jax.benchmark --config configs/kitti/rgb_resnet101.py
+"""
+
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from kitti_common import kitti_config  # pylint: disable=wrong-import-position
+
+
+def get_config(arg=None):
+  del arg
+  return kitti_config('resnet101', 'rgb')

@@ -1,0 +1,17 @@
+"""KITTI InstanceMotSeg: RGB+OF, two EfficientNet-B1 streams (paper: 21.2M; B1 fits).
+
+  python -m imseg_jax.train --config configs/kitti/rgbof_efficientnet.py \
+      --workdir workdirs/kitti/rgbof_efficientnet
+  python -m imseg_jax.benchmark --config configs/kitti/rgbof_efficientnet.py
+"""
+
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from kitti_common import kitti_config  # pylint: disable=wrong-import-position
+
+
+def get_config(arg=None):
+  del arg
+  return kitti_config('efficientnet_b1', 'rgb_of')

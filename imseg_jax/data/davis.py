@@ -1,0 +1,218 @@
+"""DAVIS 2017 (semi-supervised, train/val) -> canonical root, as a class-agnostic motion dataset.
+
+  python -m imseg_jax.data.davis SRC DST [--resolution 480p]
+
+SRC is the extracted `DAVIS` folder (or the folder holding it): `JPEGImages/<res>/<seq>/*.jpg`,
+`Annotations/<res>/<seq>/*.png` (palette PNGs: pixel = object id, 0 background, 255 void) and
+`ImageSets/2017/{train,val}.txt`. Every annotated frame becomes an image paired with its previous
+frame (the first frame of a sequence with the next); every object is `moving` and of the one
+category `object`; each connected void region of at least MIN_VOID_AREA pixels becomes a crowd
+annotation (iscrowd=1, an ignore region). Frames are copied byte for byte; the report of skipped
+sequences and frames is DST/conversion_report.json. Details in docs/datasets.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pathlib
+import sys
+
+import cv2
+import numpy as np
+import tqdm
+
+from imseg_jax.data import format as fmt
+from imseg_jax.data import kitti_moseg
+
+CATEGORIES = [{'id': 1, 'name': 'object'}]
+SPLITS = ('train', 'val')
+VOID = 255
+MIN_VOID_AREA = 64            # px: smaller void specks are left as background
+_PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
+
+
+def find_root(src) -> pathlib.Path:
+  """The DAVIS folder: `src` itself or `src/DAVIS`, whichever holds ImageSets/2017."""
+  for root in (pathlib.Path(src), pathlib.Path(src, 'DAVIS')):
+    if (root / 'ImageSets' / '2017').is_dir():
+      return root
+  raise fmt.DataError(f'{src}: no ImageSets/2017 folder here or in {src}/DAVIS (extract '
+                      f'DAVIS-2017-trainval-<res>.zip here)')
+
+
+def _png_palette(data: bytes, path) -> np.ndarray:
+  """The PLTE chunk of PNG bytes as RGB uint8 [P, 3]."""
+  offset = len(_PNG_SIGNATURE)
+  while offset + 8 <= len(data):
+    length = int.from_bytes(data[offset:offset + 4], 'big')
+    kind = data[offset + 4:offset + 8]
+    if kind == b'PLTE':
+      return np.frombuffer(data[offset + 8:offset + 8 + length], np.uint8).reshape(-1, 3)
+    if kind in (b'IDAT', b'IEND'):
+      break
+    offset += length + 12
+  raise fmt.DataError(f'{path}: palette PNG without a PLTE chunk')
+
+
+def read_index_png(path) -> np.ndarray:
+  """Object ids of a palette (or 8-bit grey) PNG, uint8 [H, W].
+
+  OpenCV expands palettes to colours, so each colour is mapped back to its palette index; a
+  colour listed at two indices is ambiguous and a DataError.
+  """
+  data = fmt.read_bytes(path)
+  if data[:8] != _PNG_SIGNATURE or len(data) < 26:
+    raise fmt.DataError(f'{path}: not a PNG file')
+  bit_depth, color_type = data[24], data[25]
+  image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+  if image is None:
+    raise fmt.DataError(f'{path}: corrupt PNG file')
+  if color_type == 0 and bit_depth == 8:
+    return image
+  if color_type != 3:
+    raise fmt.DataError(f'{path}: expected a palette PNG of object ids, got PNG colour type '
+                        f'{color_type}')
+  palette = _png_palette(data, path).astype(np.int64)
+  palette_codes = palette[:, 0] << 16 | palette[:, 1] << 8 | palette[:, 2]
+  bgr = image[..., :3].astype(np.int64)
+  codes, inverse = np.unique(bgr[..., 2] << 16 | bgr[..., 1] << 8 | bgr[..., 0],
+                             return_inverse=True)
+  lut = np.empty(len(codes), np.uint8)
+  for k, code in enumerate(codes):
+    indices = np.flatnonzero(palette_codes == code)
+    if len(indices) != 1:
+      raise fmt.DataError(f'{path}: colour #{code:06x} is at {len(indices)} palette indices '
+                          f'{indices.tolist()}; cannot tell the object id')
+    lut[k] = indices[0]
+  return lut[inverse].reshape(image.shape[:2])
+
+
+def frame_annotations(ids: np.ndarray) -> list[dict]:
+  """Annotations (without ids) of an object-id map [H, W]: one per object id, then one crowd
+  region per connected void component of at least MIN_VOID_AREA pixels."""
+  anns = []
+  for object_id in np.unique(ids):
+    if object_id in (0, VOID):
+      continue
+    mask = ids == object_id
+    ys, xs = np.nonzero(mask.any(1))[0], np.nonzero(mask.any(0))[0]
+    anns.append({'category_id': 1, 'moving': 1, 'iscrowd': 0, 'instance_id': int(object_id),
+                 'bbox': [float(xs[0]), float(ys[0]), float(xs[-1] + 1 - xs[0]),
+                          float(ys[-1] + 1 - ys[0])],
+                 'area': float(mask.sum()), 'segmentation': fmt.mask_to_rle(mask)})
+  num, labels, stats, _ = cv2.connectedComponentsWithStats((ids == VOID).astype(np.uint8),
+                                                           connectivity=8)
+  for c in range(1, num):
+    x, y, w, h, area = (int(v) for v in stats[c])
+    if area >= MIN_VOID_AREA:
+      anns.append({'category_id': 1, 'moving': 1, 'iscrowd': 1, 'instance_id': VOID,
+                   'bbox': [float(x), float(y), float(w), float(h)], 'area': float(area),
+                   'segmentation': fmt.mask_to_rle(labels == c)})
+  return anns
+
+
+def _sequences(root: pathlib.Path) -> dict[str, list[str]]:
+  """Sequence names of each split's ImageSets/2017 list; a sequence in two lists is an error."""
+  splits, seen = {}, {}
+  for split in SPLITS:
+    path = root / 'ImageSets' / '2017' / f'{split}.txt'
+    names = fmt.read_bytes(path).decode('utf-8', 'replace').split()
+    for name in names:
+      if name in seen:
+        raise fmt.DataError(f'{path}: sequence {name!r} is also in the {seen[name]} list')
+      seen[name] = split
+    splits[split] = names
+  return splits
+
+
+def convert(src, dst, resolution: str = '480p', progress: bool = True) -> dict:
+  """Converts DAVIS 2017 at `src` into the canonical root `dst`; returns the report written to
+  `dst/conversion_report.json`."""
+  root = find_root(src)
+  splits = _sequences(root)
+  frame_dir, label_dir = root / 'JPEGImages' / resolution, root / 'Annotations' / resolution
+  skipped, plans, unannotated = [], {}, 0
+  for split, names in splits.items():
+    for seq in names:
+      frames = sorted(p.name for p in (frame_dir / seq).glob('*.jpg'))
+      labels = {p.stem for p in (label_dir / seq).glob('*.png')}
+      if not frames or not labels:
+        missing = frame_dir / seq if not frames else label_dir / seq
+        skipped.append({'sequence': seq, 'frame': None,
+                        'reason': f'{missing}: no {"frames" if not frames else "annotations"}'})
+        continue
+      stems = {pathlib.Path(f).stem for f in frames}
+      unannotated += len(stems - labels)
+      skipped += [{'sequence': seq, 'frame': stem, 'reason': f'{label_dir / seq / stem}.png has '
+                   f'no JPEG frame'} for stem in sorted(labels - stems)]
+      if len(frames) < 2:
+        skipped.append({'sequence': seq, 'frame': None,
+                        'reason': 'a single-frame sequence has nothing to pair with'})
+        continue
+      plans[seq] = (split, frames, labels)
+
+  images = {split: [] for split in SPLITS}
+  annotations = {split: [] for split in SPLITS}
+  image_id, ann_id = 0, 0
+  total = sum(len(labels) for _, _, labels in plans.values())
+  with tqdm.tqdm(total=total, desc='davis frames', disable=not progress) as bar:
+    for seq, (split, frames, labels) in plans.items():
+      for i, name in enumerate(frames):
+        stem = pathlib.Path(name).stem
+        if stem not in labels:
+          continue
+        bar.update()
+        pair = frames[i - 1] if i > 0 else frames[i + 1]
+        frame_path = frame_dir / seq / name
+        label_path = label_dir / seq / f'{stem}.png'
+        try:
+          ids = read_index_png(label_path)
+          h, w = fmt.read_image(frame_path).shape[:2]
+          if ids.shape != (h, w):
+            raise fmt.DataError(f'{label_path}: size {ids.shape[1]}x{ids.shape[0]} differs from '
+                                f'its frame {frame_path} ({w}x{h})')
+        except fmt.DataError as e:
+          skipped.append({'sequence': seq, 'frame': stem, 'reason': str(e)})
+          continue
+        for kind, file in ((fmt.IMAGE_DIR, name), (fmt.PAIR_DIR, pair)):
+          out = os.path.join(dst, kind, seq, file)
+          if not os.path.exists(out):
+            fmt.write_bytes(out, fmt.read_bytes(frame_dir / seq / file))
+        image_id += 1
+        images[split].append({
+            'id': image_id, 'file_name': f'{seq}/{name}', 'width': w, 'height': h,
+            'pair_file_name': f'{seq}/{pair}', 'sequence': seq, 'frame_index': int(stem),
+            'pair_frame_index': int(pathlib.Path(pair).stem)})
+        for ann in frame_annotations(ids):
+          ann_id += 1
+          annotations[split].append(dict(ann, id=ann_id, image_id=image_id))
+
+  counts = {}
+  for split in SPLITS:
+    fmt.write_split(dst, split, images[split], annotations[split], CATEGORIES)
+    with_objects = {a['image_id'] for a in annotations[split] if not a['iscrowd']}
+    counts[split] = {
+        'sequences': len({im['sequence'] for im in images[split]}), 'frames': len(images[split]),
+        'negative_frames': len(images[split]) - len(with_objects),
+        'objects': {'object': {'moving': sum(1 for a in annotations[split] if not a['iscrowd'])}},
+        'void_regions': sum(1 for a in annotations[split] if a['iscrowd'])}
+  report = {'source': str(root), 'resolution': resolution, 'counts': counts,
+            'unannotated_frames': unannotated, 'skipped_frames': skipped}
+  kitti_moseg.write_json(os.path.join(dst, 'conversion_report.json'), report)
+  return report
+
+
+def main(argv=None) -> int:
+  parser = argparse.ArgumentParser(prog='python -m imseg_jax.data.davis',
+                                   description=__doc__.split('\n\n')[0])
+  parser.add_argument('src', help='the extracted DAVIS folder (or the folder holding it)')
+  parser.add_argument('dst', help='canonical root to write')
+  parser.add_argument('--resolution', default='480p', help='480p or Full-Resolution')
+  args = parser.parse_args(argv)
+  print(kitti_moseg.format_report(convert(args.src, args.dst, args.resolution)))
+  return 0
+
+
+if __name__ == '__main__':
+  sys.exit(main())

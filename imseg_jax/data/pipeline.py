@@ -1,0 +1,283 @@
+"""Grain input pipeline: canonical roots or TFDS files to fixed-shape NumPy batches.
+
+  loader = make_loader(root, 'train', cfg.data, cfg.model.motion_mode, batch_size=4,
+                       train=True, seed=cfg.seed)
+  it = iter(loader)
+  batch = next(it)              # keys and shapes: docs/architecture.md, "Data layer"
+  state = it.get_state()        # JSON-serialisable; `it.set_state(state)` resumes exactly
+
+Training shuffles each process's shard anew every epoch from the seed and augments every sample
+with a generator seeded by (seed, epoch, frame index), so order and augmentation depend only on the
+seed and the position in the stream. Evaluation keeps the split's order, does not augment, and pads
+the end with blank samples (`image_id` -1, no valid instances) so every batch is full.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+
+import grain
+import jax
+import numpy as np
+import tensorflow_datasets as tfds
+
+from imseg_jax.data import flow as flow_io
+from imseg_jax.data import format as fmt
+from imseg_jax.data import tfds_builder
+from imseg_jax.data.augment import augment, resize_sample
+
+MEAN_RGB = np.array((123.68, 116.78, 103.94), np.float32)
+STD_RGB = np.array((58.40, 57.12, 57.38), np.float32)
+MOTION_MODES = ('rgb', 'rgb_rgb', 'rgb_of')
+
+_READ_THREADS = 2        # threads preparing batches in each process
+_PREFETCH_BATCHES = 2    # prepared batches buffered ahead
+
+
+def normalize_image(rgb: np.ndarray) -> np.ndarray:
+  """RGB uint8 [..., 3] -> float32 with YOLACT's mean and std (RGB order)."""
+  return (np.asarray(rgb, np.float32) - MEAN_RGB) / STD_RGB
+
+
+def denormalize_image(image: np.ndarray) -> np.ndarray:
+  """Inverse of `normalize_image`, rounded and clipped to RGB uint8."""
+  rgb = np.asarray(image, np.float32) * STD_RGB + MEAN_RGB
+  return np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
+
+
+def _check_flow_source(flow_source: str) -> None:
+  if flow_source != 'file' and flow_source not in flow_io.FLOW_METHODS:
+    raise ValueError(f'data.flow_source must be "file" or one of {flow_io.FLOW_METHODS}, got '
+                     f'{flow_source!r}')
+
+
+def _labels(names, label_of: dict, where: str) -> np.ndarray:
+  """Semantic labels [N] (1..C) of category names; DataError naming `where` for unknown names."""
+  unknown = sorted({name for name in names if name not in label_of})
+  if unknown:
+    raise fmt.DataError(f'{where}: categories {unknown} are not in data.categories '
+                        f'{list(label_of)}')
+  return np.array([label_of[name] for name in names], np.int32)
+
+
+def _instance_fields(bboxes, classes, moving, crowd) -> dict:
+  """Per-instance arrays of a raw sample; COCO [x, y, w, h] boxes become pixel corners [N, 4]."""
+  xywh = np.asarray(bboxes, np.float64).reshape(-1, 4)
+  return {
+      'boxes': np.concatenate([xywh[:, :2], xywh[:, :2] + xywh[:, 2:]], 1).astype(np.float32),
+      'classes': np.asarray(classes, np.int32).reshape(-1),
+      'moving': np.asarray(moving, np.int32).reshape(-1),
+      'crowd': np.asarray(crowd, bool).reshape(-1),
+  }
+
+
+class FrameSource:
+  """Random access to the raw samples of one split of a canonical root.
+
+  A raw sample holds `image` and `pair` (RGB uint8 [H, W, 3]), `flow` (float32 [H, W, 2], when
+  `need_flow`: read from the frame's flow file for `flow_source` 'file', else computed with that
+  method), pixel corner `boxes` [N, 4], `masks` uint8 [N, H, W], `classes` (1..C, the position of
+  the category name in `categories`), `moving`, `crowd` and `image_id`.
+  """
+
+  def __init__(self, root, split: str, categories, need_flow: bool, flow_source: str = 'file'):
+    _check_flow_source(flow_source)
+    self.root, self.split = str(root), split
+    self._data = fmt.load_split(self.root, split)
+    self._need_flow, self._flow_source = need_flow, flow_source
+    self._label_of = {name: i + 1 for i, name in enumerate(categories)}
+    self._json_path = json_path = fmt.split_path(self.root, split)
+    id_to_name = {c['id']: c['name'] for c in self._data.categories}
+    self._classes = {}                          # image id -> labels [N]
+    for image in self._data.images:
+      anns = self._data.anns_by_image[image['id']]
+      for ann in anns:
+        if ann['category_id'] not in id_to_name:
+          raise fmt.DataError(f'{json_path}: annotation {ann["id"]} has unknown category_id '
+                              f'{ann["category_id"]}')
+      self._classes[image['id']] = _labels([id_to_name[ann['category_id']] for ann in anns],
+                                           self._label_of, json_path)
+      if need_flow and flow_source == 'file':
+        self._check_flow_file(image, json_path)
+
+  def _check_flow_file(self, image: dict, json_path: str) -> None:
+    name = image.get('flow_file_name')
+    path = os.path.join(self.root, fmt.FLOW_DIR, name) if name else None
+    if path is None or not os.path.isfile(path):
+      missing = path if path else 'no flow_file_name in the JSON'
+      raise fmt.DataError(
+          f'{json_path}: image {image["id"]} ({image["file_name"]}) has no flow file ({missing}); '
+          f'compute flow with `python -m imseg_jax.data.flow {self.root}` or set '
+          f'data.flow_source to a method such as dis-medium')
+
+  def __len__(self) -> int:
+    return len(self._data.images)
+
+  def __getitem__(self, index: int) -> dict:
+    image = self._data.images[index]
+    h, w = image['height'], image['width']
+    sample = fmt.read_frame(self.root, image, self._need_flow and self._flow_source == 'file')
+    if self._need_flow and self._flow_source != 'file':
+      sample['flow'] = flow_io.compute_flow(sample['image'], sample['pair'], self._flow_source)
+    anns = self._data.anns_by_image[image['id']]
+    sample.update(_instance_fields(
+        [ann['bbox'] for ann in anns], self._classes[image['id']],
+        [int(fmt.is_moving(ann)) for ann in anns], [bool(ann.get('iscrowd', 0)) for ann in anns]))
+    try:
+      sample['masks'] = fmt.annotation_masks(anns, h, w)
+    except fmt.DataError as e:
+      raise fmt.DataError(f'{self._json_path}: image {image["id"]}: {e}') from e
+    sample['image_id'] = int(image['id'])
+    return sample
+
+
+class TfdsFrameSource:
+  """The raw samples of `FrameSource`, read from a `tfds_builder` dataset.
+
+  `dataset` is a prepared builder or its directory (`data_dir/<name>/<version>`).
+  """
+
+  def __init__(self, dataset, split: str, categories, need_flow: bool, flow_source: str = 'file'):
+    _check_flow_source(flow_source)
+    builder = (tfds.builder_from_directory(os.fspath(dataset))
+               if isinstance(dataset, (str, os.PathLike)) else dataset)
+    self._where = f'{builder.data_dir} split {split}'
+    if need_flow and flow_source == 'file' and 'flow' not in builder.info.features:
+      raise fmt.DataError(
+          f'{builder.data_dir}: built without flow (some frames had no flow file); compute flow '
+          f'with `python -m imseg_jax.data.flow ROOT`, rebuild, or set data.flow_source to a '
+          f'method such as dis-medium')
+    self._records = builder.as_data_source(split)
+    self._need_flow, self._flow_source = need_flow, flow_source
+    self._label_of = {name: i + 1 for i, name in enumerate(categories)}
+
+  def __len__(self) -> int:
+    return len(self._records)
+
+  def __getitem__(self, index: int) -> dict:
+    record = self._records[index]
+    where = f'{self._where} image {int(record["image_id"])}'
+    image = tfds_builder.decode_image(record['image'], where)
+    sample = {'image': image, 'pair': tfds_builder.decode_image(record['pair'], where)}
+    if self._need_flow:
+      sample['flow'] = (record['flow'] if self._flow_source == 'file' else
+                        flow_io.compute_flow(sample['image'], sample['pair'], self._flow_source))
+    objects = record['objects']
+    classes = _labels([name.decode() for name in objects['category']], self._label_of, where)
+    sample.update(_instance_fields(objects['bbox'], classes, objects['moving'], objects['crowd']))
+    h, w = image.shape[:2]
+    masks = [fmt.decode_segmentation({'size': [h, w], 'counts': rle}, h, w)
+             for rle in objects['rle']]
+    sample['masks'] = np.stack(masks) if masks else np.zeros((0, h, w), np.uint8)
+    sample['image_id'] = int(record['image_id'])
+    return sample
+
+
+def open_source(root_or_tfds, split: str, categories, need_flow: bool, flow_source: str):
+  """A `TfdsFrameSource` for a TFDS builder or dataset directory, else a `FrameSource`."""
+  is_tfds = (isinstance(root_or_tfds, tfds.core.DatasetBuilder)
+             or os.path.isfile(os.path.join(root_or_tfds, 'dataset_info.json')))
+  cls = TfdsFrameSource if is_tfds else FrameSource
+  return cls(root_or_tfds, split, categories, need_flow, flow_source)
+
+
+def _blank_sample(out_hw: tuple[int, int]) -> dict:
+  """A padding sample: black frames, zero flow, no instances, image_id -1."""
+  h, w = out_hw
+  return {
+      'image': np.zeros((h, w, 3), np.uint8), 'pair': np.zeros((h, w, 3), np.uint8),
+      'flow': np.zeros((h, w, 2), np.float32), 'boxes': np.zeros((0, 4), np.float32),
+      'masks': np.zeros((0, h, w), np.uint8), 'classes': np.zeros(0, np.int32),
+      'moving': np.zeros(0, np.int32), 'crowd': np.zeros(0, bool), 'image_id': -1,
+  }
+
+
+def _fixed_sample(s: dict, data_cfg, motion_mode: str) -> dict:
+  """One element of a batch: normalised inputs and instances padded to `max_instances`."""
+  h, w = s['image'].shape[:2]
+  m = data_cfg.max_instances
+  n = min(len(s['boxes']), m)
+  out = {'image': normalize_image(s['image'])}                          # [H, W, 3]
+  if motion_mode == 'rgb_of':
+    out['motion'] = (s['flow'] / np.float32(data_cfg.flow_scale)).astype(np.float32)  # [H, W, 2]
+  elif motion_mode == 'rgb_rgb':
+    out['motion'] = normalize_image(s['pair'])                          # [H, W, 3]
+  scale = np.array([w, h, w, h], np.float32)
+  out['boxes'] = np.zeros((m, 4), np.float32)
+  out['boxes'][:n] = np.clip(s['boxes'][:n] / scale, 0, 1)
+  for key, dtype in (('classes', np.int32), ('moving', np.int32), ('crowd', bool)):
+    out[key] = np.zeros(m, dtype)
+    out[key][:n] = s[key][:n]
+  out['masks'] = np.zeros((m, h, w), np.uint8)
+  out['masks'][:n] = s['masks'][:n]
+  out['valid'] = np.arange(m) < n
+  out['image_id'] = np.int32(s['image_id'])
+  return out
+
+
+def _prepare(position: int, index: int, *, source, data_cfg, motion_mode: str, train: bool,
+             seed: int, epoch_length: int) -> dict:
+  """Reads frame `index` (a blank one past the end), augments or resizes it, fixes its shapes."""
+  out_hw = (data_cfg.height, data_cfg.width)
+  raw = source[index] if index < len(source) else _blank_sample(out_hw)
+  if motion_mode != 'rgb_rgb':
+    raw.pop('pair', None)
+  if motion_mode != 'rgb_of':
+    raw.pop('flow', None)
+  if train:
+    rng = np.random.default_rng((seed, position // epoch_length, index))
+    sample = augment(raw, rng, data_cfg.augment, out_hw)
+  else:
+    sample = resize_sample(raw, out_hw)
+  return _fixed_sample(sample, data_cfg, motion_mode)
+
+
+def make_loader(root_or_tfds, split: str, data_cfg, motion_mode: str, batch_size: int, *,
+                train: bool, seed: int, shard_index: int | None = None,
+                shard_count: int | None = None, num_epochs: int | None = None
+                ) -> grain.IterDataset:
+  """The batches of one split for this process (iterate it; its iterator has get/set_state).
+
+  Args:
+    root_or_tfds: a canonical root, a `tfds_builder` dataset directory, or a prepared builder.
+    split: split name.
+    data_cfg: `config.data` (sizes, categories, flow, augmentation, max_instances, workers).
+    motion_mode: 'rgb' (no `motion`), 'rgb_rgb' (the paired frame) or 'rgb_of' (flow).
+    batch_size: samples per batch on this process.
+    train: shuffle, augment, repeat and drop the last partial batch; otherwise one pass in
+      order with the last batch padded by blank samples.
+    seed: shuffle and augmentation seed (0 <= seed < 2**32).
+    shard_index, shard_count: this process's shard; default `jax.process_index()` and
+      `jax.process_count()`. Training gives every shard the same number of frames (the
+      remainder of the split is left out); evaluation pads so every shard has the same batches.
+    num_epochs: training passes over the shard (None: forever); evaluation makes one pass.
+  """
+  if motion_mode not in MOTION_MODES:
+    raise ValueError(f'motion_mode must be one of {MOTION_MODES}, got {motion_mode!r}')
+  shard_index = jax.process_index() if shard_index is None else shard_index
+  shard_count = jax.process_count() if shard_count is None else shard_count
+  if not 0 <= shard_index < shard_count:
+    raise ValueError(f'shard_index {shard_index} is not in [0, {shard_count})')
+  source = open_source(root_or_tfds, split, data_cfg.categories, motion_mode == 'rgb_of',
+                       data_cfg.flow_source)
+  if train:
+    per_shard = len(source) // shard_count
+    if per_shard == 0:
+      raise fmt.DataError(f'{root_or_tfds} split {split}: {len(source)} frames cannot feed '
+                          f'{shard_count} processes')
+    ds = grain.MapDataset.range(per_shard * shard_count)[shard_index::shard_count]
+    ds = ds.shuffle(seed=seed).repeat(num_epochs)
+  else:
+    block = batch_size * shard_count
+    per_shard = -(-len(source) // block) * block // shard_count
+    ds = grain.MapDataset.range(per_shard * shard_count)[shard_index::shard_count]
+  ds = ds.map_with_index(functools.partial(
+      _prepare, source=source, data_cfg=data_cfg, motion_mode=motion_mode, train=train,
+      seed=seed, epoch_length=per_shard))
+  ds = ds.batch(batch_size, drop_remainder=train)
+  loader = ds.to_iter_dataset(grain.ReadOptions(num_threads=_READ_THREADS,
+                                                prefetch_buffer_size=_PREFETCH_BATCHES))
+  if data_cfg.num_workers:
+    loader = loader.mp_prefetch(grain.MultiprocessingOptions(num_workers=data_cfg.num_workers))
+  return loader

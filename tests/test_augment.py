@@ -1,0 +1,198 @@
+"""Joint augmentation keeps frames, motion, boxes and masks consistent."""
+
+import numpy as np
+import pytest
+
+from imseg_jax import config
+from imseg_jax.data import augment as aug
+from imseg_jax.data import flow as flow_io
+
+H, W = 48, 64
+# The pair is the frame moved by the affine map p' = A p + t: flow (A - I) p + t varies in x and y.
+MOTION_A = np.array([[1.0, 0.06], [-0.04, 1.0]])
+MOTION_T = np.array([4.0, -2.0])
+
+
+def aug_cfg(**overrides):
+  cfg = config.base_config().data.augment
+  cfg.update(dict(photometric_prob=0.0, expand_prob=0.0, crop_prob=0.0, mirror_prob=0.0,
+                  min_box_px=0.0))
+  cfg.update(overrides)
+  return cfg
+
+
+def texture(moved=False):
+  """Smooth RGB texture (periods of 14-24 px); `moved`: as seen in the pair (A^-1 (p' - t))."""
+  ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
+  if moved:
+    xs, ys = np.einsum('ij,jhw->ihw', np.linalg.inv(MOTION_A),
+                       np.stack([xs - MOTION_T[0], ys - MOTION_T[1]]))
+  channels = [128 + 50 * np.sin(2 * np.pi * (xs / 19 + ys / 23) + c)
+              + 40 * np.cos(2 * np.pi * (xs / 14 - ys / 17) + 2 * c) for c in range(3)]
+  return np.clip(np.stack(channels, -1), 0, 255).round().astype(np.uint8)
+
+
+def rect_mask(x1, y1, x2, y2, h=H, w=W):
+  mask = np.zeros((h, w), np.uint8)
+  mask[y1:y2, x1:x2] = 1
+  return mask
+
+
+def make_sample(rects=((4, 6, 24, 30), (30, 10, 60, 40), (40, 30, 50, 44)), crowd=None):
+  """A frame, its moved pair, the exact flow between them and rectangle instances."""
+  n = len(rects)
+  ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
+  flow = np.einsum('ij,jhw->hwi', MOTION_A - np.eye(2), np.stack([xs, ys])) + MOTION_T
+  return {
+      'image': texture(),
+      'pair': texture(moved=True),                        # pair[y + dy, x + dx] = frame[y, x]
+      'flow': flow.astype(np.float32),
+      'boxes': np.array(rects, np.float32).reshape(-1, 4),
+      'masks': np.stack([rect_mask(*r) for r in rects]) if n else np.zeros((0, H, W), np.uint8),
+      'classes': np.arange(1, n + 1, dtype=np.int32),
+      'moving': (np.arange(n) % 2).astype(np.int32),
+      'crowd': np.zeros(n, bool) if crowd is None else np.asarray(crowd, bool),
+      'image_id': 7,
+  }
+
+
+def warp_error(s):
+  """Mean |warp(pair, flow) - image| where the flow points inside the pair."""
+  h, w = s['image'].shape[:2]
+  ys, xs = np.mgrid[0:h, 0:w]
+  tx, ty = xs + s['flow'][..., 0], ys + s['flow'][..., 1]
+  inside = (tx >= 0) & (tx <= w - 1) & (ty >= 0) & (ty <= h - 1)
+  warped = flow_io.warp(s['pair'], s['flow']).astype(np.float32)
+  return np.abs(warped - s['image'].astype(np.float32))[inside].mean()
+
+
+def assert_samples_equal(a, b):
+  assert a.keys() == b.keys()
+  for key in a:
+    np.testing.assert_array_equal(np.asarray(a[key]), np.asarray(b[key]), err_msg=key)
+
+
+def mask_boxes(masks):
+  """Tight pixel corner boxes [N, 4] of non-empty masks."""
+  boxes = []
+  for m in masks:
+    ys, xs = np.nonzero(m)
+    boxes.append([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1])
+  return np.array(boxes, np.float32).reshape(-1, 4)
+
+
+def test_test_sample_pair_and_flow_agree():
+  assert warp_error(make_sample()) < 1.5
+
+
+def test_mirror_twice_is_identity():
+  s = make_sample()
+  cfg = aug_cfg(mirror_prob=1.0)
+  once = aug.augment(s, np.random.default_rng(0), cfg, (H, W))
+  assert not np.array_equal(once['image'], s['image'])
+  twice = aug.augment(once, np.random.default_rng(1), cfg, (H, W))
+  assert_samples_equal(twice, s)
+
+
+def test_mirrored_flow_warps_mirrored_pair():
+  s = make_sample()
+  m = aug.augment(s, np.random.default_rng(0), aug_cfg(mirror_prob=1.0), (H, W))
+  np.testing.assert_array_equal(m['image'], s['image'][:, ::-1])
+  np.testing.assert_array_equal(m['flow'][..., 0], -s['flow'][..., 0])
+  assert warp_error(m) < 1.5
+  assert warp_error({**m, 'flow': s['flow']}) > 10     # without negating dx it does not warp
+  np.testing.assert_array_equal(m['boxes'], mask_boxes(m['masks']))
+
+
+@pytest.mark.parametrize('out_hw', [(36, 48), (72, 80)])
+def test_resized_flow_warps_resized_pair(out_hw):
+  s = make_sample()
+  r = aug.resize_sample(s, out_hw)
+  sx, sy = out_hw[1] / W, out_hw[0] / H
+  np.testing.assert_allclose(r['flow'].mean((0, 1)), s['flow'].mean((0, 1)) * [sx, sy], rtol=1e-3)
+  assert r['image'].shape == (*out_hw, 3) and r['masks'].shape == (3, *out_hw)
+  assert warp_error(r) < 3
+  assert warp_error({**r, 'flow': r['flow'] / np.float32([sx, sy])}) > 10
+  np.testing.assert_allclose(r['boxes'], s['boxes'] * np.array([sx, sy, sx, sy]), rtol=1e-6)
+  np.testing.assert_allclose(mask_boxes(r['masks']), r['boxes'], atol=1)
+
+
+def test_photometric_same_on_pair_never_on_flow():
+  s = make_sample()
+  s['pair'] = s['image'].copy()
+  out = aug.augment(s, np.random.default_rng(3), aug_cfg(photometric_prob=1.0), (H, W))
+  assert np.abs(out['image'].astype(int) - s['image']).mean() > 2
+  np.testing.assert_array_equal(out['pair'], out['image'])
+  np.testing.assert_array_equal(out['flow'], s['flow'])
+  np.testing.assert_array_equal(out['masks'], s['masks'])
+
+
+def test_expand_and_crop_keep_boxes_on_masks_and_a_centre():
+  s = make_sample()
+  cfg = aug_cfg(expand_prob=0.5, crop_prob=1.0, mirror_prob=0.5, photometric_prob=0.5)
+  changed = 0
+  for seed in range(40):
+    out = aug.augment(s, np.random.default_rng(seed), cfg, (H, W))
+    n = len(out['boxes'])
+    assert n >= 1                                         # the crop keeps a box centre
+    assert out['masks'].shape == (n, H, W) and out['flow'].shape == (H, W, 2)
+    assert all(len(out[k]) == n for k in aug.INSTANCE_KEYS)
+    assert out['masks'].any(axis=(1, 2)).all()
+    np.testing.assert_allclose(mask_boxes(out['masks']), out['boxes'], atol=1.5)
+    assert (out['boxes'] >= 0).all() and (out['boxes'][:, [0, 2]] <= W).all()
+    changed += not np.array_equal(out['image'], s['image'])
+  assert changed > 20
+
+
+def test_crop_and_mirror_keep_flow_on_the_pair():
+  s = make_sample()
+  for seed in range(20):
+    out = aug.augment(s, np.random.default_rng(seed), aug_cfg(crop_prob=1.0, mirror_prob=0.5),
+                      (H, W))
+    assert warp_error(out) < 3
+
+
+def test_crop_drops_instances_whose_centre_leaves():
+  s = make_sample()
+  seen = set()
+  for seed in range(30):
+    out = aug.augment(s, np.random.default_rng(seed), aug_cfg(crop_prob=1.0), (H, W))
+    seen.add(len(out['boxes']))
+    assert set(out['classes']) <= {1, 2, 3}
+  assert 1 in seen or 2 in seen                            # some crops lost an instance
+
+
+def test_negative_frame_crops_to_zero_instances():
+  s = make_sample(rects=())
+  outputs = [aug.augment(s, np.random.default_rng(seed), aug_cfg(crop_prob=1.0, expand_prob=0.5),
+                         (H, W)) for seed in range(10)]
+  for out in outputs:
+    assert out['boxes'].shape == (0, 4) and out['masks'].shape == (0, H, W)
+    assert out['image'].shape == (H, W, 3)
+  assert any(not np.array_equal(out['image'], s['image']) for out in outputs)
+
+
+def test_crowd_only_centres_do_not_satisfy_the_crop():
+  s = make_sample(crowd=[True, True, False])
+  for seed in range(20):
+    out = aug.augment(s, np.random.default_rng(seed), aug_cfg(crop_prob=1.0), (H, W))
+    assert (~out['crowd']).any()
+
+
+def test_small_and_empty_instances_are_dropped():
+  s = make_sample(rects=((4, 6, 24, 30), (30, 10, 32, 40), (40, 30, 50, 44)))
+  s['masks'][2] = 0
+  out = aug.augment(s, np.random.default_rng(0), aug_cfg(min_box_px=4.0), (H, W))
+  np.testing.assert_array_equal(out['classes'], [1])
+  kept = aug.augment(s, np.random.default_rng(0), aug_cfg(enabled=False, min_box_px=4.0), (H, W))
+  np.testing.assert_array_equal(kept['classes'], [1, 2, 3])
+
+
+def test_disabled_is_resize_only_and_seeded_is_deterministic():
+  s = make_sample()
+  off = aug.augment(s, np.random.default_rng(0), aug_cfg(enabled=False, mirror_prob=1.0), (24, 32))
+  assert_samples_equal(off, aug.resize_sample(s, (24, 32)))
+  cfg = aug_cfg(photometric_prob=0.5, expand_prob=0.5, crop_prob=0.5, mirror_prob=0.5)
+  a = aug.augment(s, np.random.default_rng(5), cfg, (24, 32))
+  b = aug.augment(s, np.random.default_rng(5), cfg, (24, 32))
+  assert_samples_equal(a, b)

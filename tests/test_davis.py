@@ -1,0 +1,142 @@
+"""DAVIS 2017 converter on a tiny DAVIS tree with palette PNG annotations, and its TFDS builder."""
+
+import json
+import os
+import struct
+import zlib
+
+import cv2
+import numpy as np
+import pytest
+
+from imseg_jax.data import davis
+from imseg_jax.data import format as fmt
+from imseg_jax.data import tfds_datasets
+from imseg_jax.data import validate
+
+H, W = 24, 32
+
+
+def _davis_palette() -> np.ndarray:
+  """DAVIS's (PASCAL VOC's) palette: the bits of the index spread over R, G and B."""
+  palette = np.zeros((256, 3), np.uint8)
+  for i in range(256):
+    c, r, g, b = i, 0, 0, 0
+    for shift in range(7, -1, -1):
+      r, g, b = r | (c & 1) << shift, g | (c >> 1 & 1) << shift, b | (c >> 2 & 1) << shift
+      c >>= 3
+    palette[i] = (r, g, b)
+  return palette
+
+
+def write_palette_png(path, ids: np.ndarray, palette: np.ndarray) -> None:
+  """An 8-bit palette PNG (colour type 3), as DAVIS ships; OpenCV cannot write these."""
+  def chunk(kind, data):
+    return struct.pack('>I', len(data)) + kind + data + struct.pack(
+        '>I', zlib.crc32(kind + data) & 0xffffffff)
+  h, w = ids.shape
+  rows = b''.join(b'\x00' + ids[y].astype(np.uint8).tobytes() for y in range(h))
+  data = (b'\x89PNG\r\n\x1a\n' + chunk(b'IHDR', struct.pack('>IIBBBBB', w, h, 8, 3, 0, 0, 0)) +
+          chunk(b'PLTE', palette.astype(np.uint8).tobytes()) +
+          chunk(b'IDAT', zlib.compress(rows)) + chunk(b'IEND', b''))
+  fmt.write_bytes(path, data)
+
+
+def _ids(frame: int) -> np.ndarray:
+  ids = np.zeros((H, W), np.uint8)
+  if frame == 2:
+    return ids                                    # every object out of view: a negative
+  ids[2:10, 3 + frame:13 + frame] = 1
+  ids[12:20, 20:30] = 2
+  ids[14:22, 0:8] = davis.VOID                    # 64 px: a crowd region
+  ids[0:2, 30:32] = davis.VOID                    # 4 px: a speck left as background
+  return ids
+
+
+def make_davis(root, sequences={'bear': 3, 'cows': 2, 'dog': 1}, lists=None):
+  """DAVIS/{JPEGImages,Annotations}/480p/<seq>/ and ImageSets/2017 lists."""
+  lists = lists or {'train': ['bear', 'dog'], 'val': ['cows', 'missing']}
+  for seq, n in sequences.items():
+    for frame in range(n):
+      rgb = np.full((H, W, 3), (40 * frame, 100, len(seq)), np.uint8)
+      fmt.write_image(os.path.join(root, 'JPEGImages', '480p', seq, f'{frame:05d}.jpg'), rgb)
+      write_palette_png(os.path.join(root, 'Annotations', '480p', seq, f'{frame:05d}.png'),
+                        _ids(frame), _davis_palette())
+  for split, names in lists.items():
+    fmt.write_bytes(os.path.join(root, 'ImageSets', '2017', f'{split}.txt'),
+                    ''.join(f'{n}\n' for n in names).encode())
+
+
+def test_read_index_png_maps_colours_back_to_ids(tmp_path):
+  ids = _ids(0)
+  write_palette_png(tmp_path / 'a.png', ids, _davis_palette())
+  assert cv2.imread(str(tmp_path / 'a.png'), cv2.IMREAD_UNCHANGED).ndim == 3  # OpenCV: colours
+  np.testing.assert_array_equal(davis.read_index_png(tmp_path / 'a.png'), ids)
+  cv2.imwrite(str(tmp_path / 'grey.png'), ids)
+  np.testing.assert_array_equal(davis.read_index_png(tmp_path / 'grey.png'), ids)
+  palette = _davis_palette()
+  palette[7] = palette[1]                         # id 1's colour listed twice
+  write_palette_png(tmp_path / 'b.png', ids, palette)
+  with pytest.raises(fmt.DataError, match='palette indices'):
+    davis.read_index_png(tmp_path / 'b.png')
+
+
+@pytest.fixture(scope='module')
+def converted(tmp_path_factory):
+  src = tmp_path_factory.mktemp('davis_src')
+  make_davis(os.path.join(src, 'DAVIS'))
+  dst = str(tmp_path_factory.mktemp('davis_canonical'))
+  assert davis.main([str(src), dst]) == 0
+  with open(os.path.join(dst, 'conversion_report.json')) as f:
+    report = json.load(f)
+  return dst, report, {s: fmt.load_split(dst, s) for s in davis.SPLITS}
+
+
+def test_converted_root(converted):
+  dst, report, splits = converted
+  assert validate.validate_root(dst).errors == []
+  train, val = splits['train'], splits['val']
+  assert train.categories == [{'id': 1, 'name': 'object'}]
+  assert {im['sequence'] for im in train.images} == {'bear'}
+  assert {im['sequence'] for im in val.images} == {'cows'}
+  reasons = [s['reason'] for s in report['skipped_frames']]
+  assert any('missing: no frames' in r for r in reasons)
+  assert any('single-frame sequence' in r for r in reasons)
+
+  by_frame = {im['frame_index']: im for im in train.images}
+  assert [by_frame[i]['pair_frame_index'] for i in range(3)] == [1, 0, 1]
+  frame = fmt.read_frame(dst, by_frame[1])
+  assert abs(int(frame['pair'][0, 0, 0]) - 0) <= 3 and abs(int(frame['image'][0, 0, 0]) - 40) <= 3
+
+  anns = train.anns_by_image[by_frame[1]['id']]
+  objects = {a['instance_id']: a for a in anns if not a['iscrowd']}
+  crowds = [a for a in anns if a['iscrowd']]
+  assert sorted(objects) == [1, 2] and len(crowds) == 1
+  assert all(a['moving'] == 1 and a['category_id'] == 1 for a in anns)
+  np.testing.assert_allclose(objects[1]['bbox'], [4, 2, 10, 8])
+  np.testing.assert_array_equal(fmt.decode_segmentation(objects[2]['segmentation'], H, W),
+                                _ids(1) == 2)
+  np.testing.assert_allclose(crowds[0]['bbox'], [0, 14, 8, 8])
+  assert train.anns_by_image[by_frame[2]['id']] == []            # negative frame kept
+  assert report['counts']['train']['negative_frames'] == 1
+
+
+def test_duplicate_sequence_in_lists_is_an_error(tmp_path):
+  make_davis(tmp_path, {'bear': 2}, {'train': ['bear'], 'val': ['bear']})
+  with pytest.raises(fmt.DataError, match='also in the train list'):
+    davis.convert(tmp_path, tmp_path / 'out', progress=False)
+
+
+def test_tfds_builder_from_manual_dir(tmp_path):
+  data_dir = tmp_path / 'tfds'
+  with pytest.raises(fmt.DataError, match='DAVIS-2017-trainval-480p.zip'):
+    tfds_datasets.build_davis2017_motion(data_dir)
+  make_davis(data_dir / 'downloads' / 'manual' / 'DAVIS')
+  builder = tfds_datasets.build_davis2017_motion(data_dir)
+  train = builder.as_data_source('train')
+  assert len(train) == 3
+  record = train[1]
+  assert list(record['objects']['moving']) == [1, 1, 1]
+  assert list(record['objects']['crowd']) == [False, False, True]
+  assert os.path.isfile(data_dir / 'downloads' / 'extracted' / 'davis2017_motion_canonical' /
+                        'annotations' / 'val.json')
