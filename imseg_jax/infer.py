@@ -17,12 +17,14 @@ mapping back to a frame's original size live here; `evaluate.py` and the noteboo
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
 
 import cv2
 import jax
+import ml_collections
 import numpy as np
 from pycocotools import mask as mask_util
 
@@ -54,9 +56,20 @@ def make_predict_fn(model, cfg):
   Outputs: `prototypes` [B, Hp, Wp, K] and, per head in `cfg.model.heads`, the detections of
   `postprocess.detect` (`boxes` [B, D, 4] normalised corner, `scores`, `classes`, `coeffs`,
   `valid`) with `masks` bool [B, D, H, W]: its soft masks resized to the input resolution and
-  thresholded at `eval.mask_threshold`. Shapes are fixed, so it compiles once per batch size.
+  thresholded at `eval.mask_threshold`. Shapes are fixed, so it compiles once per batch size;
+  the function is cached per (model, input size, model and eval config), so periodic validation
+  and repeated predictors reuse its compilation.
   """
-  height, width = int(cfg.data.height), int(cfg.data.width)
+  key = json.dumps({'height': int(cfg.data.height), 'width': int(cfg.data.width),
+                    'model': cfg.model.to_dict(), 'eval': cfg.eval.to_dict()}, sort_keys=True,
+                   default=list)
+  return _cached_predict_fn(model, key)
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_predict_fn(model, key: str):
+  cfg = ml_collections.ConfigDict(json.loads(key))
+  height, width = cfg.height, cfg.width
   anchors = anchors_lib.make_anchors(cfg.model, height, width)
   heads = tuple(cfg.model.heads)
   eval_cfg = cfg.eval

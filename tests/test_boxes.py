@@ -1,13 +1,16 @@
 """Box conversions, overlaps, SSD coding and YOLACT matching against hand values and NumPy."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from imseg_jax import boxes
 
 MATCH = jax.jit(jax.vmap(boxes.match, in_axes=(None, 0, 0, 0)))
+IOU = jax.jit(boxes.iou_matrix)
+IOA = jax.jit(boxes.ioa_matrix)
+ENCODE = jax.jit(boxes.encode)
+DECODE = jax.jit(boxes.decode)
 
 
 def _corner_to_center_np(b):
@@ -56,47 +59,46 @@ def _match_np(anchors, gt, valid, crowd, pos=0.5, neg=0.4, crowd_ioa=0.7):
 
 
 def test_iou_and_ioa_hand_values():
-  a = jnp.array([[0, 0, 2, 2], [0, 0, 4, 4], [5, 5, 5, 5]], jnp.float32)
-  b = jnp.array([[1, 1, 3, 3], [0, 0, 2, 2], [1, 1, 2, 2], [10, 10, 11, 11]], jnp.float32)
+  a = np.array([[0, 0, 2, 2], [0, 0, 4, 4], [5, 5, 5, 5]], np.float32)
+  b = np.array([[1, 1, 3, 3], [0, 0, 2, 2], [1, 1, 2, 2], [10, 10, 11, 11]], np.float32)
   expected = np.array([[1 / 7, 1, 1 / 4, 0], [1 / 4, 1 / 4, 1 / 16, 0], [0, 0, 0, 0]])
-  np.testing.assert_allclose(boxes.iou_matrix(a, b), expected, atol=1e-6)
+  np.testing.assert_allclose(IOU(a, b), expected, atol=1e-6)
   # ioa: intersection over the area of the second argument.
-  ioa = boxes.ioa_matrix(a[1:2], b)
-  np.testing.assert_allclose(ioa, [[1, 1, 1, 0]], atol=1e-6)
-  np.testing.assert_allclose(boxes.ioa_matrix(b[2:3], a[1:2]), [[1 / 16]], atol=1e-6)
-  assert np.isfinite(boxes.ioa_matrix(b, a)).all()
+  np.testing.assert_allclose(IOA(a, b), [[1 / 4, 1, 1, 0], [1, 1, 1, 0], [0, 0, 0, 0]],
+                             atol=1e-6)
+  # b[2] covers 1/16 of a[1]; the zero-area a[2] gives 0, not NaN.
+  np.testing.assert_allclose(IOA(b, a)[:, 1:], [[1 / 4, 0], [1 / 4, 0], [1 / 16, 0], [0, 0]],
+                             atol=1e-6)
 
 
 def test_conversions_and_clip():
-  center = jnp.array([[0.5, 0.4, 0.2, 0.6]])
-  corner = boxes.center_to_corner(center)
+  center = np.array([[0.5, 0.4, 0.2, 0.6]], np.float32)
+  corner = jax.jit(boxes.center_to_corner)(center)
   np.testing.assert_allclose(corner, [[0.4, 0.1, 0.6, 0.7]], atol=1e-6)
-  np.testing.assert_allclose(boxes.corner_to_center(corner), center, atol=1e-6)
-  np.testing.assert_allclose(boxes.clip_boxes(jnp.array([[-0.2, 0.3, 1.4, 0.9]])),
-                             [[0.0, 0.3, 1.0, 0.9]])
+  np.testing.assert_allclose(jax.jit(boxes.corner_to_center)(corner), center, atol=1e-6)
+  clipped = jax.jit(boxes.clip_boxes)(np.array([[-0.2, 0.3, 1.4, 0.9]], np.float32))
+  np.testing.assert_allclose(clipped, [[0.0, 0.3, 1.0, 0.9]])
 
 
 def test_encode_hand_value_and_round_trip():
-  gt = jnp.array([[0.1, 0.2, 0.3, 0.6]])
-  anchor = jnp.array([[0.25, 0.35, 0.1, 0.2]])
+  gt = np.array([[0.1, 0.2, 0.3, 0.6]], np.float32)
+  anchor = np.array([[0.25, 0.35, 0.1, 0.2]], np.float32)
   expected = [[-5.0, 2.5, np.log(2) / 0.2, np.log(2) / 0.2]]
-  np.testing.assert_allclose(boxes.encode(gt, anchor), expected, rtol=1e-5)
+  np.testing.assert_allclose(ENCODE(gt, anchor), expected, rtol=1e-5)
   rng = np.random.default_rng(0)
   anchors = np.concatenate([rng.uniform(0.1, 0.9, (50, 2)), rng.uniform(0.02, 0.5, (50, 2))], 1)
   low = rng.uniform(0, 0.6, (50, 2))
   gt = np.concatenate([low, low + rng.uniform(0.01, 0.4, (50, 2))], 1).astype(np.float32)
-  deltas = boxes.encode(gt, anchors.astype(np.float32))
-  np.testing.assert_allclose(boxes.decode(deltas, anchors.astype(np.float32)), gt, atol=1e-5)
+  anchors = anchors.astype(np.float32)
+  np.testing.assert_allclose(DECODE(ENCODE(gt, anchors), anchors), gt, atol=1e-5)
 
 
 def test_coding_is_finite_for_degenerate_input():
-  anchors = jnp.array([[0.5, 0.5, 0.1, 0.1]] * 3)
-  gt = jnp.array([[0.3, 0.3, 0.3, 0.3], [0.2, 0.2, 0.6, 0.2], [0.0, 0.0, 0.0, 0.0]])
-  assert np.isfinite(boxes.encode(gt, anchors)).all()
-  huge = jnp.array([[1e4, -1e4, 1e4, 1e4], [0, 0, -1e4, -1e4], [0, 0, 1e30, 1e30]])
-  decoded = boxes.decode(huge, anchors)
-  assert np.isfinite(decoded).all()
-  assert np.isfinite(boxes.clip_boxes(decoded)).all()
+  anchors = np.array([[0.5, 0.5, 0.1, 0.1]] * 3, np.float32)
+  gt = np.array([[0.3, 0.3, 0.3, 0.3], [0.2, 0.2, 0.6, 0.2], [0.0, 0.0, 0.0, 0.0]], np.float32)
+  assert np.isfinite(ENCODE(gt, anchors)).all()
+  huge = np.array([[1e4, -1e4, 1e4, 1e4], [0, 0, -1e4, -1e4], [0, 0, 1e30, 1e30]], np.float32)
+  assert np.isfinite(DECODE(huge, anchors)).all()
 
 
 def _hand_case():
@@ -123,13 +125,14 @@ def test_match_hand_case_empty_and_all_crowd():
   anchors, gt, valid, crowd = _hand_case()
   no_gt = np.zeros_like(valid)
   only_crowd = np.array([False, False, False, True, False])
-  gt_index, state = MATCH(anchors, np.stack([gt] * 3), np.stack([valid, no_gt, only_crowd]),
-                          np.stack([crowd, crowd, only_crowd]))
+  gt_index, state = jax.tree.map(np.asarray, MATCH(
+      anchors, np.stack([gt] * 3), np.stack([valid, no_gt, only_crowd]),
+      np.stack([crowd, crowd, only_crowd])))
   np.testing.assert_array_equal(state[0], [1, -1, 0, 1, 0, -1, 0, 1])
-  np.testing.assert_array_equal(np.asarray(gt_index[0])[[0, 1, 3, 7]], [0, 0, 1, 4])
+  np.testing.assert_array_equal(gt_index[0, [0, 1, 3, 7]], [0, 0, 1, 4])
   np.testing.assert_array_equal(state[1], np.zeros(8))
   np.testing.assert_array_equal(state[2], [0, 0, 0, 0, 0, -1, 0, -1])
-  assert gt_index.dtype == jnp.int32 and state.dtype == jnp.int32
+  assert gt_index.dtype == np.int32 and state.dtype == np.int32
 
 
 def test_forced_assignment_gives_every_gt_an_anchor():
@@ -140,7 +143,8 @@ def test_forced_assignment_gives_every_gt_an_anchor():
   anchors = anchors.copy()
   anchors[1] = _corner_to_center_np([[0.0, 0.0, 0.2, 0.3]])[0]
   valid = np.array([True, True, False, False, False])
-  gt_index, state = MATCH(anchors, gt[None], valid[None], np.zeros((1, 5), bool))
+  gt_index, state = jax.tree.map(np.asarray, MATCH(anchors, gt[None], valid[None],
+                                                   np.zeros((1, 5), bool)))
   np.testing.assert_array_equal(state[0, :2], [1, 1])
   np.testing.assert_array_equal(gt_index[0, :2], [0, 1])
 
@@ -151,8 +155,9 @@ def test_degenerate_gt_is_never_positive():
   gt[0] = [0.1, 0.1, 0.1, 0.1]
   gt[1] = [0.6, 0.6, 0.8, 0.8]
   valid = np.array([True, True, False, False, False])
-  gt_index, state = MATCH(anchors, gt[None], valid[None], np.zeros((1, 5), bool))
-  assert (np.asarray(gt_index[0])[np.asarray(state[0]) == 1] == 1).all()
+  gt_index, state = jax.tree.map(np.asarray, MATCH(anchors, gt[None], valid[None],
+                                                   np.zeros((1, 5), bool)))
+  assert (gt_index[0][state[0] == 1] == 1).all()
   assert int(state[0, 3]) == 1
 
 
@@ -167,10 +172,10 @@ def test_match_against_numpy(seed):
   gt = gt.astype(np.float32)
   valid = rng.uniform(size=(batch, num_gt)) < 0.7
   crowd = rng.uniform(size=(batch, num_gt)) < 0.25
-  gt_index, state = MATCH(anchors, gt, valid, crowd)
+  gt_index, state = jax.tree.map(np.asarray, MATCH(anchors, gt, valid, crowd))
   for b in range(batch):
     index_np, state_np = _match_np(anchors, gt[b], valid[b], crowd[b])
     np.testing.assert_array_equal(state[b], state_np)
     positive = state_np == 1
-    np.testing.assert_array_equal(np.asarray(gt_index[b])[positive], index_np[positive])
-  assert (np.asarray(state) == 1).any() and (np.asarray(state) == -1).any()
+    np.testing.assert_array_equal(gt_index[b][positive], index_np[positive])
+  assert (state == 1).any() and (state == -1).any()

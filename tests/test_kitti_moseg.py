@@ -1,4 +1,4 @@
-"""KITTI InstanceMotSeg converter on a tiny release in the distributed layout (40x124 "2x" frames)."""
+"""KITTI InstanceMotSeg converter on a tiny release in the distributed layout (40x124 "2x")."""
 
 import json
 import os

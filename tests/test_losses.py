@@ -3,7 +3,6 @@
 import functools
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -43,6 +42,13 @@ BOX = jax.jit(functools.partial(losses.box_loss, loss_cfg=CFG))
 MASK = jax.jit(functools.partial(losses.mask_loss, loss_cfg=_loss_cfg(max_masks=4)))
 SEGM = jax.jit(functools.partial(losses.segm_loss, loss_cfg=CFG))
 MATCH = jax.jit(functools.partial(losses.match_batch, ANCHORS, loss_cfg=CFG))
+TARGETS = jax.jit(losses.task_targets, static_argnums=1)
+HARD_NEGATIVES = jax.jit(losses.hard_negatives)
+DOWNSAMPLE = jax.jit(losses._downsample_masks, static_argnums=1)
+
+
+def _numpy(tree):
+  return jax.tree.map(np.asarray, tree)
 
 
 # ---------------------------------------------------------------- NumPy references (slow, obvious)
@@ -135,17 +141,21 @@ def _box_masks(boxes, size):
   return (inside_y[..., :, None] & inside_x[..., None, :]).astype(np.uint8)
 
 
-def _head_out(seed, num_classes=1):
+def _head_out(seed):
   rng = np.random.default_rng(seed)
   head_out = {
       'box_deltas': rng.normal(0, 0.5, (B, A, 4)),
-      'class_logits': rng.normal(0, 1.0, (B, A, num_classes + 1)),
+      'class_logits': rng.normal(0, 1.0, (B, A, 2)),
       'mask_coeffs': np.tanh(rng.normal(0, 1.0, (B, A, K))),
-      'segm_logits': rng.normal(0, 1.0, (B, H3, H3, num_classes)),
+      'segm_logits': rng.normal(0, 1.0, (B, H3, H3, 1)),
   }
   prototypes = np.maximum(rng.normal(0, 1.0, (B, HP, HP, K)), 0)
-  return ({k: jnp.asarray(v, jnp.float32) for k, v in head_out.items()},
-          jnp.asarray(prototypes, jnp.float32))
+  return {k: v.astype(np.float32) for k, v in head_out.items()}, prototypes.astype(np.float32)
+
+
+def _run(loss_and_grad, head_out, protos, targets):
+  """(loss, terms), grads of a jitted head loss, as NumPy."""
+  return _numpy(loss_and_grad(head_out, protos, targets, jax.random.key(0)))
 
 
 def _batch(kind):
@@ -173,25 +183,25 @@ def test_task_targets_motion_and_semantic():
   batch = {'boxes': np.zeros((1, 4, 4), np.float32), 'classes': np.array([[2, 3, 1, 0]]),
            'moving': np.array([[1, 0, 1, 0]]), 'crowd': np.array([[False, False, True, False]]),
            'masks': np.zeros((1, 4, 2, 2), np.uint8), 'valid': np.array([[True, True, True, False]])}
-  motion = losses.task_targets(batch, 'motion')
+  motion = _numpy(TARGETS(batch, 'motion'))
   np.testing.assert_array_equal(motion['labels'], [[1, 0, 1, 0]])
   np.testing.assert_array_equal(motion['valid'], [[True, False, True, False]])
   np.testing.assert_array_equal(motion['crowd'], [[False, False, True, False]])
-  semantic = losses.task_targets(batch, 'semantic')
+  semantic = _numpy(TARGETS(batch, 'semantic'))
   np.testing.assert_array_equal(semantic['labels'], [[2, 3, 1, 0]])
   np.testing.assert_array_equal(semantic['valid'], [[True, True, True, False]])
-  assert semantic['labels'].dtype == jnp.int32 and motion['masks'].shape == (1, 4, 2, 2)
+  assert semantic['labels'].dtype == np.int32 and motion['masks'].shape == (1, 4, 2, 2)
   with pytest.raises(ValueError, match='losses.py'):
     losses.task_targets(batch, 'depth')
 
 
 def test_hard_negatives_skips_non_candidates():
-  scores = jnp.array([0.1, 0.5, 0.9, 0.7, 0.3])
-  candidates = jnp.array([True, True, False, True, True])
-  np.testing.assert_array_equal(losses.hard_negatives(scores, candidates, 2),
+  scores = np.array([0.1, 0.5, 0.9, 0.7, 0.3], np.float32)
+  candidates = np.array([True, True, False, True, True])
+  np.testing.assert_array_equal(HARD_NEGATIVES(scores, candidates, 2),
                                 [False, True, False, True, False])
-  assert not losses.hard_negatives(scores, candidates, 0).any()
-  assert int(losses.hard_negatives(scores, candidates, 10).sum()) == 4
+  assert not HARD_NEGATIVES(scores, candidates, 0).any()
+  assert int(HARD_NEGATIVES(scores, candidates, 10).sum()) == 4
 
 
 def test_ohem_picks_the_hardest_negatives():
@@ -200,7 +210,7 @@ def test_ohem_picks_the_hardest_negatives():
   fg = np.array([0.0, -3.0, 1.0, 3.0, -1.0, 2.0, 9.0, 0.5])
   state = np.array([[1, 0, 0, 0, 0, 0, -1, 0]])
   logits = np.stack([np.zeros_like(fg), fg], -1)[None]
-  total, stats = CONF(jnp.asarray(logits, jnp.float32), jnp.ones((1, 8), jnp.int32), state)
+  total, stats = CONF(logits.astype(np.float32), np.ones((1, 8), np.int32), state)
   log_p = _log_softmax_np(logits[0])
   expected = -log_p[0, 1] - log_p[3, 0] - log_p[5, 0] - log_p[2, 0]
   np.testing.assert_allclose(total, expected, rtol=1e-5)
@@ -245,7 +255,7 @@ def _mask_inputs(seed):
 
 def test_downsampling_reference_matches_resize():
   masks = _mask_inputs(3)[2][0]
-  ours = losses._downsample_masks(jnp.asarray(masks), (8, 8))
+  ours = DOWNSAMPLE(masks, (8, 8))
   np.testing.assert_array_equal(ours, [_downsample2_np(m) for m in masks])
 
 
@@ -285,28 +295,27 @@ def test_segm_loss_against_numpy():
 
 
 def _finite(tree):
-  return all(bool(jnp.isfinite(x).all()) for x in jax.tree.leaves(tree))
+  return all(np.isfinite(x).all() for x in jax.tree.leaves(tree))
 
 
 def test_head_loss_normalisation_and_terms():
   head_out, protos = _head_out(0)
-  targets = losses.task_targets(_batch('mixed'), 'motion')
-  (loss, terms), grads = HEAD_LOSS(head_out, protos, targets, jax.random.key(0))
-  gt_index, state = MATCH(targets)
-  state = np.asarray(state)
+  targets = _numpy(TARGETS(_batch('mixed'), 'motion'))
+  (loss, terms), grads = _run(HEAD_LOSS, head_out, protos, targets)
+  gt_index, state = _numpy(MATCH(targets))
   num_pos = int((state == 1).sum())
   assert num_pos > 0 and float(terms['num_pos']) == num_pos
   assert (state[1:] != 1).all() and float(terms['num_neg_frames']) == 2
   assert (state[2] == -1).any()                   # the crowd neutralises anchors
   labels = np.where(state == 1, 1, 0)
-  matched = np.take_along_axis(np.asarray(targets['boxes']), np.asarray(gt_index)[..., None], 1)
-  conf_np = _conf_np(np.asarray(head_out['class_logits']), labels, state, 3) / num_pos
+  matched = np.take_along_axis(targets['boxes'], gt_index[..., None], 1)
+  conf_np = _conf_np(head_out['class_logits'], labels, state, 3) / num_pos
   np.testing.assert_allclose(terms['conf'], conf_np, rtol=1e-5)
   np.testing.assert_allclose(
       terms['box'], BOX(head_out['box_deltas'], matched, ANCHORS, state) / num_pos, rtol=1e-5)
-  valid = np.asarray(targets['valid'] & ~targets['crowd'])
-  segm_np = _segm_np(np.asarray(head_out['segm_logits']), np.asarray(targets['masks']),
-                     np.asarray(targets['labels']), valid) / B
+  valid = targets['valid'] & ~targets['crowd']
+  segm_np = _segm_np(head_out['segm_logits'], targets['masks'],
+                     targets['labels'], valid) / B
   np.testing.assert_allclose(terms['segm'], segm_np, rtol=1e-5)
   total = sum(float(terms[k]) for k in ('conf', 'box', 'mask', 'segm', 'fp'))
   np.testing.assert_allclose(loss, total, rtol=1e-6)
@@ -329,53 +338,53 @@ def _fp_raw_np(class_logits, state, num_negatives=16):
 @pytest.mark.parametrize('negative_fg_logit', [-4.0, 8.0])
 def test_fp_share_is_capped(negative_fg_logit):
   head_out, protos = _head_out(1)
-  logits = np.asarray(head_out['class_logits']).copy()
+  logits = head_out['class_logits'].copy()
   logits[1:, :, 1] = negative_fg_logit            # negative frames: confident background / not
   logits[1:, :, 0] = 0.0
-  head_out['class_logits'] = jnp.asarray(logits)
-  targets = losses.task_targets(_batch('mixed'), 'motion')
-  (_, terms), grads = HEAD_LOSS(head_out, protos, targets, jax.random.key(0))
-  state = np.asarray(MATCH(targets)[1])
+  head_out['class_logits'] = logits
+  targets = _numpy(TARGETS(_batch('mixed'), 'motion'))
+  (_, terms), grads = _run(HEAD_LOSS, head_out, protos, targets)
+  state = _numpy(MATCH(targets))[1]
   fp_raw = _fp_raw_np(logits, state)
   cap = 0.5 * float(terms['conf'])
   np.testing.assert_allclose(terms['fp'], min(fp_raw, cap), rtol=1e-5)
   assert (fp_raw > cap) == (negative_fg_logit > 0)
   # The gradient still lowers the foreground logits of the negative frame's kept anchors.
-  fg_grad = np.asarray(grads[0]['class_logits'])[1, :, 1]
+  fg_grad = grads[0]['class_logits'][1, :, 1]
   assert (fg_grad >= 0).all() and (fg_grad > 0).sum() == 16
 
 
 def test_negative_only_batch():
   head_out, protos = _head_out(2)
-  targets = losses.task_targets(_batch('negative'), 'motion')
-  (loss, terms), grads = HEAD_LOSS(head_out, protos, targets, jax.random.key(0))
-  state = np.asarray(MATCH(targets)[1])
+  targets = _numpy(TARGETS(_batch('negative'), 'motion'))
+  (loss, terms), grads = _run(HEAD_LOSS, head_out, protos, targets)
+  state = _numpy(MATCH(targets))[1]
   assert (state == 0).all()
-  segm_np = _segm_np(np.asarray(head_out['segm_logits']), np.asarray(targets['masks']),
-                     np.asarray(targets['labels']), np.asarray(targets['valid'])) / B
-  fp_np = _fp_raw_np(np.asarray(head_out['class_logits']), state)
+  segm_np = _segm_np(head_out['segm_logits'], targets['masks'],
+                     targets['labels'], targets['valid']) / B
+  fp_np = _fp_raw_np(head_out['class_logits'], state)
   np.testing.assert_allclose(terms['fp'], fp_np, rtol=1e-5)
   np.testing.assert_allclose(loss, fp_np + segm_np, rtol=1e-5)
   for key in ('conf', 'box', 'mask', 'num_pos'):
     assert float(terms[key]) == 0.0
   assert float(terms['num_neg_frames']) == B
-  assert _finite((loss, grads)) and float(jnp.abs(grads[0]['class_logits']).sum()) > 0
+  assert _finite((loss, grads)) and np.abs(grads[0]['class_logits']).sum() > 0
 
-  (loss_off, terms_off), grads_off = HEAD_LOSS_OFF(head_out, protos, targets, jax.random.key(0))
+  (loss_off, terms_off), grads_off = _run(HEAD_LOSS_OFF, head_out, protos, targets)
   assert float(loss_off) == 0.0 and float(terms_off['fp']) == 0.0
-  assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grads_off))
+  assert all(np.abs(g).max() == 0.0 for g in jax.tree.leaves(grads_off))
 
 
 def test_fp_off_keeps_negative_frames_out():
   head_out, protos = _head_out(3)
-  targets = losses.task_targets(_batch('mixed'), 'motion')
-  (loss, terms), grads = HEAD_LOSS_OFF(head_out, protos, targets, jax.random.key(0))
+  targets = _numpy(TARGETS(_batch('mixed'), 'motion'))
+  (loss, terms), grads = _run(HEAD_LOSS_OFF, head_out, protos, targets)
   assert float(terms['fp']) == 0.0 and _finite((loss, grads))
-  segm_np = _segm_np(np.asarray(head_out['segm_logits'])[:1], np.asarray(targets['masks'])[:1],
-                     np.asarray(targets['labels'])[:1], np.asarray(targets['valid'])[:1]) / B
+  segm_np = _segm_np(head_out['segm_logits'][:1], targets['masks'][:1],
+                     targets['labels'][:1], targets['valid'][:1]) / B
   np.testing.assert_allclose(terms['segm'], segm_np, rtol=1e-5)
   for key in grads[0]:
-    assert float(jnp.abs(grads[0][key][1:]).max()) == 0.0, key
+    assert np.abs(grads[0][key][1:]).max() == 0.0, key
 
 
 def test_sgd_on_negative_frames_lowers_foreground_scores():
@@ -385,7 +394,7 @@ def test_sgd_on_negative_frames_lowers_foreground_scores():
   features = rng.normal(0, 1, (B, A, 6))
   weights = rng.normal(0, 0.5, (6, 2))
   head_out, protos = _head_out(4)
-  targets = losses.task_targets(_batch('negative'), 'motion')
+  targets = _numpy(TARGETS(_batch('negative'), 'motion'))
 
   def max_fg_score(w):
     logits = features @ w
@@ -393,7 +402,7 @@ def test_sgd_on_negative_frames_lowers_foreground_scores():
 
   start = max_fg_score(weights)
   for _ in range(5):
-    head_out['class_logits'] = jnp.asarray(features @ weights, jnp.float32)
-    _, grads = HEAD_LOSS(head_out, protos, targets, jax.random.key(0))
-    weights = weights - 0.5 * np.einsum('baf,bac->fc', features, np.asarray(grads[0]['class_logits']))
+    head_out['class_logits'] = (features @ weights).astype(np.float32)
+    _, grads = _run(HEAD_LOSS, head_out, protos, targets)
+    weights = weights - 0.5 * np.einsum('baf,bac->fc', features, grads[0]['class_logits'])
   assert max_fg_score(weights) < start - 0.05

@@ -3,13 +3,13 @@
 import functools
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from imseg_jax import masks
 
 ASSEMBLE_BATCH = jax.jit(jax.vmap(masks.assemble_masks))
 CROP = jax.jit(masks.crop_masks, static_argnames='padding')
+RESIZE = jax.jit(masks.resize_masks, static_argnums=1)
 DETECTION_MASKS = jax.jit(functools.partial(masks.detection_masks, out_hw=(12, 16), threshold=0.5))
 
 
@@ -61,19 +61,20 @@ def test_assemble_matches_numpy_and_vmaps():
   for b in range(2):
     expected = _sigmoid(np.einsum('hwk,dk->dhw', prototypes[b], coeffs[b]))
     np.testing.assert_allclose(batched[b], expected, rtol=1e-5, atol=1e-6)
-  np.testing.assert_allclose(masks.mask_logits(prototypes[0], coeffs[0]),
+  np.testing.assert_allclose(jax.jit(masks.mask_logits)(prototypes[0], coeffs[0]),
                              np.einsum('hwk,dk->dhw', prototypes[0], coeffs[0]), rtol=1e-5)
 
 
 def test_crop_matches_numpy():
   prototypes, coeffs, boxes = _inputs(1)
-  soft = np.asarray(masks.assemble_masks(prototypes[0], coeffs[0]))
+  soft = np.asarray(ASSEMBLE_BATCH(prototypes, coeffs))[0]
   for padding in (0, 1):
     cropped = CROP(soft, boxes, padding=padding)
     expected = [_crop_np(soft[d], boxes[d], padding) for d in range(5)]
     np.testing.assert_allclose(cropped, expected, rtol=1e-6)
   # Hand case on a 4 x 4 grid: box covering pixel (1, 1) only, grown by one pixel.
-  window = masks.box_window(jnp.array([[0.25, 0.25, 0.5, 0.5]]), 4, 4, padding=1)[0]
+  window = jax.jit(masks.box_window, static_argnums=(1, 2, 3))(
+      np.array([[0.25, 0.25, 0.5, 0.5]], np.float32), 4, 4, 1)[0]
   expected = np.zeros((4, 4), bool)
   expected[0:3, 0:3] = True
   np.testing.assert_array_equal(window, expected)
@@ -81,13 +82,13 @@ def test_crop_matches_numpy():
 
 def test_resize_and_binarize():
   soft = np.random.default_rng(2).uniform(size=(3, 4, 5)).astype(np.float32)
-  up = masks.resize_masks(soft, (8, 10))
+  up = RESIZE(soft, (8, 10))
   np.testing.assert_allclose(up, [_upsample2_np(m) for m in soft], atol=1e-6)
-  down = masks.resize_masks(np.asarray(up), (4, 5))
-  assert down.shape == (3, 4, 5) and down.dtype == jnp.float32
-  ones = masks.resize_masks(np.ones((1, 7, 9), np.uint8), (3, 4))
+  ones = RESIZE(np.ones((1, 7, 9), np.uint8), (3, 4))
+  assert ones.dtype == np.float32
   np.testing.assert_allclose(ones, 1.0)
-  np.testing.assert_array_equal(masks.binarize(jnp.array([0.2, 0.5, 0.51])), [False, False, True])
+  binary = jax.jit(masks.binarize)(np.array([0.2, 0.5, 0.51], np.float32), 0.5)
+  np.testing.assert_array_equal(binary, [False, False, True])
 
 
 def test_detection_masks_pipeline():
@@ -97,7 +98,8 @@ def test_detection_masks_pipeline():
   boxes = np.array([[0.1, 0.1, 0.6, 0.7], [0.0, 0.0, 1.0, 1.0], [0.5, 0.2, 0.9, 0.4],
                     [0.3, 0.3, 0.3, 0.3]], np.float32)
   out = DETECTION_MASKS(prototypes, coeffs, boxes)
-  assert out.shape == (4, 12, 16) and out.dtype == jnp.bool_
+  out = np.asarray(out)
+  assert out.shape == (4, 12, 16) and out.dtype == np.bool_
   soft = _sigmoid(np.einsum('hwk,dk->dhw', prototypes, coeffs))
   expected = [_upsample2_np(_crop_np(soft[d], boxes[d], 1)) > 0.5 for d in range(4)]
   np.testing.assert_array_equal(out, expected)

@@ -156,15 +156,16 @@ def test_eval_keeps_order_pads_the_last_batch_and_does_not_augment(root):
 def test_shards_split_the_data_evenly(root):
   ids, lengths = [], []
   for shard in range(2):
-    for split_train in (False, True):
-      loader = pipeline.make_loader(root, 'train', data_cfg(), 'rgb', 2, train=split_train,
+    for train in (False, True):
+      loader = pipeline.make_loader(root, 'train', data_cfg(), 'rgb', 2, train=train,
                                     seed=0, shard_index=shard, shard_count=2, num_epochs=1)
       got = np.concatenate([b['image_id'] for b in loader])
-      if not split_train:
-        ids.append(got)
+      ids.append(got)
       lengths.append(len(got))
-  assert lengths == [4, 2, 4, 2]          # eval pads 7 to 2 x 4; train drops the odd frame
-  assert sorted(i for i in np.concatenate(ids) if i >= 0) == list(range(100, 100 + NUM_FRAMES))
+  assert lengths == [4, 4, 4, 4]          # eval pads 7 to 2 x 4; train wraps one frame
+  all_ids = list(range(100, 100 + NUM_FRAMES))
+  assert sorted(i for i in np.concatenate(ids[0::2]) if i >= 0) == all_ids
+  assert set(np.concatenate(ids[1::2])) == set(all_ids)
 
 
 def test_tfds_round_trip_matches_the_canonical_source(root, tfds_dir):
@@ -205,3 +206,22 @@ def test_normalize_round_trip():
   x = pipeline.normalize_image(rgb)
   assert x.dtype == np.float32 and abs(float(x.mean())) < 1.0
   np.testing.assert_array_equal(pipeline.denormalize_image(x), rgb)
+
+
+def test_worker_processes_give_the_same_batches_and_a_json_state(root):
+  make = lambda workers: pipeline.make_loader(root, 'train', data_cfg(num_workers=workers),
+                                              'rgb_of', 2, train=True, seed=0, shard_index=0,
+                                              shard_count=1)
+  it = iter(make(1))
+  try:
+    for a, b in zip(batches(make(0), 3), [next(it) for _ in range(3)]):
+      assert_batches_equal(a, b)
+    state = json.loads(json.dumps(it.get_state()))
+  finally:
+    it.close()
+  resumed = iter(make(1))
+  try:
+    resumed.set_state(state)
+    assert_batches_equal(next(resumed), batches(make(0), 4)[3])
+  finally:
+    resumed.close()

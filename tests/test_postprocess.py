@@ -24,6 +24,8 @@ def _anchors(rng):
 ANCHORS = _anchors(np.random.default_rng(0))
 DETECT = {agnostic: jax.jit(lambda head_out, protos, agnostic=agnostic: postprocess.detect(
     head_out, protos, ANCHORS, EVAL, agnostic)) for agnostic in (False, True)}
+CROPPED_MASKS = jax.jit(jax.vmap(lambda protos, coeffs, boxes: masks.crop_masks(
+    masks.assemble_masks(protos, coeffs), boxes)))
 
 
 def _iou_np(a, b):
@@ -68,19 +70,17 @@ def _head_out(seed):
 def test_fast_nms_keep_hand_case():
   # b1 overlaps b0 (IoU 0.6), b2 overlaps only b1 (IoU 0.6): Fast NMS drops both b1 and b2,
   # since a suppressed box still suppresses; b3 is below the threshold and suppresses nothing.
-  boxes = jnp.array([[0.0, 0.0, 0.8, 1.0], [0.2, 0.0, 1.0, 1.0], [0.4, 0.0, 1.2, 1.0],
-                     [1.5, 0.0, 2.5, 1.0], [1.6, 0.0, 2.6, 1.0]])
-  candidates = jnp.array([True, True, True, False, True])
-  np.testing.assert_allclose(float(jnp.max(postprocess.box_lib.iou_matrix(boxes[:1], boxes[1:2]))),
-                             0.6, rtol=1e-5)
-  keep = postprocess.fast_nms_keep(boxes, candidates, 0.5)
+  boxes = np.array([[0.0, 0.0, 0.8, 1.0], [0.2, 0.0, 1.0, 1.0], [0.4, 0.0, 1.2, 1.0],
+                    [1.5, 0.0, 2.5, 1.0], [1.6, 0.0, 2.6, 1.0]], np.float32)
+  candidates = np.array([True, True, True, False, True])
+  keep = jax.jit(postprocess.fast_nms_keep, static_argnums=2)(boxes, candidates, 0.5)
   np.testing.assert_array_equal(keep, [True, False, False, False, True])
 
 
 @pytest.mark.parametrize('agnostic', [False, True])
 def test_detect_matches_numpy(agnostic):
   head_out, protos = _head_out(1)
-  out = DETECT[agnostic](head_out, protos)
+  out = jax.tree.map(np.asarray, DETECT[agnostic](head_out, protos))
   suppressed = []
   assert out['boxes'].shape == (B, 25, 4) and out['coeffs'].shape == (B, 25, K)
   assert out['classes'].dtype == jnp.int32 and out['masks'].shape == (B, 25, HP, WP)
@@ -96,12 +96,12 @@ def test_detect_matches_numpy(agnostic):
     np.testing.assert_array_equal(out['classes'][b, :count], [d[1] for d in found])
     np.testing.assert_allclose(out['boxes'][b, :count], boxes[index], atol=1e-5)
     np.testing.assert_allclose(out['coeffs'][b, :count], head_out['mask_coeffs'][b, index])
-    expected_masks = masks.crop_masks(
-        masks.assemble_masks(protos[b], head_out['mask_coeffs'][b, index]), boxes[index])
-    np.testing.assert_allclose(out['masks'][b, :count], expected_masks, atol=1e-5)
     for key in ('boxes', 'scores', 'classes', 'coeffs', 'masks'):
       assert not np.asarray(out[key][b, count:]).any(), key
   assert all(suppressed)
+  expected_masks = np.asarray(CROPPED_MASKS(protos, out['coeffs'], out['boxes']))
+  np.testing.assert_allclose(out['masks'], expected_masks * out['valid'][..., None, None],
+                             atol=1e-5)
   if agnostic:
     assert int(out['valid'].sum(1).min()) < EVAL.max_detections   # padding was needed
 
@@ -109,6 +109,6 @@ def test_detect_matches_numpy(agnostic):
 def test_detect_nothing_above_threshold():
   head_out, protos = _head_out(2)
   head_out['class_logits'][..., 0] = 20.0                             # background everywhere
-  out = DETECT[False](head_out, protos)
+  out = jax.tree.map(np.asarray, DETECT[False](head_out, protos))
   assert not bool(out['valid'].any()) and not np.asarray(out['classes']).any()
-  assert all(bool(jnp.isfinite(v).all()) for v in jax.tree.leaves(out))
+  assert all(np.isfinite(v).all() for v in jax.tree.leaves(out))

@@ -25,7 +25,7 @@ _CROP_MODE_TRIES = 20    # modes tried before giving up and keeping the frame
 
 
 def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, int]) -> dict:
-  """Photometric, expand, SSD crop, mirror, resize to `out_hw`; drops small or emptied instances.
+  """Photometric, mirror, expand, SSD crop, resize to `out_hw`; drops small or emptied instances.
 
   With `aug_cfg.enabled` False this is `resize_sample` alone.
   """
@@ -34,12 +34,14 @@ def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, 
   s = dict(sample)
   s['boxes'] = np.asarray(s['boxes'], np.float32).reshape(-1, 4)
   _photometric(s, rng, aug_cfg.photometric_prob)
+  # YOLACT mirrors after expand and crop; both are left-right symmetric, so mirroring first gives
+  # the same distribution on a smaller frame.
+  if rng.random() < aug_cfg.mirror_prob:
+    s = _mirror(s)
   if rng.random() < aug_cfg.expand_prob:
     s = _expand(s, rng, aug_cfg.expand_max_ratio)
   if rng.random() < aug_cfg.crop_prob:
     s = _random_crop(s, rng)
-  if rng.random() < aug_cfg.mirror_prob:
-    s = _mirror(s)
   s = resize_sample(s, out_hw)
   wh = s['boxes'][:, 2:] - s['boxes'][:, :2]                       # [N, 2]
   keep = (wh >= aug_cfg.min_box_px).all(axis=1) & s['masks'].any(axis=(1, 2))
@@ -209,7 +211,7 @@ def _mirror(s: dict) -> dict:
       s[key] = cv2.flip(s[key], 1)
   if 'flow' in s:
     s['flow'] = cv2.flip(s['flow'], 1) * np.array([-1, 1], np.float32)
-  s['masks'] = np.stack([cv2.flip(mask, 1) for mask in s['masks']]) if len(s['masks']) else s['masks']
+  s['masks'] = s['masks'][:, :, ::-1].copy()
   boxes = s['boxes']
   s['boxes'] = np.stack([w - boxes[:, 2], boxes[:, 1], w - boxes[:, 0], boxes[:, 3]], axis=1)
   return s

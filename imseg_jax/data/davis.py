@@ -5,10 +5,11 @@
 SRC is the extracted `DAVIS` folder (or the folder holding it): `JPEGImages/<res>/<seq>/*.jpg`,
 `Annotations/<res>/<seq>/*.png` (palette PNGs: pixel = object id, 0 background, 255 void) and
 `ImageSets/2017/{train,val}.txt`. Every annotated frame becomes an image paired with its previous
-frame (the first frame of a sequence with the next); every object is `moving` and of the one
-category `object`; each connected void region of at least MIN_VOID_AREA pixels becomes a crowd
-annotation (iscrowd=1, an ignore region). Frames are copied byte for byte; the report of skipped
-sequences and frames is DST/conversion_report.json. Details in docs/datasets.md.
+frame (the first frame of a sequence with the next; `frame_index` is the position in the
+sequence); every object is `moving` and of the one category `object`; each connected void region
+of at least MIN_VOID_AREA pixels becomes a crowd annotation (iscrowd=1, an ignore region).
+Frames are copied byte for byte; the report of skipped sequences and frames is
+DST/conversion_report.json. Details in docs/datasets.md.
 """
 
 from __future__ import annotations
@@ -154,7 +155,7 @@ def convert(src, dst, resolution: str = '480p', progress: bool = True) -> dict:
 
   images = {split: [] for split in SPLITS}
   annotations = {split: [] for split in SPLITS}
-  image_id, ann_id = 0, 0
+  image_id, ann_id, written = 0, 0, set()
   total = sum(len(labels) for _, _, labels in plans.values())
   with tqdm.tqdm(total=total, desc='davis frames', disable=not progress) as bar:
     for seq, (split, frames, labels) in plans.items():
@@ -175,15 +176,16 @@ def convert(src, dst, resolution: str = '480p', progress: bool = True) -> dict:
         except fmt.DataError as e:
           skipped.append({'sequence': seq, 'frame': stem, 'reason': str(e)})
           continue
-        for kind, file in ((fmt.IMAGE_DIR, name), (fmt.PAIR_DIR, pair)):
-          out = os.path.join(dst, kind, seq, file)
-          if not os.path.exists(out):
-            fmt.write_bytes(out, fmt.read_bytes(frame_dir / seq / file))
+        for out in (os.path.join(dst, fmt.IMAGE_DIR, seq, name),
+                    os.path.join(dst, fmt.PAIR_DIR, seq, pair)):
+          if out not in written:
+            fmt.write_bytes(out, fmt.read_bytes(frame_dir / seq / os.path.basename(out)))
+            written.add(out)
         image_id += 1
         images[split].append({
             'id': image_id, 'file_name': f'{seq}/{name}', 'width': w, 'height': h,
-            'pair_file_name': f'{seq}/{pair}', 'sequence': seq, 'frame_index': int(stem),
-            'pair_frame_index': int(pathlib.Path(pair).stem)})
+            'pair_file_name': f'{seq}/{pair}', 'sequence': seq, 'frame_index': i,
+            'pair_frame_index': i - 1 if i > 0 else i + 1})
         for ann in frame_annotations(ids):
           ann_id += 1
           annotations[split].append(dict(ann, id=ann_id, image_id=image_id))

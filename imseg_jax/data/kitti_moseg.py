@@ -24,6 +24,7 @@ import os
 import pathlib
 import re
 import sys
+import zipfile
 
 import cv2
 import numpy as np
@@ -151,12 +152,12 @@ def _load_npz(path, hw: tuple[int, int], channels: int | None) -> np.ndarray:
   """The single array of an npz file as bool [H, W, k]; k must equal `channels` when given."""
   try:
     with np.load(path, allow_pickle=False) as data:
-      keys = list(data.keys())
-      if len(keys) != 1:
-        raise fmt.DataError(f'{path}: expected one array, found {keys}')
-      array = data[keys[0]]
-  except (OSError, ValueError) as e:
+      arrays = {key: data[key] for key in data.keys()}
+  except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
     raise fmt.DataError(f'{path}: cannot read npz ({e})') from e
+  if len(arrays) != 1:
+    raise fmt.DataError(f'{path}: expected one array, found {sorted(arrays)}')
+  array = next(iter(arrays.values()))
   if array.ndim == 2:
     array = array[..., None]
   if array.ndim != 3 or array.shape[:2] != hw or (channels and array.shape[2] != channels):

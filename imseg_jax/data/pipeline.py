@@ -9,7 +9,9 @@
 Training shuffles each process's shard anew every epoch from the seed and augments every sample
 with a generator seeded by (seed, epoch, frame index), so order and augmentation depend only on the
 seed and the position in the stream. Evaluation keeps the split's order, does not augment, and pads
-the end with blank samples (`image_id` -1, no valid instances) so every batch is full.
+the end with blank samples (`image_id` -1, no valid instances) so every batch is full. With worker
+processes (`data.num_workers`) each worker prepares whole batches; a state restores into a loader
+with the same number of workers.
 """
 
 from __future__ import annotations
@@ -218,9 +220,13 @@ def _fixed_sample(s: dict, data_cfg, motion_mode: str) -> dict:
 
 def _prepare(position: int, index: int, *, source, data_cfg, motion_mode: str, train: bool,
              seed: int, epoch_length: int) -> dict:
-  """Reads frame `index` (a blank one past the end), augments or resizes it, fixes its shapes."""
+  """Reads frame `index` (training wraps past the end, evaluation gives a blank sample there),
+  augments or resizes it and fixes its shapes; `position` is the place in this shard's stream."""
   out_hw = (data_cfg.height, data_cfg.width)
-  raw = source[index] if index < len(source) else _blank_sample(out_hw)
+  if train:
+    raw = source[index % len(source)]
+  else:
+    raw = source[index] if index < len(source) else _blank_sample(out_hw)
   if motion_mode != 'rgb_rgb':
     raw.pop('pair', None)
   if motion_mode != 'rgb_of':
@@ -249,8 +255,8 @@ def make_loader(root_or_tfds, split: str, data_cfg, motion_mode: str, batch_size
       order with the last batch padded by blank samples.
     seed: shuffle and augmentation seed (0 <= seed < 2**32).
     shard_index, shard_count: this process's shard; default `jax.process_index()` and
-      `jax.process_count()`. Training gives every shard the same number of frames (the
-      remainder of the split is left out); evaluation pads so every shard has the same batches.
+      `jax.process_count()`. Every shard gets the same number of frames: training wraps around
+      the split (up to shard_count - 1 frames twice per epoch), evaluation pads with blanks.
     num_epochs: training passes over the shard (None: forever); evaluation makes one pass.
   """
   if motion_mode not in MOTION_MODES:
@@ -262,10 +268,9 @@ def make_loader(root_or_tfds, split: str, data_cfg, motion_mode: str, batch_size
   source = open_source(root_or_tfds, split, data_cfg.categories, motion_mode == 'rgb_of',
                        data_cfg.flow_source)
   if train:
-    per_shard = len(source) // shard_count
-    if per_shard == 0:
-      raise fmt.DataError(f'{root_or_tfds} split {split}: {len(source)} frames cannot feed '
-                          f'{shard_count} processes')
+    if not len(source):
+      raise fmt.DataError(f'{root_or_tfds} split {split}: no frames to train on')
+    per_shard = -(-len(source) // shard_count)
     ds = grain.MapDataset.range(per_shard * shard_count)[shard_index::shard_count]
     ds = ds.shuffle(seed=seed).repeat(num_epochs)
   else:

@@ -91,8 +91,8 @@ _STATIC_KINDS = {'car': (('parked', 0.6), ('stopped', 0.4)),
                  'truck': (('parked', 0.5), ('stopped', 0.5)),
                  'pedestrian': (('standing', 1.0),),
                  'cyclist': (('standing', 1.0),)}
-_MOVING_KINDS = {'car': (('along', 0.35), ('oncoming', 0.3), ('with_ego', 0.2), ('crossing', 0.15)),
-                 'van': (('along', 0.35), ('oncoming', 0.3), ('with_ego', 0.2), ('crossing', 0.15)),
+_MOVING_KINDS = {'car': (('along', 0.4), ('oncoming', 0.32), ('with_ego', 0.2), ('crossing', 0.08)),
+                 'van': (('along', 0.4), ('oncoming', 0.32), ('with_ego', 0.2), ('crossing', 0.08)),
                  'truck': (('along', 0.4), ('oncoming', 0.35), ('with_ego', 0.2), ('crossing', 0.05)),
                  'pedestrian': (('walking', 0.55), ('crossing', 0.45)),
                  'cyclist': (('along', 0.4), ('oncoming', 0.3), ('crossing', 0.3))}
@@ -509,7 +509,7 @@ def _ground_colour(scene: dict, x, z, fx, fz) -> np.ndarray:
   f = np.maximum(fx, fz)
   asphalt = road['asphalt'] * (1 + 0.5 * _fbm(table, x, z, f, 2.0, 4) + 0.25 * _fbm(table, x, z, f, 0.2, 1, 57.0))
   tiles = _stripe_coverage(x, fx, 0.6, 0.9) * _stripe_coverage(z, fz, 0.6, 0.9)
-  pavement = road['pavement'] * (1 + 0.35 * _fbm(table, x, z, f, 1.5, 3, 91.0)) * (0.8 + 0.2 * tiles)
+  pavement = road['pavement'] * (1 + 0.35 * _fbm(table, x, z, f, 1.5, 3, 91.0)) * (0.88 + 0.12 * tiles)
   on_road = _interval_coverage(x, fx, road['left'], road['right'])
   lum = on_road * asphalt + (1 - on_road) * pavement
   kerb = (_interval_coverage(x, fx, road['left'] - 0.25, road['left']) +

@@ -65,7 +65,8 @@ def _prepare(cls, convert, data_dir, manual_dir, work_dir):
                                             f'{cls.name}_canonical'))
   if not fmt.list_splits(root):
     if not os.path.isdir(manual_dir):
-      raise fmt.DataError(f'{manual_dir}: manual directory missing.{cls.MANUAL_DOWNLOAD_INSTRUCTIONS}')
+      raise fmt.DataError(f'{manual_dir}: manual directory missing.'
+                          f'{cls.MANUAL_DOWNLOAD_INSTRUCTIONS}')
     convert(manual_dir, root)
   builder = cls(root=root, data_dir=data_dir)
   builder.download_and_prepare()
@@ -102,7 +103,8 @@ def main(argv=None) -> int:
                                    description=__doc__.split('\n\n')[0])
   parser.add_argument('name', choices=sorted(BUILDERS))
   parser.add_argument('--data-dir', help=f'TFDS data dir (default {tfds.core.constants.DATA_DIR})')
-  parser.add_argument('--manual-dir', help='extracted release (default <data_dir>/downloads/manual)')
+  parser.add_argument('--manual-dir',
+                      help='the extracted release (default <data_dir>/downloads/manual)')
   parser.add_argument('--work-dir', help='canonical root to convert into (default '
                       '<data_dir>/downloads/extracted/<name>_canonical)')
   args = parser.parse_args(argv)

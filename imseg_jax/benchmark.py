@@ -1,0 +1,168 @@
+"""Model benchmark: parameters, FLOPs, anchors, output shapes and inference latency of a config.
+
+  python -m imseg_jax.benchmark --config configs/kitti/rgbof_mobilenet_v2.py
+  python -m imseg_jax.benchmark --config configs/synthetic/tiny.py:multitask --size 64x96 --json
+
+Parameters exclude the auxiliary segmentation convs (training only, as in the paper's counts).
+FLOPs come from XLA's cost analysis of the jitted inference forward (network only). Latency is
+the median and minimum over `--repeats` runs after compilation, on randomly initialised weights;
+post-processing (Fast NMS and mask crops of every head) and the end-to-end network + detections
+are timed the same way. Optical flow is an input, so its computation is not included, as in the
+paper's FPS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+
+from imseg_jax import anchors as anchors_lib
+from imseg_jax import config as config_lib
+from imseg_jax import postprocess
+from imseg_jax.models import yolact
+
+
+def parse_size(text: str) -> tuple[int, int]:
+  """'550x550' or '550' -> (height, width)."""
+  parts = text.lower().split('x')
+  try:
+    sizes = [int(p) for p in parts]
+  except ValueError:
+    sizes = []
+  if len(sizes) not in (1, 2) or min(sizes) < 1:
+    raise argparse.ArgumentTypeError(f'--size must be HxW or N, got {text!r}')
+  return (sizes[0], sizes[-1])
+
+
+def time_calls(fn, args, repeats: int) -> dict:
+  """Median and minimum wall time in ms of `fn(*args)` (one untimed warm-up call first)."""
+  jax.block_until_ready(fn(*args))
+  times = []
+  for _ in range(repeats):
+    start = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    times.append((time.perf_counter() - start) * 1e3)
+  return {'median_ms': statistics.median(times), 'min_ms': min(times), 'repeats': repeats}
+
+
+def param_counts(params) -> dict:
+  """Parameters by part (aux segmentation convs excluded): total, trunk and each head."""
+  heads = {k: yolact.count_params(params[k]) for k in ('motion_head', 'semantic_head')
+           if k in params}
+  total = yolact.count_params(params)
+  return {'total': total, 'trunk': total - sum(heads.values()), **heads,
+          'aux': yolact.count_params(params, exclude_aux=False) - total}
+
+
+def _flops(compiled) -> float | None:
+  analysis = compiled.cost_analysis()
+  if isinstance(analysis, (list, tuple)):
+    analysis = analysis[0] if analysis else None
+  return float(analysis['flops']) if analysis and 'flops' in analysis else None
+
+
+def run_benchmark(cfg, height: int, width: int, batch: int, repeats: int) -> dict:
+  """Every measured number for config `cfg` at input height x width and batch size `batch`."""
+  model = yolact.build_model(cfg.model, len(cfg.data.categories))
+  channels = yolact.motion_channels(cfg.model)
+  variables = yolact.init_variables(model, jax.random.key(cfg.seed), height, width, channels)
+  anchors = anchors_lib.make_anchors(cfg.model, height, width)
+  image_rng, motion_rng = jax.random.split(jax.random.key(1))
+  image = jax.random.normal(image_rng, (batch, height, width, 3), jnp.float32)
+  motion = (jax.random.normal(motion_rng, (batch, height, width, channels), jnp.float32)
+            if channels else None)
+
+  def network(variables, image, motion):
+    return model.apply(variables, image, motion, train=False)
+
+  def detections(out):
+    return {head: postprocess.detect(out[head], out['prototypes'], anchors, cfg.eval,
+                                     class_agnostic=head == 'motion') for head in cfg.model.heads}
+
+  forward = jax.jit(network).lower(variables, image, motion).compile()
+  out = forward(variables, image, motion)
+  post = jax.jit(detections).lower(out).compile()
+  end_to_end = jax.jit(lambda v, i, m: detections(network(v, i, m))).lower(
+      variables, image, motion).compile()
+  e2e_latency = time_calls(end_to_end, (variables, image, motion), repeats)
+  device = jax.devices()[0]
+  return {
+      'model': {'backbone': cfg.model.backbone, 'width_multiplier': cfg.model.width_multiplier,
+                'motion_mode': cfg.model.motion_mode, 'shared_streams': cfg.model.shared_streams,
+                'fusion': cfg.model.fusion, 'heads': list(cfg.model.heads)},
+      'input': {'batch': batch, 'height': height, 'width': width, 'motion_channels': channels},
+      'device': f'{device.platform}:{device.device_kind}',
+      'params': param_counts(variables['params']),
+      'flops': _flops(forward),
+      'anchors': int(anchors.shape[0]),
+      'output_shapes': jax.tree.map(lambda x: list(x.shape), out),
+      'network': time_calls(forward, (variables, image, motion), repeats),
+      'postprocess': time_calls(post, (out,), repeats),
+      'end_to_end': e2e_latency,
+      'fps': batch * 1e3 / e2e_latency['median_ms'],
+  }
+
+
+def _flatten_shapes(tree, prefix='') -> list[str]:
+  if isinstance(tree, dict):
+    return [s for k in sorted(tree) for s in _flatten_shapes(tree[k], f'{prefix}{k}.')]
+  return [f'{prefix[:-1]} {tree}']
+
+
+def format_report(spec: str, r: dict) -> str:
+  """The human-readable table of `run_benchmark`'s result."""
+  m, p, i = r['model'], r['params'], r['input']
+  heads = ', '.join(f'{k} {v / 1e6:.3f}M' for k, v in p.items() if k.endswith('_head'))
+  timing = lambda t: f'median {t["median_ms"]:.1f} ms, min {t["min_ms"]:.1f} ms'
+  flops = 'n/a' if r['flops'] is None else f'{r["flops"] / 1e9:.2f} GFLOP per batch'
+  lines = [
+      f'config       {spec}',
+      f'model        {m["backbone"]} x{m["width_multiplier"]} {m["motion_mode"]}'
+      f'{" WS" if m["shared_streams"] else ""} fusion={m["fusion"]} heads={",".join(m["heads"])}',
+      f'input        {i["batch"]} x {i["height"]} x {i["width"]} (motion channels '
+      f'{i["motion_channels"]}) on {r["device"]}',
+      f'params       {p["total"] / 1e6:.3f}M (trunk {p["trunk"] / 1e6:.3f}M, {heads}; '
+      f'aux segmentation convs {p["aux"]} not counted)',
+      f'FLOPs        {flops}',
+      f'anchors      {r["anchors"]}',
+      *(f'output       {s}' for s in _flatten_shapes(r['output_shapes'])),
+      f'network      {timing(r["network"])} ({r["network"]["repeats"]} runs)',
+      f'postprocess  {timing(r["postprocess"])}',
+      f'end-to-end   {timing(r["end_to_end"])}, {r["fps"]:.2f} FPS',
+  ]
+  return '\n'.join(lines)
+
+
+def main(argv=None) -> int:
+  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser.add_argument('--config', required=True, help='path/to/config.py[:arg]')
+  parser.add_argument('--size', type=parse_size, default=None,
+                      help='input HxW (default: the config\'s data.height x data.width)')
+  parser.add_argument('--batch', type=int, default=1)
+  parser.add_argument('--repeats', type=int, default=10)
+  parser.add_argument('--json', action='store_true', help='print one JSON object')
+  args, overrides = parser.parse_known_args(argv)
+  if args.batch < 1 or args.repeats < 1:
+    parser.error('--batch and --repeats must be >= 1')
+  cfg = config_lib.load_config(args.config)
+  for item in overrides:
+    if not item.startswith('--config.'):
+      parser.error(f'unknown argument {item!r} (config overrides are --config.a.b=value)')
+    config_lib.apply_override(cfg, item[2:])
+  height, width = args.size or (cfg.data.height, cfg.data.width)
+  result = run_benchmark(cfg, height, width, args.batch, args.repeats)
+  if args.json:
+    print(json.dumps({'config': args.config, **result}))
+  else:
+    print(format_report(args.config, result))
+  return 0
+
+
+if __name__ == '__main__':
+  sys.exit(main())
