@@ -13,7 +13,7 @@ import jax.numpy as jnp
 VARIANCES = (0.1, 0.2)
 # Smallest width/height used in divisions and logarithms (normalised units).
 _EPS = 1e-6
-# Largest log-scale change `decode` applies (YOLACT-family clamp, ratio 62.5), so exp never overflows.
+# Largest log-scale change `decode` applies (log(1000 / 16), a ratio of 62.5): exp stays finite.
 _MAX_LOG_SCALE = 4.135166556742356
 
 

@@ -53,8 +53,9 @@ def _ids(frame: int) -> np.ndarray:
   return ids
 
 
-def make_davis(root, sequences={'bear': 3, 'cows': 2, 'dog': 1}, lists=None):
+def make_davis(root, sequences=None, lists=None):
   """DAVIS/{JPEGImages,Annotations}/480p/<seq>/ and ImageSets/2017 lists."""
+  sequences = sequences or {'bear': 3, 'cows': 2, 'dog': 1}
   lists = lists or {'train': ['bear', 'dog'], 'val': ['cows', 'missing']}
   for seq, n in sequences.items():
     for frame in range(n):

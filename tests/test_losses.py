@@ -180,17 +180,19 @@ def _batch(kind):
 # ---------------------------------------------------------------- tests
 
 def test_task_targets_motion_and_semantic():
-  batch = {'boxes': np.zeros((1, 4, 4), np.float32), 'classes': np.array([[2, 3, 1, 0]]),
-           'moving': np.array([[1, 0, 1, 0]]), 'crowd': np.array([[False, False, True, False]]),
-           'masks': np.zeros((1, 4, 2, 2), np.uint8), 'valid': np.array([[True, True, True, False]])}
+  # Objects: moving, static, moving crowd, static crowd, padding.
+  batch = {'boxes': np.zeros((1, 5, 4), np.float32), 'classes': np.array([[2, 3, 1, 2, 0]]),
+           'moving': np.array([[1, 0, 1, 0, 0]]), 'crowd': np.array([[0, 0, 1, 1, 0]], bool),
+           'masks': np.zeros((1, 5, 2, 2), np.uint8), 'valid': np.array([[1, 1, 1, 1, 0]], bool)}
   motion = _numpy(TARGETS(batch, 'motion'))
-  np.testing.assert_array_equal(motion['labels'], [[1, 0, 1, 0]])
-  np.testing.assert_array_equal(motion['valid'], [[True, False, True, False]])
-  np.testing.assert_array_equal(motion['crowd'], [[False, False, True, False]])
+  np.testing.assert_array_equal(motion['labels'], [[1, 0, 1, 0, 0]])
+  np.testing.assert_array_equal(motion['valid'], [[True, False, True, False, False]])
+  np.testing.assert_array_equal(motion['crowd'], [[False, False, True, False, False]])
   semantic = _numpy(TARGETS(batch, 'semantic'))
-  np.testing.assert_array_equal(semantic['labels'], [[2, 3, 1, 0]])
-  np.testing.assert_array_equal(semantic['valid'], [[True, True, True, False]])
-  assert semantic['labels'].dtype == np.int32 and motion['masks'].shape == (1, 4, 2, 2)
+  np.testing.assert_array_equal(semantic['labels'], [[2, 3, 1, 2, 0]])
+  np.testing.assert_array_equal(semantic['valid'], [[True, True, True, True, False]])
+  np.testing.assert_array_equal(semantic['crowd'], [[False, False, True, True, False]])
+  assert semantic['labels'].dtype == np.int32 and motion['masks'].shape == (1, 5, 2, 2)
   with pytest.raises(ValueError, match='losses.py'):
     losses.task_targets(batch, 'depth')
 
