@@ -116,19 +116,26 @@ def match(anchors: jax.Array, gt_boxes: jax.Array, gt_valid: jax.Array, gt_crowd
   best_iou = overlaps.max(axis=0)                                      # [A]
   gt_index = overlaps.argmax(axis=0).astype(jnp.int32)                 # [A]
 
-  def force_one(_, carry):
-    best_iou, gt_index, gt_free, anchor_free = carry
-    pool = jnp.where(gt_free[:, None] & anchor_free[None, :], overlaps, -1.0)
+  # Forced assignment. Before the t-th pick only t - 1 anchors are taken, so the best free anchor
+  # of every GT is among its N best: the loop works on those [N, N] candidates.
+  num_candidates = min(num_gt, anchors.shape[0])
+  cand_iou, cand_anchor = jax.lax.top_k(overlaps, num_candidates)      # [N, N]
+
+  def force_one(step, carry):
+    best_iou, gt_index, gt_free, taken = carry
+    anchor_free = ~(cand_anchor[:, :, None] == taken[None, None, :]).any(axis=-1)  # [N, N]
+    pool = jnp.where(gt_free[:, None] & anchor_free, cand_iou, -1.0)
     flat = jnp.argmax(pool)
-    gt, anchor = flat // pool.shape[1], flat % pool.shape[1]
-    take = pool.reshape(-1)[flat] > 0.0
+    gt, rank = flat // num_candidates, flat % num_candidates
+    anchor = cand_anchor[gt, rank]
+    take = pool[gt, rank] > 0.0
     best_iou = best_iou.at[anchor].set(jnp.where(take, 2.0, best_iou[anchor]))
     gt_index = gt_index.at[anchor].set(jnp.where(take, gt.astype(jnp.int32), gt_index[anchor]))
     gt_free = gt_free.at[gt].set(gt_free[gt] & ~take)
-    anchor_free = anchor_free.at[anchor].set(anchor_free[anchor] & ~take)
-    return best_iou, gt_index, gt_free, anchor_free
+    taken = taken.at[step].set(jnp.where(take, anchor, -1))
+    return best_iou, gt_index, gt_free, taken
 
-  init = (best_iou, gt_index, matchable, jnp.ones(anchors.shape[0], bool))
+  init = (best_iou, gt_index, matchable, jnp.full(num_gt, -1, cand_anchor.dtype))
   best_iou, gt_index, _, _ = jax.lax.fori_loop(0, num_gt, force_one, init)
 
   state = jnp.where(best_iou >= pos_iou, 1, jnp.where(best_iou < neg_iou, 0, -1))

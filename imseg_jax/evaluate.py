@@ -126,11 +126,9 @@ def _gt_annotation(ann: dict, category_id: int, h: int, w: int) -> dict:
           'iscrowd': int(ann.get('iscrowd', 0)), 'segmentation': segmentation}
 
 
-def coco_ground_truth(split: format_lib.Split, image_ids, category_map: dict | None) -> dict:
-  """COCO GT of the images `image_ids`: motion GT if `category_map` is None, else semantic.
-
-  `category_map` maps dataset category ids to the evaluated ones; others are left out.
-  """
+def coco_ground_truth(split: format_lib.Split, image_ids, category_ids=None) -> dict:
+  """COCO GT of the images `image_ids`: the motion GT (moving objects as one category 'moving')
+  if `category_ids` is None, else the semantic GT of those dataset categories."""
   images = {im['id']: im for im in split.images}
   gt_images, annotations = [], []
   for image_id in image_ids:
@@ -138,17 +136,14 @@ def coco_ground_truth(split: format_lib.Split, image_ids, category_map: dict | N
     gt_images.append({'id': im['id'], 'width': im['width'], 'height': im['height'],
                       'file_name': im['file_name']})
     for ann in split.anns_by_image[image_id]:
-      if category_map is None:
-        if format_lib.is_moving(ann):
-          annotations.append(_gt_annotation(ann, MOVING_CATEGORY['id'], im['height'], im['width']))
-      elif ann['category_id'] in category_map:
-        annotations.append(_gt_annotation(ann, category_map[ann['category_id']], im['height'],
-                                          im['width']))
-  if category_map is None:
+      if category_ids is None and format_lib.is_moving(ann):
+        annotations.append(_gt_annotation(ann, MOVING_CATEGORY['id'], im['height'], im['width']))
+      elif category_ids is not None and ann['category_id'] in category_ids:
+        annotations.append(_gt_annotation(ann, ann['category_id'], im['height'], im['width']))
+  if category_ids is None:
     categories = [MOVING_CATEGORY]
   else:
-    names = {c['id']: c['name'] for c in split.categories}
-    categories = [{'id': i, 'name': names[i]} for i in sorted(set(category_map.values()))]
+    categories = [c for c in split.categories if c['id'] in category_ids]
   return {'images': gt_images, 'annotations': annotations, 'categories': categories}
 
 
@@ -203,10 +198,10 @@ class _Accumulator:
     fired_rles = [r for r, f in zip(rles, fired) if f]
     if fired_rles:
       gt_rles = infer.encode_masks(gt_masks)
-      best = mask_util.iou(fired_rles, gt_rles, [0] * len(gt_rles)).max(0)  # [N]
+      best = mask_util.iou(fired_rles, gt_rles, [0] * len(gt_rles)).max(0)  # [N] per GT
     else:
       best = np.zeros(len(anns))
-    for ann, is_moving, iou in zip(anns, moving_gt, np.atleast_1d(best)):
+    for ann, is_moving, iou in zip(anns, moving_gt, best):
       if ann.get('iscrowd', 0):
         continue
       counts = self.breakdown[self.names[ann['category_id']]]
@@ -227,14 +222,13 @@ class _Accumulator:
       out['motion']['num_gt'] = len(gt['annotations'])
       out['pixel'] = {**confusion_iou(self.confusion), 'confusion': self.confusion.tolist()}
       out['moving_static'] = {name: _rates(c) for name, c in self.breakdown.items()}
-    if 'semantic' in self.heads:
-      category_map = {i: i for i in self.semantic_ids if i is not None}
-      if category_map:
-        out['semantic'] = self._semantic(category_map)
+    category_ids = {i for i in self.semantic_ids if i is not None}
+    if 'semantic' in self.heads and category_ids:
+      out['semantic'] = self._semantic(category_ids)
     return out
 
-  def _semantic(self, category_map: dict) -> dict:
-    gt = coco_ground_truth(self.split, self.image_ids, category_map)
+  def _semantic(self, category_ids: set) -> dict:
+    gt = coco_ground_truth(self.split, self.image_ids, category_ids)
     out, per_class = {'num_gt': len(gt['annotations'])}, {}
     for kind, iou_type in (('mask', 'segm'), ('box', 'bbox')):
       m = coco_metrics(gt, self.results['semantic'], iou_type)
@@ -360,7 +354,8 @@ def format_tables(results: dict) -> str:
         ['Class', 'Static', 'Fired on', '%', 'Moving', 'Found', '%'], rows))
   if 'semantic' in results:
     sem = results['semantic']
-    rows = [['all'] + ap_cells(sem)] + [[name] + ap_cells(m) for name, m in sem['per_class'].items()]
+    rows = [['all'] + ap_cells(sem)]
+    rows += [[name] + ap_cells(m) for name, m in sem['per_class'].items()]
     parts.append('Semantic instance segmentation\n' + _table(['Class'] + ap_header, rows))
   lat = results['latency']
   parts.append(f"Latency: {lat['ms_per_frame']:.1f} ms per frame ({lat['fps']:.1f} FPS) at batch "
@@ -377,7 +372,8 @@ def default_data(cfg) -> tuple[str, str]:
 
 def parse_args(argv):
   parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-  parser.add_argument('--workdir', required=True, help='training workdir (config.json, checkpoints)')
+  parser.add_argument('--workdir', required=True,
+                      help='training workdir (config.json, checkpoints)')
   parser.add_argument('--checkpoint', type=int, default=None, help='step (default: the latest)')
   parser.add_argument('--data', default=None, help='canonical dataset root (default: the config)')
   parser.add_argument('--split', default=None, help='split name (default: the config val split)')
@@ -402,7 +398,8 @@ def main(argv=None) -> int:
   except (FileNotFoundError, ValueError, format_lib.DataError) as e:
     print(f'error: {e}', file=sys.stderr)
     return 2
-  results['checkpoint'] = {'workdir': args.workdir, 'step': args.checkpoint}
+  results['checkpoint'] = {'workdir': args.workdir,
+                           'step': 'latest' if args.checkpoint is None else args.checkpoint}
   out = args.out or os.path.join(args.workdir, f'eval_{split}.json')
   with open(out, 'w') as f:
     json.dump(results, f, indent=2)

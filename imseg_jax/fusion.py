@@ -12,8 +12,13 @@ import numpy as np
 
 def mask_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
   """IoU of every mask of `a` [N, H, W] with every mask of `b` [M, H, W] (bool); [N, M] float32."""
-  a = np.asarray(a, bool).reshape(len(a), -1).astype(np.float32)   # [N, HW]
-  b = np.asarray(b, bool).reshape(len(b), -1).astype(np.float32)   # [M, HW]
+  a = np.asarray(a, bool)
+  b = np.asarray(b, bool)
+  if a.shape[1:] != b.shape[1:]:
+    raise ValueError(f'mask_iou: masks {a.shape} and {b.shape} differ in size')
+  pixels = int(np.prod(a.shape[1:]))
+  a = a.reshape(a.shape[0], pixels).astype(np.float32)            # [N, HW]
+  b = b.reshape(b.shape[0], pixels).astype(np.float32)            # [M, HW]
   inter = a @ b.T                                                  # [N, M]
   union = a.sum(1)[:, None] + b.sum(1)[None, :] - inter
   return np.where(union > 0, inter / np.maximum(union, 1.0), 0.0).astype(np.float32)
@@ -35,8 +40,6 @@ def fuse(semantic_dets: dict, motion_dets: dict, iou_threshold: float = 0.5) -> 
   """
   sem = np.asarray(semantic_dets['masks'], bool)
   mot = np.asarray(motion_dets['masks'], bool)
-  if sem.shape[1:] != mot.shape[1:]:
-    raise ValueError(f'fuse: semantic masks {sem.shape} and motion masks {mot.shape} differ in size')
   iou = mask_iou(sem, mot)                                         # [Ds, Dm]
   if mot.shape[0]:
     best_motion = iou.argmax(1).astype(np.int32)

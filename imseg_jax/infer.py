@@ -43,8 +43,8 @@ IMAGE_EXTENSIONS = ('.png', '.jpg', '.jpeg', '.bmp')
 FLOW_CHOICES = ('dis-medium', 'dis-fast', 'dis-ultrafast', 'farneback', 'file')
 
 
-class UserError(Exception):
-  """Bad input from the command line: reported as one message with exit code 2."""
+class UserError(ValueError):
+  """Bad input (files, frames, options): the command reports it as one message, exit code 2."""
 
 
 # ----------------------------------------------------------------------------- prediction
@@ -274,7 +274,7 @@ def _image_frames(items: list[tuple[str, str | None, bool]]):
 
 
 def _video_frames(path: str):
-  """Yields (name, frame, pair, pair_is_next): each frame with the previous, the first with the next."""
+  """Yields (name, frame, pair, pair_is_next): each frame with the previous, the first the next."""
   capture = cv2.VideoCapture(path)
   try:
     ok, bgr = capture.read()
@@ -490,7 +490,8 @@ def prototypes(predictor: Predictor, inputs: list[str], output: str, *, instance
 
 def parse_args(argv):
   parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-  parser.add_argument('--workdir', required=True, help='training workdir (config.json, checkpoints)')
+  parser.add_argument('--workdir', required=True,
+                      help='training workdir (config.json, checkpoints)')
   parser.add_argument('--input', required=True, nargs='+',
                       help='video, directory of frames, image, or frame,previous image pair')
   parser.add_argument('--output', required=True,

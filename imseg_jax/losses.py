@@ -54,17 +54,19 @@ def task_targets(batch, head: str) -> dict:
   Returns boxes [B, N, 4], labels [B, N] int32, masks [B, N, H, W], valid [B, N] bool and crowd
   [B, N] bool. 'motion': label 1 for moving objects; static objects (and static crowds) are
   background, so valid = valid & moving; a moving crowd stays a crowd. 'semantic': labels are the
-  classes 1..C, valid as given. `crowd` is always a subset of `valid`.
+  classes 1..C, valid as given; an object of a category outside data.categories (class 0) is an
+  ignore region (crowd). `crowd` is always a subset of `valid`.
   """
   valid = jnp.asarray(batch['valid']).astype(bool)
   if head == 'motion':
     valid = valid & (jnp.asarray(batch['moving']) == 1)
     labels = valid.astype(jnp.int32)
+    crowd = jnp.asarray(batch['crowd']).astype(bool) & valid
   elif head == 'semantic':
     labels = jnp.where(valid, jnp.asarray(batch['classes']), 0).astype(jnp.int32)
+    crowd = (jnp.asarray(batch['crowd']).astype(bool) | (labels == 0)) & valid
   else:
     raise ValueError(f'imseg_jax/losses.py: unknown head {head!r}, expected one of {HEADS}')
-  crowd = jnp.asarray(batch['crowd']).astype(bool) & valid
   return dict(boxes=jnp.asarray(batch['boxes'], jnp.float32), labels=labels,
               masks=jnp.asarray(batch['masks']), valid=valid, crowd=crowd)
 
@@ -204,8 +206,13 @@ def match_batch(anchors, targets, loss_cfg):
       jnp.asarray(anchors, jnp.float32), targets['boxes'], targets['valid'], targets['crowd'])
 
 
-def head_loss(head_out, prototypes, targets, anchors, loss_cfg, rng):
+def head_loss(head_out, prototypes, targets, anchors, loss_cfg, rng, axis_name=None):
   """Total loss of one head (formula in the module docstring).
+
+  With `axis_name` (inside `jax.pmap`/`shard_map` over that axis) the normalisers P and B and the
+  fp cap are taken over the whole global batch, so each device returns its share of the global
+  loss: the shares (and their gradients) sum to the single-device result on the same batch.
+  The returned terms are this device's shares too (`num_pos`, `num_neg_frames` its counts).
 
   head_out: {'box_deltas' [B, A, 4], 'class_logits' [B, A, C+1], 'mask_coeffs' [B, A, K],
   'segm_logits' [B, H3, W3, C] (optional)}; prototypes [B, Hp, Wp, K]; targets from
@@ -213,13 +220,15 @@ def head_loss(head_out, prototypes, targets, anchors, loss_cfg, rng):
   Returns (loss, terms) with terms 'conf', 'box', 'mask', 'segm', 'fp', 'num_pos',
   'num_neg_frames', 'loss' (float32 scalars).
   """
-  batch_size = targets['boxes'].shape[0]
+  total = (lambda x: jax.lax.psum(x, axis_name)) if axis_name else (lambda x: x)
+  batch_size = total(jnp.float32(targets['boxes'].shape[0]))
   gt_index, state = match_batch(anchors, targets, loss_cfg)            # [B, A]
   positive = state == 1
   labels = jnp.where(positive, jnp.take_along_axis(targets['labels'], gt_index, axis=1), 0)
   matched_boxes = jnp.take_along_axis(targets['boxes'], gt_index[..., None], axis=1)  # [B, A, 4]
 
-  num_pos = positive.sum().astype(jnp.float32)
+  local_pos = positive.sum().astype(jnp.float32)
+  num_pos = total(local_pos)
   norm = jnp.maximum(num_pos, 1.0)
   conf = confidence_loss(head_out['class_logits'], labels, state, loss_cfg)[0] / norm
   box = box_loss(head_out['box_deltas'], matched_boxes, anchors, state, loss_cfg) / norm
@@ -229,8 +238,8 @@ def head_loss(head_out, prototypes, targets, anchors, loss_cfg, rng):
   fp_sum, num_neg_frames = negative_frame_loss(head_out['class_logits'], state, loss_cfg)
   if loss_cfg.fp_suppression:
     fp_raw = fp_sum / batch_size
-    ratio = loss_cfg.fp_max_share * jax.lax.stop_gradient(conf) / jnp.maximum(
-        jax.lax.stop_gradient(fp_raw), 1e-12)
+    ratio = loss_cfg.fp_max_share * jax.lax.stop_gradient(total(conf)) / jnp.maximum(
+        jax.lax.stop_gradient(total(fp_raw)), 1e-12)
     fp = fp_raw * jnp.where(num_pos > 0, jnp.minimum(ratio, 1.0), 1.0)
     segm_frames = None
   else:
@@ -244,6 +253,6 @@ def head_loss(head_out, prototypes, targets, anchors, loss_cfg, rng):
     segm = jnp.zeros((), jnp.float32)
 
   loss = conf + box + mask + segm + fp
-  terms = {'conf': conf, 'box': box, 'mask': mask, 'segm': segm, 'fp': fp, 'num_pos': num_pos,
+  terms = {'conf': conf, 'box': box, 'mask': mask, 'segm': segm, 'fp': fp, 'num_pos': local_pos,
            'num_neg_frames': num_neg_frames.astype(jnp.float32), 'loss': loss}
   return loss, terms

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def mask_logits(prototypes: jax.Array, coeffs: jax.Array) -> jax.Array:
@@ -42,11 +43,27 @@ def crop_masks(masks: jax.Array, boxes: jax.Array, padding: int = 1) -> jax.Arra
   return jnp.where(window, masks, jnp.zeros((), masks.dtype))
 
 
+def _linear_taps(size_in: int, size_out: int):
+  """Source pixels and weight of the upper one for a half-pixel linear resize along one axis."""
+  position = np.clip((np.arange(size_out) + 0.5) * size_in / size_out - 0.5, 0, size_in - 1)
+  low = np.floor(position).astype(np.int32)
+  high = np.minimum(low + 1, size_in - 1)
+  return low, high, (position - low).astype(np.float32)
+
+
 def resize_masks(masks: jax.Array, out_hw) -> jax.Array:
-  """Bilinear resize (half-pixel centres, no antialiasing) of masks [D, H, W] -> [D, oh, ow]."""
+  """Bilinear resize (half-pixel centres, no antialiasing) of masks [D, H, W] -> float [D, oh, ow].
+
+  The same values as `jax.image.resize(..., 'bilinear', antialias=False)`, computed from the two
+  source pixels of each output pixel instead of dense resampling matrices (550 <-> 138 px at a
+  fraction of the cost).
+  """
   out_h, out_w = out_hw
   masks = masks.astype(jnp.float32)
-  return jax.image.resize(masks, (masks.shape[0], out_h, out_w), 'bilinear', antialias=False)
+  low, high, weight = _linear_taps(masks.shape[1], out_h)
+  masks = masks[:, low] * (1 - weight)[:, None] + masks[:, high] * weight[:, None]  # [D, oh, W]
+  low, high, weight = _linear_taps(masks.shape[2], out_w)
+  return masks[:, :, low] * (1 - weight) + masks[:, :, high] * weight             # [D, oh, ow]
 
 
 def binarize(masks: jax.Array, threshold: float = 0.5) -> jax.Array:

@@ -1,4 +1,4 @@
-"""Pictures drawn with OpenCV: detection overlays, prototype and coefficient grids, the prototype figure.
+"""Pictures drawn with OpenCV: detection overlays, prototype and coefficient grids, the figure.
 
 Every function takes and returns RGB uint8 arrays. Motion instances are red filled masks labelled
 "moving 0.87" under their box; semantic instances are class-coloured outlines labelled "car 0.91"

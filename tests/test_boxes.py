@@ -161,14 +161,20 @@ def test_degenerate_gt_is_never_positive():
   assert int(state[0, 3]) == 1
 
 
-@pytest.mark.parametrize('seed', [0, 1])
-def test_match_against_numpy(seed):
+@pytest.mark.parametrize('seed,clustered', [(0, False), (1, False), (2, True)])
+def test_match_against_numpy(seed, clustered):
+  # clustered: the GTs of a frame are jittered copies of one box, so they compete for the same
+  # anchors and the forced assignment has to go down each GT's list of best anchors.
   rng = np.random.default_rng(seed)
   num_anchors, num_gt, batch = 300, 6, 4
   anchors = np.concatenate([rng.uniform(0.1, 0.9, (num_anchors, 2)),
                             rng.uniform(0.1, 0.4, (num_anchors, 2))], 1).astype(np.float32)
-  low = rng.uniform(0, 0.6, (batch, num_gt, 2))
-  gt = np.concatenate([low, low + rng.uniform(0.1, 0.4, (batch, num_gt, 2))], -1)
+  low = rng.uniform(0, 0.6, (batch, 1 if clustered else num_gt, 2))
+  size = rng.uniform(0.1, 0.4, low.shape)
+  if clustered:
+    low = low + rng.normal(0, 0.01, (batch, num_gt, 2))
+    size = size + rng.normal(0, 0.01, (batch, num_gt, 2))
+  gt = np.concatenate([low, low + size], -1)
   gt = gt.astype(np.float32)
   valid = rng.uniform(size=(batch, num_gt)) < 0.7
   crowd = rng.uniform(size=(batch, num_gt)) < 0.25

@@ -82,8 +82,8 @@ def test_write_flow_dispatches_by_extension(tmp_path):
     flow.write_flow(tmp_path / 'f.npy', f)
   with pytest.raises(fmt.DataError, match='.flo or .png'):
     flow.read_flow(tmp_path / 'f.npy')
+  fmt.write_image(tmp_path / 'rgb.png', np.zeros((4, 4, 3), np.uint8))
   with pytest.raises(fmt.DataError, match='16-bit'):
-    fmt.write_image(tmp_path / 'rgb.png', np.zeros((4, 4, 3), np.uint8))
     flow.read_flow(tmp_path / 'rgb.png')
 
 
@@ -152,9 +152,11 @@ def _make_root(root, frames=(('train', 3), ('val', 1))):
 
 def test_flow_cli_computes_resumes_and_records(tmp_path, capsys):
   _make_root(tmp_path)
+  # A split that repeats the train frames: their flow is computed once and recorded in both.
+  fmt.write_split_json(tmp_path, 'all', fmt.read_split_json(tmp_path, 'train'))
   assert flow.main([str(tmp_path), '--workers', '2', '--method', 'dis-fast']) == 0
   assert 'computed 4, skipped 0, failed 0' in capsys.readouterr().out
-  for split in ('train', 'val'):
+  for split in ('train', 'val', 'all'):
     for image in fmt.load_split(tmp_path, split).images:
       assert image['flow_file_name'] == image['file_name'].replace('.png', '.flo')
       data = fmt.read_frame(tmp_path, image, need_flow=True)

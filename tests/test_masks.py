@@ -84,6 +84,10 @@ def test_resize_and_binarize():
   soft = np.random.default_rng(2).uniform(size=(3, 4, 5)).astype(np.float32)
   up = RESIZE(soft, (8, 10))
   np.testing.assert_allclose(up, [_upsample2_np(m) for m in soft], atol=1e-6)
+  for shape, out_hw in (((2, 23, 17), (8, 5)), ((1, 5, 6), (13, 4))):
+    x = np.random.default_rng(3).uniform(size=shape).astype(np.float32)
+    reference = jax.image.resize(x, shape[:1] + out_hw, 'bilinear', antialias=False)
+    np.testing.assert_allclose(RESIZE(x, out_hw), reference, atol=1e-5)
   ones = RESIZE(np.ones((1, 7, 9), np.uint8), (3, 4))
   assert ones.dtype == np.float32
   np.testing.assert_allclose(ones, 1.0)

@@ -197,8 +197,10 @@ def test_computed_flow_and_missing_flow_files(tmp_path):
   source = pipeline.FrameSource(root, 'train', config.CATEGORIES, need_flow=True,
                                 flow_source='dis-ultrafast')
   assert source[0]['flow'].shape == (H, W, 2) and source[0]['flow'].dtype == np.float32
-  with pytest.raises(fmt.DataError, match=r'train\.json.*pedestrian'):
-    pipeline.FrameSource(root, 'train', ('car', 'van'), need_flow=False)
+  with pytest.warns(UserWarning, match=r'train\.json.*pedestrian'):
+    source = pipeline.FrameSource(root, 'train', ('car', 'van'), need_flow=False)
+  labels = np.concatenate([source[i]['classes'] for i in range(len(source))])
+  assert set(labels.tolist()) == {0, 1}    # pedestrians: no semantic label (ignored by that head)
 
 
 def test_normalize_round_trip():

@@ -124,7 +124,8 @@ def test_each_problem_is_reported(root, capsys, name):
   damage, expected = BREAKS[name]
   damage(root)
   report = validate.validate_root(root)
-  assert any(expected in e for e in report.errors), report.errors
+  # Exactly once: frames shared by train and val are checked once.
+  assert sum(expected in e for e in report.errors) == 1, report.errors
   assert validate.main([str(root)]) == 1
   assert expected in capsys.readouterr().out
 
@@ -136,6 +137,9 @@ def test_no_check_images_only_checks_existence(root):
   errors = validate.validate_root(root, check_images=False).errors
   assert len(errors) == 1 and 'missing pair file' in errors[0]
   assert validate.main([str(root), '--no-check-images']) == 1
+  # With image checks, the frame's other files are still decoded.
+  errors = validate.validate_root(root).errors
+  assert len(errors) == 2 and 'images/seq/001.png: corrupt' in errors[1]
 
 
 def test_partial_flow_and_empty_split_warn(root):

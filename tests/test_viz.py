@@ -57,7 +57,7 @@ def test_overlay_labels_follow_fusion():
 def test_prototype_and_coefficient_grids_share_a_layout():
   rng = np.random.default_rng(0)
   protos = rng.random((16, 20, 8)).astype(np.float32)
-  protos[..., 3] = 0.5                                           # constant: darkest colour
+  protos[..., 3] = 0.5                                           # constant: one flat colour
   grid = viz.prototype_grid(protos, tile=96)
   th, tw = viz.prototype_tile_hw((16, 20), 96)
   assert (th, tw) == (77, 96)
@@ -68,7 +68,10 @@ def test_prototype_and_coefficient_grids_share_a_layout():
   coeffs = np.array([0.9, -0.9, 0.0, 0.3, -0.2, 0.1, 0.5, -0.5], np.float32)
   cgrid = viz.coefficient_grid(coeffs, (th, tw), vmax=1.0)
   assert cgrid.shape == grid.shape
-  corner = lambda i: cgrid[(i // cols) * (th + 2) + th - 4, (i % cols) * (tw + 2) + tw - 4].astype(int)
+
+  def corner(i):                                                 # inside a cell, away from text
+    return cgrid[(i // cols) * (th + 2) + th - 4, (i % cols) * (tw + 2) + tw - 4].astype(int)
+
   assert corner(0)[0] > corner(0)[2] + 100                       # positive: red
   assert corner(1)[2] > corner(1)[0] + 100                       # negative: blue
   assert np.all(corner(2) == 255)                                # zero: white

@@ -13,6 +13,7 @@ it in the split JSON files:
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import multiprocessing
 import os
 import pathlib
@@ -209,23 +210,22 @@ def flow_to_color(flow: np.ndarray, max_magnitude: float | None = None) -> np.nd
 
 
 def _flow_job(job: tuple) -> tuple:
-  """Computes (or keeps) one frame's flow file; returns (key, flow_file_name, status, seconds)."""
-  root, key, image, method, ext = job
-  flow_name = str(pathlib.PurePosixPath(image['file_name']).with_suffix(ext))
+  """Computes (or keeps) one frame's flow file; returns (keys, flow_file_name, status, seconds)."""
+  root, keys, image, method, flow_name = job
   target = os.path.join(root, fmt.FLOW_DIR, flow_name)
   start = time.perf_counter()
   try:
     if os.path.exists(target):
       try:
         if read_flow(target).shape[:2] == (image['height'], image['width']):
-          return key, flow_name, 'skipped', 0.0
+          return keys, flow_name, 'skipped', 0.0
       except fmt.DataError:
         pass                                    # unreadable leftover: compute it again
     frames = fmt.read_frame(root, image)
     write_flow(target, compute_flow(frames['image'], frames['pair'], method))
   except (fmt.DataError, ValueError) as e:
-    return key, None, str(e), 0.0
-  return key, flow_name, 'computed', time.perf_counter() - start
+    return keys, None, str(e), 0.0
+  return keys, flow_name, 'computed', time.perf_counter() - start
 
 
 def _init_worker() -> None:
@@ -247,23 +247,29 @@ def precompute_flow(root, method: str = 'dis-medium', workers: int = 1, splits=N
   for split in splits:
     fmt.load_split(root, split)                 # fails early, naming the file, on a bad JSON
   data = {split: fmt.read_split_json(root, split) for split in splits}  # rewritten with all keys
-  ext = '.' + file_format
-  jobs = [(root, (split, i), image, method, ext)
-          for split in splits for i, image in enumerate(data[split]['images'])]
+  jobs = {}                                     # flow file -> job; a frame in two splits once
+  for split in splits:
+    for i, image in enumerate(data[split]['images']):
+      flow_name = str(pathlib.PurePosixPath(image['file_name']).with_suffix('.' + file_format))
+      jobs.setdefault(flow_name, (root, [], image, method, flow_name))[1].append((split, i))
+  jobs = list(jobs.values())
   progress = dict(total=len(jobs), desc='flow', unit='frame')
   if workers > 1:
-    with multiprocessing.get_context('spawn').Pool(workers, initializer=_init_worker) as pool:
-      results = list(tqdm.tqdm(pool.imap_unordered(_flow_job, jobs, chunksize=4), **progress))
+    # Spawned workers hold no copy of the caller's threads (e.g. JAX's); a dead worker raises.
+    with concurrent.futures.ProcessPoolExecutor(
+        workers, mp_context=multiprocessing.get_context('spawn'), initializer=_init_worker) as pool:
+      results = list(tqdm.tqdm(pool.map(_flow_job, jobs, chunksize=4), **progress))
   else:
     results = [_flow_job(job) for job in tqdm.tqdm(jobs, **progress)]
   errors, seconds, counts = [], 0.0, {'computed': 0, 'skipped': 0}
-  for (split, i), flow_name, status, elapsed in results:
+  for keys, flow_name, status, elapsed in results:
     if flow_name is None:
       errors.append(status)
       continue
     counts[status] += 1
     seconds += elapsed
-    data[split]['images'][i]['flow_file_name'] = flow_name
+    for split, i in keys:
+      data[split]['images'][i]['flow_file_name'] = flow_name
   for split in splits:
     fmt.write_split_json(root, split, data[split])
   return {**counts, 'failed': len(errors), 'errors': errors,

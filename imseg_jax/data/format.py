@@ -18,7 +18,7 @@ import dataclasses
 import json
 import os
 import pathlib
-import tempfile
+import threading
 
 import cv2
 import numpy as np
@@ -88,13 +88,12 @@ def write_bytes(path, data: bytes) -> None:
   """Writes a file atomically (temporary file in the same folder, then rename), making parents."""
   path = pathlib.Path(path)
   path.parent.mkdir(parents=True, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f'.{path.name}.', suffix='.tmp')
+  tmp = path.with_name(f'.{path.name}.{os.getpid()}.{threading.get_ident()}.tmp')
   try:
-    with os.fdopen(fd, 'wb') as f:
-      f.write(data)
+    tmp.write_bytes(data)
     os.replace(tmp, path)
   except BaseException:
-    os.unlink(tmp)
+    tmp.unlink(missing_ok=True)
     raise
 
 
@@ -107,14 +106,17 @@ def mask_to_rle(mask: np.ndarray) -> dict:
   if mask.ndim != 2:
     raise ValueError(f'mask must be [H, W], got shape {mask.shape}')
   rle = mask_util.encode(np.asfortranarray(mask != 0, dtype=np.uint8))
-  return {'size': [int(rle['size'][0]), int(rle['size'][1])], 'counts': rle['counts'].decode('ascii')}
+  h, w = rle['size']
+  return {'size': [int(h), int(w)], 'counts': rle['counts'].decode('ascii')}
 
 
 def _compressed_counts(counts: str) -> np.ndarray:
   """Parses COCO's compressed RLE string (5 bits per char, continuation bit, deltas from i-2)."""
-  c = np.frombuffer(counts.encode('ascii', 'replace'), np.uint8).astype(np.int64) - 48
-  if c.size == 0:
+  if not counts:
     raise DataError('empty RLE counts string')
+  if not counts.isascii():
+    raise DataError('RLE counts string has characters outside the COCO alphabet')
+  c = np.frombuffer(counts.encode('ascii'), np.uint8).astype(np.int64) - 48
   if c.min() < 0 or c.max() > 63:
     raise DataError('RLE counts string has characters outside the COCO alphabet')
   more = (c & 0x20) != 0
@@ -141,7 +143,7 @@ def _rle_counts(segmentation: dict, h: int, w: int) -> np.ndarray:
     raise DataError(f'RLE size {size} does not match the image size [{h}, {w}]')
   counts = segmentation.get('counts')
   if isinstance(counts, bytes):
-    counts = counts.decode('ascii', 'replace')
+    counts = counts.decode('latin-1')
   if isinstance(counts, str):
     values = _compressed_counts(counts)
   elif isinstance(counts, (list, tuple)):

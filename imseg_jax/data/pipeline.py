@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import functools
 import os
+import warnings
 
 import grain
 import jax
@@ -55,12 +56,20 @@ def _check_flow_source(flow_source: str) -> None:
 
 
 def _labels(names, label_of: dict, where: str) -> np.ndarray:
-  """Semantic labels [N] (1..C) of category names; DataError naming `where` for unknown names."""
+  """Semantic labels [N] (1..C) of category names; 0 for a category not in data.categories.
+
+  Such objects (e.g. KITTI's tram, or DAVIS's class-agnostic 'object') still count for the motion
+  head, which reads only the moving flag; the semantic head treats them as ignore regions.
+  """
   unknown = sorted({name for name in names if name not in label_of})
-  if unknown:
-    raise fmt.DataError(f'{where}: categories {unknown} are not in data.categories '
-                        f'{list(label_of)}')
-  return np.array([label_of[name] for name in names], np.int32)
+  if unknown and (where, tuple(unknown)) not in _WARNED:
+    _WARNED.add((where, tuple(unknown)))
+    warnings.warn(f'{where}: categories {unknown} are not in data.categories {list(label_of)}; '
+                  'the semantic head ignores their objects', stacklevel=2)
+  return np.array([label_of.get(name, 0) for name in names], np.int32)
+
+
+_WARNED = set()
 
 
 def _instance_fields(bboxes, classes, moving, crowd) -> dict:

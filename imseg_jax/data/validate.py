@@ -48,12 +48,13 @@ def _check_files(root: str, image: dict, check_images: bool) -> list[str]:
   files = {'image': fmt.image_path(root, image), 'pair': fmt.pair_path(root, image)}
   if image.get('flow_file_name'):
     files['flow'] = fmt.flow_path(root, image)
-  missing = [f'{path}: missing {kind} file {where}' for kind, path in files.items()
-             if not os.path.isfile(path)]
-  if missing or not check_images:
-    return missing
-  errors, arrays = [], {}
-  for kind, path in files.items():
+  present = {kind: path for kind, path in files.items() if os.path.isfile(path)}
+  errors = [f'{path}: missing {kind} file {where}' for kind, path in files.items()
+            if kind not in present]
+  if not check_images:
+    return errors
+  arrays = {}
+  for kind, path in present.items():
     try:
       arrays[kind] = flow_io.read_flow(path) if kind == 'flow' else fmt.read_image(path)
     except fmt.DataError as e:
@@ -147,7 +148,7 @@ def _check_annotation(ann: dict, images: dict, categories: dict) -> list[str]:
   problems += [f'{where}: {k} {ann[k]!r} is not an integer'
                for k in ('id', 'image_id', 'category_id') if k in ann and not _is_int(ann[k])]
   moving = ann.get('moving')
-  if not (_is_int(moving) or isinstance(moving, bool)) or moving not in (0, 1):
+  if not _is_int(moving) or moving not in (0, 1):
     problems.append(f'{where} has no valid moving flag (0 or 1), got {moving!r}')
   if _is_int(ann.get('category_id')) and ann['category_id'] not in categories:
     problems.append(f'{where} has unknown category {ann["category_id"]}')

@@ -1,0 +1,222 @@
+"""Inference: fusion of the two heads, the Predictor, videos, frame directories, flow files, the
+prototype figure and the command's errors, on a tiny random-weight multi-task model."""
+
+import json
+import os
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from imseg_jax import fusion
+from imseg_jax import infer
+from imseg_jax import trainer
+from imseg_jax.data import flow as flow_lib
+from imseg_jax.data import format as format_lib
+from imseg_jax.data import pipeline
+from test_evaluate import ROOT_HW
+from test_evaluate import make_workdir
+
+NAMES = ('car', 'van', 'truck', 'pedestrian', 'cyclist')
+
+
+@pytest.fixture(scope='module')
+def tiny(tmp_path_factory, repo_root):
+  """(workdir, root, (cfg, model, variables), predictor) of a random-weight checkpoint."""
+  workdir, root = make_workdir(tmp_path_factory.mktemp('infer'), repo_root)
+  loaded = trainer.load_for_inference(workdir)
+  return workdir, root, loaded, infer.Predictor(*loaded)
+
+
+@pytest.fixture(scope='module')
+def frames(tiny):
+  """The root's val frames copied to a directory as 0.png.. and their flow as 0.flo.."""
+  _, root, _, _ = tiny
+  folder = os.path.join(os.path.dirname(root), 'frames')
+  os.makedirs(folder)
+  for i, image in enumerate(format_lib.load_split(root, 'val').images):
+    shutil.copy(format_lib.image_path(root, image), os.path.join(folder, f'{i}.png'))
+    shutil.copy(format_lib.flow_path(root, image), os.path.join(folder, f'{i}.flo'))
+  return folder
+
+
+# ----------------------------------------------------------------------------- fusion
+
+
+def _dets(boxes, scores, classes, hw=(40, 60)):
+  masks = np.zeros((len(boxes),) + hw, bool)
+  for m, (x1, y1, x2, y2) in zip(masks, boxes):
+    m[y1:y2, x1:x2] = True
+  return {'boxes': np.asarray(boxes, np.float32).reshape(-1, 4),
+          'scores': np.asarray(scores, np.float32), 'classes': np.asarray(classes, np.int32),
+          'masks': masks}
+
+
+def _hand_built():
+  semantic = _dets([(0, 0, 10, 10), (20, 0, 30, 10), (40, 20, 50, 30)], [0.9, 0.8, 0.7], [1, 4, 2])
+  # Motion: the car almost exactly, a sliver of the pedestrian (IoU 0.3), an unknown mover.
+  motion = _dets([(0, 0, 10, 9), (20, 0, 23, 10), (40, 0, 55, 10)], [0.95, 0.6, 0.85], [1, 1, 1])
+  return semantic, motion
+
+
+def test_fuse_marks_moving_static_and_unknown():
+  semantic, motion = _hand_built()
+  f = fusion.fuse(semantic, motion, iou_threshold=0.5)
+  assert f['semantic_moving'].tolist() == [True, False, False]
+  assert f['semantic_motion_index'].tolist() == [0, 1, -1]
+  np.testing.assert_allclose(f['semantic_motion_iou'], [0.9, 0.3, 0.0], atol=1e-6)
+  assert f['motion_semantic_index'].tolist() == [0, -1, -1]
+  assert f['motion_unknown'].tolist() == [False, True, True]
+  assert fusion.fuse(semantic, motion, iou_threshold=0.25)['semantic_moving'].tolist() == [
+      True, True, False]
+  no_motion = fusion.fuse(semantic, _dets([], [], []))
+  assert not no_motion['semantic_moving'].any() and no_motion['motion_unknown'].size == 0
+  no_semantic = fusion.fuse(_dets([], [], []), motion)
+  assert no_semantic['motion_unknown'].all() and no_semantic['semantic_moving'].size == 0
+
+
+def test_fused_results_labels_and_links():
+  semantic, motion = _hand_built()
+  dets = {'semantic': semantic, 'motion': motion}
+  out = infer.fused_results(dets, 7, NAMES, fusion.fuse(semantic, motion), first_id=1)
+  assert [r['label'] for r in out['semantic']] == ['car (moving)', 'pedestrian (static)',
+                                                   'van (static)']
+  assert [r['label'] for r in out['motion']] == ['car (moving)', 'unknown (moving)',
+                                                 'unknown (moving)']
+  ids = {r['id']: r for r in out['motion'] + out['semantic']}
+  assert len(ids) == 6
+  assert ids[out['semantic'][0]['motion_id']] is out['motion'][0]
+  assert ids[out['motion'][0]['semantic_id']] is out['semantic'][0]
+  assert out['semantic'][1]['motion_id'] == -1 and out['motion'][2]['semantic_id'] == -1
+  car = out['semantic'][0]
+  assert car['image_id'] == 7 and car['category_id'] == 1 and car['bbox'] == [0, 0, 10, 10]
+  decoded = format_lib.decode_segmentation(car['segmentation'], 40, 60)
+  assert np.array_equal(decoded.astype(bool), semantic['masks'][0])
+
+
+# ----------------------------------------------------------------------------- the predictor
+
+
+def test_predictor_inputs_match_the_evaluation_pipeline(tiny):
+  _, root, (cfg, _, _), predictor = tiny
+  batch = next(iter(pipeline.make_loader(root, 'val', cfg.data, cfg.model.motion_mode, 2,
+                                         train=False, seed=0)))
+  image = format_lib.load_split(root, 'val').images[0]
+  frame = format_lib.read_frame(root, image, need_flow=True)
+  x, motion = predictor.prepare(frame['image'], frame['flow'])
+  assert x.shape == (1, 64, 64, 3) and motion.shape == (1, 64, 64, 2)
+  np.testing.assert_allclose(x[0], batch['image'][0], atol=1e-5)
+  np.testing.assert_allclose(motion[0], batch['motion'][0], atol=1e-5)
+  with pytest.raises(infer.UserError, match='flow'):
+    predictor.prepare(frame['image'], None)
+
+
+def test_predictor_maps_detections_to_the_frame_size(tiny, frames):
+  _, _, (cfg, _, _), predictor = tiny
+  frame = format_lib.read_image(os.path.join(frames, '0.png'))
+  flow = flow_lib.read_flow(os.path.join(frames, '0.flo'))
+  dets = predictor(frame, flow, min_score=0.0)
+  assert dets['prototypes'].shape == (16, 16, cfg.model.num_prototypes)
+  for head in ('motion', 'semantic'):
+    d = dets[head]
+    n = len(d['scores'])
+    assert 0 < n <= cfg.eval.max_detections
+    assert d['masks'].shape == (n,) + ROOT_HW and d['masks'].dtype == bool
+    assert d['coeffs'].shape == (n, cfg.model.num_prototypes)
+    assert np.all(np.diff(d['scores']) <= 0) and d['scores'].min() > cfg.eval.score_threshold
+    assert np.all(d['boxes'][:, 2] <= ROOT_HW[1]) and np.all(d['boxes'][:, 3] <= ROOT_HW[0])
+  assert set(dets['motion']['classes'].tolist()) == {1}
+  high = predictor(frame, flow, min_score=float(np.median(dets['motion']['scores'])))
+  assert 0 < len(high['motion']['scores']) < len(dets['motion']['scores'])
+
+
+# ----------------------------------------------------------------------------- inputs and outputs
+
+
+def test_video_in_video_out(tiny, frames, tmp_path):
+  _, _, _, predictor = tiny
+  video = str(tmp_path / 'in.mp4')
+  writer = cv2.VideoWriter(video, cv2.VideoWriter_fourcc(*'mp4v'), 5, (80, 64))
+  base = cv2.resize(cv2.imread(os.path.join(frames, '0.png')), (80, 64))
+  for i in range(5):
+    writer.write(np.roll(base, 2 * i, axis=1))
+  writer.release()
+  summary = infer.run(predictor, [video], str(tmp_path / 'out.mp4'), score=0.0, show_flow=True,
+                      progress=False)
+  assert summary['frames'] == 5 and summary['json'] == str(tmp_path / 'out.json')
+  capture = cv2.VideoCapture(str(tmp_path / 'out.mp4'))
+  assert capture.get(cv2.CAP_PROP_FPS) == pytest.approx(5.0)
+  shapes = []
+  while True:
+    ok, image = capture.read()
+    if not ok:
+      break
+    shapes.append(image.shape)
+  assert shapes == [(64, 160, 3)] * 5                            # overlay + flow side by side
+  record = json.loads((tmp_path / 'out.json').read_text())
+  assert [im['file_name'] for im in record['images']] == [f'frame_{i:06d}' for i in range(5)]
+  assert {(im['width'], im['height']) for im in record['images']} == {(80, 64)}
+  assert record['motion']
+  assert {tuple(r['segmentation']['size']) for r in record['motion']} == {(64, 80)}
+  assert all('unknown' in r for r in record['motion'])
+  assert all(r['label'].endswith(('(moving)', '(static)')) for r in record['semantic'])
+
+
+def test_directory_with_flow_files(tiny, frames, tmp_path):
+  _, _, _, predictor = tiny
+  out = tmp_path / 'overlays'
+  summary = infer.run(predictor, [frames], str(out), flow='file', flow_dir=frames, score=0.2,
+                      progress=False)
+  assert summary['frames'] == 3
+  for i in range(3):
+    assert format_lib.read_image(out / f'{i}.png').shape == ROOT_HW + (3,)
+  record = json.loads((out / 'detections.json').read_text())
+  assert len(record['images']) == 3
+  # The JSON holds what the predictor finds on the same frame and flow file.
+  frame = format_lib.read_image(os.path.join(frames, '1.png'))
+  dets = predictor(frame, flow_lib.read_flow(os.path.join(frames, '1.flo')), min_score=0.2)
+  scores = [r['score'] for r in record['motion'] if r['image_id'] == 1]
+  np.testing.assert_allclose(scores, dets['motion']['scores'], rtol=1e-6)
+
+
+def test_first_frame_uses_negated_flow_to_the_next():
+  rng = np.random.default_rng(0)
+  a = cv2.GaussianBlur(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8), (7, 7), 2)
+  b = np.roll(a, 2, axis=1)
+  forward = infer.frame_flow(a, b, False, 'a', 'dis-fast', None)
+  assert np.array_equal(infer.frame_flow(a, b, True, 'a', 'dis-fast', None), -forward)
+  with pytest.raises(infer.UserError, match='no paired frame'):
+    infer.frame_flow(a, None, False, 'a', 'dis-fast', None)
+  with pytest.raises(infer.UserError, match='--flow-dir'):
+    infer.frame_flow(a, b, False, 'a', 'file', None)
+
+
+def test_command_prototype_figure_and_errors(tiny, frames, tmp_path, monkeypatch, capsys):
+  _, _, loaded, _ = tiny
+  monkeypatch.setattr(trainer, 'load_for_inference', lambda workdir, step=None: loaded)
+  pair = f"{os.path.join(frames, '1.png')},{os.path.join(frames, '0.png')}"
+  figure = tmp_path / 'fig.png'
+  assert infer.main(['--workdir', 'w', '--input', pair, '--output', str(figure), '--prototypes',
+                     '--score', '0', '--instance', '1']) == 0
+  picture = format_lib.read_image(figure)
+  assert picture.shape[0] == 3 * 96 + 2 * 2 + 60                 # 8 prototypes of 16x16: 3x3 grid
+  assert picture.shape[1] > 3 * picture.shape[0]                  # frame and three grids in a row
+  capsys.readouterr()
+  (tmp_path / 'bad.mp4').write_text('not a video')
+  cases = [
+      (['--input', str(tmp_path / 'bad.mp4'), '--output', str(tmp_path / 'o')], 'bad.mp4'),
+      (['--input', str(tmp_path / 'missing.png'), '--output', str(tmp_path / 'o')],
+       'no such file'),
+      (['--input', os.path.join(frames, '0.png'), '--output', str(tmp_path / 'o')],
+       'no paired frame'),
+      (['--input', pair, '--output', str(figure), '--prototypes', '--instance', '999'],
+       '--instance 999'),
+  ]
+  for args, message in cases:
+    assert infer.main(['--workdir', 'w'] + args) == 2, args
+    err = capsys.readouterr().err
+    assert message in err and 'Traceback' not in err, err
+  monkeypatch.undo()
+  assert infer.main(['--workdir', str(tmp_path / 'none'), '--input', pair, '--output', 'x']) == 2
+  assert 'config.json' in capsys.readouterr().err
