@@ -26,7 +26,6 @@ import cv2
 import jax
 import ml_collections
 import numpy as np
-from pycocotools import mask as mask_util
 
 from imseg_jax import anchors as anchors_lib
 from imseg_jax import fusion
@@ -97,11 +96,10 @@ def resize_bool_masks(masks: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
   out_h, out_w = out_hw
   if masks.shape[1:] == (out_h, out_w):
     return masks
-  out = np.zeros((masks.shape[0], out_h, out_w), bool)
-  for start in range(0, masks.shape[0], 128):                    # OpenCV's channel limit
-    chunk = np.ascontiguousarray(masks[start:start + 128].transpose(1, 2, 0)).astype(np.uint8)
-    resized = cv2.resize(chunk * 255, (out_w, out_h), interpolation=cv2.INTER_LINEAR)
-    out[start:start + 128] = resized.reshape(out_h, out_w, -1).transpose(2, 0, 1) >= 128
+  scaled = masks.view(np.uint8) * np.uint8(255)
+  out = np.empty((masks.shape[0], out_h, out_w), bool)
+  for i, mask in enumerate(scaled):                               # one at a time: no big transposes
+    out[i] = cv2.resize(mask, (out_w, out_h), interpolation=cv2.INTER_LINEAR) >= 128
   return out
 
 
@@ -197,11 +195,7 @@ def _check_rgb(array, what: str) -> np.ndarray:
 
 def encode_masks(masks: np.ndarray) -> list[dict]:
   """COCO compressed RLEs (counts as str) of binary masks [D, H, W]."""
-  if len(masks) == 0:
-    return []
-  rles = mask_util.encode(np.asfortranarray(np.asarray(masks, np.uint8).transpose(1, 2, 0)))
-  return [{'size': [int(r['size'][0]), int(r['size'][1])], 'counts': r['counts'].decode('ascii')}
-          for r in rles]
+  return [format_lib.mask_to_rle(mask) for mask in masks]
 
 
 def coco_results(dets: dict, image_id: int, category_ids, rles: list[dict] | None = None

@@ -175,10 +175,15 @@ def frozen_stage_prefixes(model_cfg) -> tuple[str, ...]:
 def init_variables(model: Yolact, rng: jax.Array, height: int, width: int,
                    motion_channels: int) -> dict:
   """{'params', 'batch_stats'} for inputs of height x width (jitted; wrap in jax.eval_shape for
-  shapes only)."""
+  shapes only).
+
+  The initialisers draw from an 'rbg' key derived from `rng` (deterministically): XLA:CPU compiles
+  the hundreds of per-parameter draws of the default partitionable threefry ~2.5x slower.
+  """
+  init_rng = jax.random.wrap_key_data(jax.random.bits(rng, (4,), jnp.uint32), impl='rbg')
   image = jnp.zeros((1, height, width, 3), jnp.float32)
   motion = jnp.zeros((1, height, width, motion_channels), jnp.float32) if motion_channels else None
-  return jax.jit(functools.partial(model.init, train=False))(rng, image, motion)
+  return jax.jit(functools.partial(model.init, train=False))(init_rng, image, motion)
 
 
 def count_params(params, exclude_aux: bool = True) -> int:

@@ -1,0 +1,254 @@
+"""The assembled YOLACT model: shapes, parameter trees and counts, one real forward, benchmark CLI.
+
+Shapes and counts use jax.eval_shape (no compile); one tiny model is compiled and run for real.
+"""
+
+import json
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from imseg_jax import anchors as anchors_lib
+from imseg_jax import benchmark
+from imseg_jax import config as config_lib
+from imseg_jax.models import yolact
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+TINY = str(ROOT / 'configs' / 'synthetic' / 'tiny.py')
+H, W = 64, 96  # non-square on purpose
+
+
+def _tiny_model_cfg(**changes):
+  cfg = config_lib.load_config(TINY).model
+  with cfg.unlocked():
+    for key, value in changes.items():
+      cfg[key] = value
+  return cfg
+
+
+def _shapes(model_cfg, height=H, width=W, batch=2, train=False, num_classes=5):
+  """(variables, outputs) as shape structs, without compiling."""
+  model = yolact.build_model(model_cfg, num_classes)
+  channels = yolact.motion_channels(model_cfg)
+  variables = jax.eval_shape(
+      lambda: yolact.init_variables(model, jax.random.key(0), height, width, channels))
+  image = jax.ShapeDtypeStruct((batch, height, width, 3), jnp.float32)
+  motion = jax.ShapeDtypeStruct((batch, height, width, channels), jnp.float32) if channels else None
+  out = jax.eval_shape(lambda v, i, m: model.apply(v, i, m, train=train), variables, image, motion)
+  return variables, out
+
+
+def _check_outputs(out, model_cfg, height, width, batch, num_classes, train):
+  num_anchors = anchors_lib.make_anchors(model_cfg, height, width).shape[0]
+  k = model_cfg.num_prototypes
+  assert out['prototypes'].shape == (batch, *yolact.prototype_shape(height, width), k)
+  assert set(out) == {'prototypes', *model_cfg.heads}
+  h3, w3 = yolact.level_shapes(height, width)[0]
+  for head in model_cfg.heads:
+    c = 1 if head == 'motion' else num_classes
+    head_out = out[head]
+    assert head_out['box_deltas'].shape == (batch, num_anchors, 4)
+    assert head_out['class_logits'].shape == (batch, num_anchors, c + 1)
+    assert head_out['mask_coeffs'].shape == (batch, num_anchors, k)
+    if train and model_cfg.segm_aux:
+      assert head_out['segm_logits'].shape == (batch, h3, w3, c)
+    else:
+      assert 'segm_logits' not in head_out
+
+
+def test_sizes_at_550():
+  assert yolact.level_shapes(550, 550) == [(69, 69), (35, 35), (18, 18), (9, 9), (5, 5)]
+  assert yolact.prototype_shape(550, 550) == (138, 138)
+  assert yolact.prototype_shape(64, 100) == (16, 26)
+
+
+@pytest.mark.parametrize('backbone', ['resnet50', 'mobilenet_v2', 'shufflenet_v2',
+                                      'efficientnet_b0'])
+def test_output_shapes_per_backbone(backbone):
+  cfg = _tiny_model_cfg(backbone=backbone, heads=('motion', 'semantic'))
+  _, out = _shapes(cfg, train=True)
+  _check_outputs(out, cfg, H, W, 2, 5, train=True)
+
+
+FUSION_CASES = [('rgb', False, 'sum_fpn')] + [
+    (mode, shared, fusion) for mode in ('rgb_rgb', 'rgb_of') for shared in (False, True)
+    for fusion in ('sum_fpn', 'concat_fpn', 'sum_features', 'concat_features')]
+
+
+@pytest.mark.parametrize('mode,shared,fusion', FUSION_CASES)
+def test_modes_and_fusions(mode, shared, fusion):
+  cfg = _tiny_model_cfg(motion_mode=mode, shared_streams=shared, fusion=fusion)
+  variables, out = _shapes(cfg, batch=1)
+  _check_outputs(out, cfg, H, W, 1, 5, train=False)
+  params = variables['params']
+  two_streams = mode != 'rgb' and not shared
+  expected = {'backbone', 'fpn', 'protonet', 'motion_head'}
+  if two_streams:
+    expected.add('motion_backbone')
+    if fusion.endswith('_fpn'):
+      expected.add('motion_fpn')
+  if mode != 'rgb' and fusion.startswith('concat'):
+    expected.add('fusion')
+  assert set(params) == expected
+  assert set(yolact.backbone_keys(cfg)) == expected & {'backbone', 'motion_backbone'}
+  assert params['backbone']['stem']['conv']['kernel'].shape[2] == 3
+  if two_streams:
+    stem = params['motion_backbone']['stem']['conv']['kernel']
+    assert stem.shape[2] == yolact.motion_channels(cfg)
+
+
+def test_param_tree_does_not_depend_on_train_and_holds_aux_in_heads():
+  cfg = _tiny_model_cfg(heads=('motion', 'semantic'))
+  model = yolact.build_model(cfg, 5)
+  image = jnp.zeros((1, H, W, 3))
+  motion = jnp.zeros((1, H, W, 2))
+  trees = [jax.eval_shape(lambda train=train: model.init(jax.random.key(0), image, motion,
+                                                         train=train))
+           for train in (False, True)]
+  assert jax.tree.structure(trees[0]) == jax.tree.structure(trees[1])
+  params = trees[0]['params']
+  fpn, k = cfg.fpn_channels, cfg.num_prototypes
+  assert params['motion_head']['segm_aux']['kernel'].shape == (1, 1, fpn, 1)
+  assert params['semantic_head']['segm_aux']['kernel'].shape == (1, 1, fpn, 5)
+  assert params['semantic_head']['cls']['kernel'].shape == (3, 3, cfg.head_channels, 3 * 6)
+  assert params['motion_head']['coeff']['kernel'].shape == (3, 3, cfg.head_channels, 3 * k)
+  aux = (fpn + 1) + (fpn * 5 + 5)
+  assert yolact.count_params(params, exclude_aux=False) - yolact.count_params(params) == aux
+  no_aux = yolact.build_model(_tiny_model_cfg(segm_aux=False), 5)
+  tree = jax.eval_shape(lambda: no_aux.init(jax.random.key(0), image, motion, train=True))
+  assert 'segm_aux' not in tree['params']['motion_head']
+
+
+def test_shared_streams_have_single_stream_parameters():
+  counts = {}
+  for name, changes in {'rgb': dict(motion_mode='rgb'),
+                        'ws_of': dict(motion_mode='rgb_of', shared_streams=True),
+                        'ws_rgb': dict(motion_mode='rgb_rgb', shared_streams=True),
+                        'two': dict(motion_mode='rgb_of')}.items():
+    variables, _ = _shapes(_tiny_model_cfg(**changes), batch=1)
+    counts[name] = yolact.count_params(variables['params'])
+  assert counts['ws_of'] == counts['ws_rgb'] == counts['rgb']
+  assert counts['two'] > 1.5 * counts['rgb']
+
+
+# (config file, paper's count in M, the fitted design's count in M); REFERENCE.md section 1.
+PAPER_COUNTS = [
+    ('rgb_resnet101', 49.6, 49.59),
+    ('rgbrgb_resnet101', 95.9, 95.96),
+    ('rgbof_resnet101', 95.9, 95.96),
+    ('rgbof_ws_resnet101', 49.6, 49.59),
+    ('rgbof_efficientnet', 21.2, 21.57),
+    ('rgbof_mobilenet_v2', 12.9, 12.98),
+    ('rgbof_shufflenet_v2', 11.1, 11.09),
+]
+
+
+@pytest.mark.parametrize('name,paper,fitted', PAPER_COUNTS)
+def test_parameter_counts_match_the_paper(name, paper, fitted):
+  cfg = config_lib.load_config(str(ROOT / 'configs' / 'kitti' / f'{name}.py'))
+  assert (cfg.data.height, cfg.data.width) == (550, 550) and cfg.model.heads == ('motion',)
+  variables = jax.eval_shape(lambda: yolact.init_variables(
+      yolact.build_model(cfg.model, len(cfg.data.categories)), jax.random.key(0), 550, 550,
+      yolact.motion_channels(cfg.model)))
+  millions = yolact.count_params(variables['params']) / 1e6
+  print(f'{name}: {millions:.3f}M (paper {paper}M)')
+  assert abs(millions - paper) / paper < 0.05
+  assert abs(millions - fitted) < 0.01
+
+
+def test_kitti_configs_share_the_paper_settings():
+  names = sorted(p.stem for p in (ROOT / 'configs' / 'kitti').glob('*.py')
+                 if p.stem != 'kitti_common')
+  assert len(names) == 11
+  for name in names:
+    cfg = config_lib.load_config(str(ROOT / 'configs' / 'kitti' / f'{name}.py'))
+    assert cfg.datasets.main.root == 'data/kitti_instancemotseg'
+    assert (cfg.train.batch_size, cfg.train.lr, cfg.train.lr_steps) == (4, 1e-4, (280_000, 600_000))
+    assert cfg.train.weight_decay == 5e-4 and cfg.train.momentum == 0.9
+    expected_heads = {'multitask': ('motion', 'semantic'), 'semantic': ('semantic',)}
+    assert cfg.model.heads == expected_heads.get(name.split('_')[0], ('motion',))
+    if name.startswith(('semantic', 'rgb_')):
+      assert cfg.model.motion_mode == 'rgb'
+
+
+def test_frozen_stage_prefixes_name_real_parameters():
+  cfg = _tiny_model_cfg(freeze_stages=2)
+  assert yolact.frozen_stage_prefixes(cfg) == (
+      'backbone/stem/', 'backbone/stage1_', 'motion_backbone/stem/', 'motion_backbone/stage1_')
+  variables, _ = _shapes(cfg, batch=1)
+  paths = ['/'.join(k.key for k in path)
+           for path, _ in jax.tree_util.tree_leaves_with_path(variables['params'])]
+  for prefix in yolact.frozen_stage_prefixes(cfg):
+    assert any(p.startswith(prefix) for p in paths), prefix
+  assert yolact.frozen_stage_prefixes(_tiny_model_cfg(freeze_stages=0)) == ()
+
+
+def test_bad_inputs_and_configs_are_rejected():
+  with pytest.raises(ValueError, match='motion_mode'):
+    yolact.build_model(_tiny_model_cfg(motion_mode='flow'), 5)
+  with pytest.raises(ValueError, match='fusion'):
+    yolact.build_model(_tiny_model_cfg(fusion='max_fpn'), 5)
+  with pytest.raises(ValueError, match='heads'):
+    yolact.build_model(_tiny_model_cfg(heads=('depth',)), 5)
+  model = yolact.build_model(_tiny_model_cfg(), 5)
+  image = jnp.zeros((1, H, W, 3))
+  for motion in (None, jnp.zeros((1, H, W, 3))):
+    with pytest.raises(ValueError, match='needs motion'):
+      jax.eval_shape(lambda m=motion: model.init(jax.random.key(0), image, m))
+
+
+@pytest.fixture(scope='module')
+def tiny_multitask():
+  """A real init and a compiled inference forward of the tiny multi-task model."""
+  cfg = config_lib.load_config(f'{TINY}:multitask')
+  model = yolact.build_model(cfg.model, len(cfg.data.categories))
+  variables = yolact.init_variables(model, jax.random.key(0), H, W, 2)
+  forward = jax.jit(lambda v, i, m: model.apply(v, i, m))
+  rng = np.random.default_rng(0)
+  image = jnp.asarray(rng.normal(size=(2, H, W, 3)), jnp.float32)
+  motion = jnp.asarray(rng.normal(size=(2, H, W, 2)), jnp.float32)
+  return cfg, variables, forward, image, motion
+
+
+def test_real_forward_is_finite(tiny_multitask):
+  cfg, variables, forward, image, motion = tiny_multitask
+  out = forward(variables, image, motion)
+  _check_outputs(out, cfg.model, H, W, 2, 5, train=False)
+  for leaf in jax.tree.leaves(out):
+    assert np.all(np.isfinite(leaf))
+  assert float(out['prototypes'].min()) >= 0.0 and float(out['prototypes'].max()) > 0.0
+  coeffs = np.asarray(out['motion']['mask_coeffs'])
+  assert np.abs(coeffs).max() <= 1.0 and np.abs(coeffs).max() > 0.0
+  # The two images of the batch differ, and so do their predictions.
+  assert not np.allclose(out['motion']['class_logits'][0], out['motion']['class_logits'][1])
+
+
+def test_heads_are_isolated_in_the_param_tree(tiny_multitask):
+  _, variables, forward, image, motion = tiny_multitask
+  params = dict(variables['params'])
+  params['semantic_head'] = jax.tree.map(lambda x: x + 0.5, params['semantic_head'])
+  base = forward(variables, image, motion)
+  changed = forward({**variables, 'params': params}, image, motion)
+  for key in ('box_deltas', 'class_logits', 'mask_coeffs'):
+    np.testing.assert_array_equal(base['motion'][key], changed['motion'][key])
+    assert not np.allclose(base['semantic'][key], changed['semantic'][key])
+  np.testing.assert_array_equal(base['prototypes'], changed['prototypes'])
+
+
+def test_benchmark_cli_prints_json(capsys):
+  assert benchmark.main(['--config', f'{TINY}:rgb', '--size', '64x96', '--repeats', '1',
+                         '--json']) == 0
+  result = json.loads(capsys.readouterr().out)
+  cfg = config_lib.load_config(f'{TINY}:rgb')
+  variables, out = _shapes(cfg.model, batch=1)
+  assert result['params']['total'] == yolact.count_params(variables['params'])
+  assert result['params']['trunk'] + result['params']['motion_head'] == result['params']['total']
+  assert result['anchors'] == anchors_lib.make_anchors(cfg.model, H, W).shape[0]
+  assert result['output_shapes']['motion']['box_deltas'] == list(out['motion']['box_deltas'].shape)
+  assert result['flops'] > 0
+  for key in ('network', 'postprocess', 'end_to_end'):
+    assert result[key]['median_ms'] > 0 and result[key]['min_ms'] <= result[key]['median_ms']
+  assert result['fps'] > 0
