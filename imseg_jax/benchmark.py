@@ -6,9 +6,9 @@
 Parameters exclude the auxiliary segmentation convs (training only, as in the paper's counts).
 FLOPs come from XLA's cost analysis of the jitted inference forward (network only). Latency is
 the median and minimum over `--repeats` runs after compilation, on randomly initialised weights;
-post-processing (Fast NMS and mask crops of every head) and the end-to-end network + detections
-are timed the same way. Optical flow is an input, so its computation is not included, as in the
-paper's FPS.
+post-processing (Fast NMS and mask crops of every head) and end to end (the compiled network,
+then the compiled post-processing) are timed the same way. Optical flow is an input, so its
+computation is not included, as in the paper's FPS. `--config.a.b=value` overrides a config key.
 """
 
 from __future__ import annotations
@@ -88,9 +88,12 @@ def run_benchmark(cfg, height: int, width: int, batch: int, repeats: int) -> dic
   forward = jax.jit(network).lower(variables, image, motion).compile()
   out = forward(variables, image, motion)
   post = jax.jit(detections).lower(out).compile()
-  end_to_end = jax.jit(lambda v, i, m: detections(network(v, i, m))).lower(
-      variables, image, motion).compile()
-  e2e_latency = time_calls(end_to_end, (variables, image, motion), repeats)
+  inputs = (variables, image, motion)
+  latency = {
+      'network': time_calls(forward, inputs, repeats),
+      'postprocess': time_calls(post, (out,), repeats),
+      'end_to_end': time_calls(lambda *args: post(forward(*args)), inputs, repeats),
+  }
   device = jax.devices()[0]
   return {
       'model': {'backbone': cfg.model.backbone, 'width_multiplier': cfg.model.width_multiplier,
@@ -102,10 +105,8 @@ def run_benchmark(cfg, height: int, width: int, batch: int, repeats: int) -> dic
       'flops': _flops(forward),
       'anchors': int(anchors.shape[0]),
       'output_shapes': jax.tree.map(lambda x: list(x.shape), out),
-      'network': time_calls(forward, (variables, image, motion), repeats),
-      'postprocess': time_calls(post, (out,), repeats),
-      'end_to_end': e2e_latency,
-      'fps': batch * 1e3 / e2e_latency['median_ms'],
+      **latency,
+      'fps': batch * 1e3 / latency['end_to_end']['median_ms'],
   }
 
 
@@ -119,7 +120,10 @@ def format_report(spec: str, r: dict) -> str:
   """The human-readable table of `run_benchmark`'s result."""
   m, p, i = r['model'], r['params'], r['input']
   heads = ', '.join(f'{k} {v / 1e6:.3f}M' for k, v in p.items() if k.endswith('_head'))
-  timing = lambda t: f'median {t["median_ms"]:.1f} ms, min {t["min_ms"]:.1f} ms'
+
+  def timing(t):
+    return f'median {t["median_ms"]:.1f} ms, min {t["min_ms"]:.1f} ms'
+
   flops = 'n/a' if r['flops'] is None else f'{r["flops"] / 1e9:.2f} GFLOP per batch'
   lines = [
       f'config       {spec}',

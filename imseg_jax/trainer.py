@@ -460,6 +460,43 @@ def validate(setup: Setup, state: TrainState, cfg, progress: bool) -> dict:
   return evaluate.flatten_metrics(results)
 
 
+def write_overlays(setup: Setup, state: TrainState, cfg, out_dir: str, progress: bool) -> list:
+  """Draws the first `train.num_overlays` validation frames: overlay | GT moving mask | flow."""
+  import tqdm
+  from imseg_jax import fusion, infer, viz
+  from imseg_jax.data import flow as flow_lib
+  from imseg_jax.data import format as fmt
+  head = 'motion' if 'motion' in cfg.model.heads else cfg.model.heads[0]
+  ds = cfg.datasets[cfg.train.tasks[head].dataset]
+  split = fmt.load_split(ds.root, ds.val_split)
+  variables = {'params': merge_params(state.params), 'batch_stats': state.batch_stats}
+  predictor = infer.Predictor(cfg, setup.model, variables)
+  os.makedirs(out_dir, exist_ok=True)
+  paths = []
+  for image in tqdm.tqdm(split.images[:int(cfg.train.num_overlays)], desc='overlays',
+                         disable=not progress):
+    need_flow = cfg.model.motion_mode == 'rgb_of'
+    frame = fmt.read_frame(ds.root, image, need_flow and cfg.data.flow_source == 'file')
+    if need_flow and 'flow' not in frame:
+      frame['flow'] = flow_lib.compute_flow(frame['image'], frame['pair'], cfg.data.flow_source)
+    motion = {'rgb_of': frame.get('flow'), 'rgb_rgb': frame['pair']}.get(cfg.model.motion_mode)
+    dets = predictor(frame['image'], motion, min_score=cfg.eval.moving_score)
+    fused = (fusion.fuse(dets['semantic'], dets['motion'])
+             if 'semantic' in dets and 'motion' in dets else None)
+    panels = [viz.overlay(frame['image'], dets, predictor.class_names, fused)]
+    anns = [a for a in split.anns_by_image[image['id']] if fmt.is_moving(a)]
+    gt = fmt.annotation_masks(anns, image['height'], image['width']).any(axis=0) if anns else (
+        np.zeros((image['height'], image['width']), bool))
+    panels.append(np.where(gt[..., None], np.array([255, 64, 64], np.uint8),
+                           (frame['image'] * 0.4).astype(np.uint8)))
+    if 'flow' in frame:
+      panels.append(flow_lib.flow_to_color(frame['flow']))
+    path = os.path.join(out_dir, f'{image["id"]:06d}.png')
+    fmt.write_image(path, np.concatenate(panels, axis=1))
+    paths.append(path)
+  return paths
+
+
 def train_and_evaluate(cfg, workdir: str, *, progress: bool = True,
                        stop_after: int | None = None) -> dict:
   """Trains `cfg` in `workdir` (resuming if it holds checkpoints), then evaluates it.
@@ -544,20 +581,23 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True,
         elif step % cfg.train.ckpt_every == 0:
           save_checkpoint(manager, state, data_state())
       finish_pending()
-      save_checkpoint(manager, state, data_state())
-      manager.wait_until_finished()
       if step < num_steps:
+        save_checkpoint(manager, state, data_state())
         return {}
   finally:
     bar.close()
     manager.wait_until_finished()
 
   results = validate(setup, state, cfg, progress=progress)
+  if step not in manager.all_steps():
+    save_checkpoint(manager, state, data_state(), {best_key: results.get(best_key, 0.0)})
+    manager.wait_until_finished()
   logger.write(step, {f'val/{k}': v for k, v in results.items()})
   logger.close()
   with open(os.path.join(workdir, 'final_metrics.json'), 'w') as f:
     json.dump(results, f, indent=2, sort_keys=True)
-  if best_key in results and step not in manager.all_steps():
-    save_checkpoint(manager, state, data_state(), {best_key: results[best_key]})
-  manager.wait_until_finished()
+  if cfg.train.num_overlays:
+    paths = write_overlays(setup, state, cfg, os.path.join(workdir, 'overlays'), progress)
+    print(f'wrote {len(paths)} overlays (prediction | GT moving mask | flow) to '
+          f'{os.path.join(workdir, "overlays")}')
   return results

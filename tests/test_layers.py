@@ -38,10 +38,17 @@ def _assert_same(fast, reference, x, kernel):
   return out.shape
 
 
+@pytest.fixture
+def small_grad_blocks(monkeypatch):
+  """Row blocks of a few rows in the depthwise kernel gradient, so several blocks (and a padded
+  last one) are exercised on small inputs."""
+  monkeypatch.setattr(layers, '_GRAD_BLOCK_BYTES', 1000)
+
+
 @pytest.mark.parametrize('size', [(11, 8), (10, 13)])
 @pytest.mark.parametrize('kernel_size', [3, 5])
 @pytest.mark.parametrize('strides', [1, 2])
-def test_depthwise_matches_grouped_conv(size, kernel_size, strides):
+def test_depthwise_matches_grouped_conv(size, kernel_size, strides, small_grad_blocks):
   channels = 6
   x = _normal((2, *size, channels))
   kernel = _normal((kernel_size, kernel_size, 1, channels), seed=1)
@@ -51,7 +58,7 @@ def test_depthwise_matches_grouped_conv(size, kernel_size, strides):
   assert shape[1:3] == tuple(-(-n // strides) for n in size)  # ceil(n / strides)
 
 
-def test_depthwise_explicit_padding():
+def test_depthwise_explicit_padding(small_grad_blocks):
   x = _normal((1, 9, 7, 4))
   kernel = _normal((3, 3, 1, 4), seed=1)
   _assert_same(lambda a, b: layers.depthwise_conv(a, b, 2, padding=0),

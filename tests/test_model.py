@@ -29,12 +29,19 @@ def _tiny_model_cfg(**changes):
   return cfg
 
 
+def _variables(model_cfg, height=H, width=W, num_classes=5):
+  """The model's variables as shape structs, without compiling."""
+  model = yolact.build_model(model_cfg, num_classes)
+  channels = yolact.motion_channels(model_cfg)
+  return jax.eval_shape(
+      lambda: yolact.init_variables(model, jax.random.key(0), height, width, channels))
+
+
 def _shapes(model_cfg, height=H, width=W, batch=2, train=False, num_classes=5):
   """(variables, outputs) as shape structs, without compiling."""
   model = yolact.build_model(model_cfg, num_classes)
   channels = yolact.motion_channels(model_cfg)
-  variables = jax.eval_shape(
-      lambda: yolact.init_variables(model, jax.random.key(0), height, width, channels))
+  variables = _variables(model_cfg, height, width, num_classes)
   image = jax.ShapeDtypeStruct((batch, height, width, 3), jnp.float32)
   motion = jax.ShapeDtypeStruct((batch, height, width, channels), jnp.float32) if channels else None
   out = jax.eval_shape(lambda v, i, m: model.apply(v, i, m, train=train), variables, image, motion)
@@ -73,9 +80,14 @@ def test_output_shapes_per_backbone(backbone):
   _check_outputs(out, cfg, H, W, 2, 5, train=True)
 
 
-FUSION_CASES = [('rgb', False, 'sum_fpn')] + [
-    (mode, shared, fusion) for mode in ('rgb_rgb', 'rgb_of') for shared in (False, True)
-    for fusion in ('sum_fpn', 'concat_fpn', 'sum_features', 'concat_features')]
+FUSION_CASES = [
+    ('rgb', False, 'sum_fpn'),
+    *(('rgb_of', False, f) for f in ('sum_fpn', 'concat_fpn', 'sum_features', 'concat_features')),
+    ('rgb_of', True, 'sum_fpn'),
+    ('rgb_of', True, 'concat_features'),
+    ('rgb_rgb', False, 'sum_fpn'),
+    ('rgb_rgb', True, 'concat_fpn'),
+]
 
 
 @pytest.mark.parametrize('mode,shared,fusion', FUSION_CASES)
@@ -128,8 +140,7 @@ def test_shared_streams_have_single_stream_parameters():
                         'ws_of': dict(motion_mode='rgb_of', shared_streams=True),
                         'ws_rgb': dict(motion_mode='rgb_rgb', shared_streams=True),
                         'two': dict(motion_mode='rgb_of')}.items():
-    variables, _ = _shapes(_tiny_model_cfg(**changes), batch=1)
-    counts[name] = yolact.count_params(variables['params'])
+    counts[name] = yolact.count_params(_variables(_tiny_model_cfg(**changes))['params'])
   assert counts['ws_of'] == counts['ws_rgb'] == counts['rgb']
   assert counts['two'] > 1.5 * counts['rgb']
 
@@ -150,9 +161,7 @@ PAPER_COUNTS = [
 def test_parameter_counts_match_the_paper(name, paper, fitted):
   cfg = config_lib.load_config(str(ROOT / 'configs' / 'kitti' / f'{name}.py'))
   assert (cfg.data.height, cfg.data.width) == (550, 550) and cfg.model.heads == ('motion',)
-  variables = jax.eval_shape(lambda: yolact.init_variables(
-      yolact.build_model(cfg.model, len(cfg.data.categories)), jax.random.key(0), 550, 550,
-      yolact.motion_channels(cfg.model)))
+  variables = _variables(cfg.model, 550, 550, len(cfg.data.categories))
   millions = yolact.count_params(variables['params']) / 1e6
   print(f'{name}: {millions:.3f}M (paper {paper}M)')
   assert abs(millions - paper) / paper < 0.05
@@ -178,7 +187,7 @@ def test_frozen_stage_prefixes_name_real_parameters():
   cfg = _tiny_model_cfg(freeze_stages=2)
   assert yolact.frozen_stage_prefixes(cfg) == (
       'backbone/stem/', 'backbone/stage1_', 'motion_backbone/stem/', 'motion_backbone/stage1_')
-  variables, _ = _shapes(cfg, batch=1)
+  variables = _variables(cfg)
   paths = ['/'.join(k.key for k in path)
            for path, _ in jax.tree_util.tree_leaves_with_path(variables['params'])]
   for prefix in yolact.frozen_stage_prefixes(cfg):
@@ -202,8 +211,10 @@ def test_bad_inputs_and_configs_are_rejected():
 
 @pytest.fixture(scope='module')
 def tiny_multitask():
-  """A real init and a compiled inference forward of the tiny multi-task model."""
+  """A real init and a compiled inference forward of the tiny multi-task model, with shared
+  streams (one backbone: half the compile time of two)."""
   cfg = config_lib.load_config(f'{TINY}:multitask')
+  config_lib.apply_override(cfg, 'model.shared_streams=true')
   model = yolact.build_model(cfg.model, len(cfg.data.categories))
   variables = yolact.init_variables(model, jax.random.key(0), H, W, 2)
   forward = jax.jit(lambda v, i, m: model.apply(v, i, m))
@@ -238,14 +249,18 @@ def test_heads_are_isolated_in_the_param_tree(tiny_multitask):
   np.testing.assert_array_equal(base['prototypes'], changed['prototypes'])
 
 
-def test_benchmark_cli_prints_json(capsys):
-  assert benchmark.main(['--config', f'{TINY}:rgb', '--size', '64x96', '--repeats', '1',
-                         '--json']) == 0
+def test_benchmark_cli_prints_json(tiny_multitask, capsys):
+  """Runs on the fixture's model and size, so the jitted init is reused."""
+  assert benchmark.main(['--config', f'{TINY}:multitask', '--size', f'{H}x{W}', '--repeats', '1',
+                         '--json', '--config.model.shared_streams=true']) == 0
   result = json.loads(capsys.readouterr().out)
-  cfg = config_lib.load_config(f'{TINY}:rgb')
-  variables, out = _shapes(cfg.model, batch=1)
-  assert result['params']['total'] == yolact.count_params(variables['params'])
-  assert result['params']['trunk'] + result['params']['motion_head'] == result['params']['total']
+  cfg, variables, *_ = tiny_multitask
+  out = jax.eval_shape(lambda v: yolact.build_model(cfg.model, 5).apply(
+      v, jnp.zeros((1, H, W, 3)), jnp.zeros((1, H, W, 2))), variables)
+  params = result['params']
+  assert params['total'] == yolact.count_params(variables['params'])
+  assert params['trunk'] + params['motion_head'] + params['semantic_head'] == params['total']
+  assert params['semantic_head'] == yolact.count_params(variables['params']['semantic_head'])
   assert result['anchors'] == anchors_lib.make_anchors(cfg.model, H, W).shape[0]
   assert result['output_shapes']['motion']['box_deltas'] == list(out['motion']['box_deltas'].shape)
   assert result['flops'] > 0

@@ -49,6 +49,7 @@ VERSION = 1  # bump whenever the output changes, so cached roots are regenerated
 # (static, moving) object counts per class in KITTI InstanceMotSeg.
 PAPER_COUNTS = {'car': (29656, 8788), 'van': (3388, 1382), 'truck': (542, 1117),
                 'pedestrian': (927, 1358), 'cyclist': (243, 1292)}
+SPLITS = ('train', 'val')
 MIN_AREA = 20                  # px: less visible objects are not annotated (they still occlude)
 OBJECTS_PER_FRAME = (2, 8)     # objects drawn per frame: 2 + Binomial(6, 0.45)
 _OBJECTS_P = 0.45
@@ -69,6 +70,7 @@ OBJECT_BASE = 8                # label of object k is OBJECT_BASE + k
 _NOISE_SIZE = 128              # value-noise lattice (a power of two; periodic)
 _AMBIENT = 0.5
 _EDGE_BLUR = 2.0               # painted edges are box-filtered over this many pixels (no aliasing)
+_TRIES_PER_DEPTH = 10          # placements tried at one distance before drawing another
 _MAX_ATTEMPTS = 8              # scenes drawn for a frame before a positive frame gives up a mover
 
 _VEHICLE_PAINT = ((0.9, 0.9, 0.88), (0.07, 0.07, 0.08), (0.6, 0.61, 0.63), (0.32, 0.33, 0.35),
@@ -91,16 +93,18 @@ _STATIC_KINDS = {'car': (('parked', 0.6), ('stopped', 0.4)),
                  'truck': (('parked', 0.5), ('stopped', 0.5)),
                  'pedestrian': (('standing', 1.0),),
                  'cyclist': (('standing', 1.0),)}
-_MOVING_KINDS = {'car': (('along', 0.4), ('oncoming', 0.32), ('with_ego', 0.2), ('crossing', 0.08)),
-                 'van': (('along', 0.4), ('oncoming', 0.32), ('with_ego', 0.2), ('crossing', 0.08)),
-                 'truck': (('along', 0.4), ('oncoming', 0.35), ('with_ego', 0.2), ('crossing', 0.05)),
+_VEHICLE_MOTIONS = (('along', 0.4), ('oncoming', 0.32), ('with_ego', 0.2), ('crossing', 0.08))
+_MOVING_KINDS = {'car': _VEHICLE_MOTIONS, 'van': _VEHICLE_MOTIONS,
+                 'truck': (('along', 0.4), ('oncoming', 0.35), ('with_ego', 0.2),
+                           ('crossing', 0.05)),
                  'pedestrian': (('walking', 0.55), ('crossing', 0.45)),
                  'cyclist': (('along', 0.4), ('oncoming', 0.3), ('crossing', 0.3))}
 # Speed ranges (m per frame) by motion kind; pedestrians and cyclists have their own.
 _SPEEDS = {'vehicle': {'along': (0.2, 1.6), 'oncoming': (0.4, 1.4), 'crossing': (0.3, 1.0)},
            'pedestrian': {'walking': (0.08, 0.18), 'crossing': (0.08, 0.2)},
            'cyclist': {'along': (0.25, 0.7), 'oncoming': (0.25, 0.7), 'crossing': (0.25, 0.6)}}
-_AHEAD = {'vehicle': (3.5, 32.0), 'pedestrian': (3.0, 22.0), 'cyclist': (3.0, 25.0)}  # m, log-uniform
+# Distance ahead of the camera (m), log-uniform.
+_AHEAD = {'vehicle': (3.5, 32.0), 'pedestrian': (3.0, 22.0), 'cyclist': (3.0, 25.0)}
 
 
 def _family(category: str) -> str:
@@ -146,7 +150,8 @@ def _object_centre(obj: dict, time: float) -> np.ndarray:
 def _footprint(obj: dict, time: float) -> np.ndarray:
   """World ground points [5, 3] of the object: footprint centre and corners."""
   w, _, l = obj['size']
-  local = np.array([(0.0, 0.0, 0.0)] + [(x, 0.0, z) for x in (-w / 2, w / 2) for z in (-l / 2, l / 2)])
+  corners = [(x, 0.0, z) for x in (-w / 2, w / 2) for z in (-l / 2, l / 2)]
+  local = np.array([(0.0, 0.0, 0.0)] + corners)
   return local @ rotation(obj['heading']).T + _object_centre(obj, time)
 
 
@@ -204,7 +209,7 @@ def cell_probabilities(negative_fraction: float) -> tuple[np.ndarray, np.ndarray
 
 
 def is_negative(index: int, negative_fraction: float) -> bool:
-  """Whether frame `index` of a split is negative: exactly round(fraction * n) of n, spread evenly."""
+  """Whether frame `index` of a split is negative: round(fraction * n) of n frames, spread out."""
   q = round(negative_fraction * 1_000_000)
   return (index + 1) * q // 1_000_000 > index * q // 1_000_000
 
@@ -232,7 +237,8 @@ def _object_parts(rng: np.random.Generator, category: str) -> tuple[tuple, list[
   if category == 'car':
     w, h, l = u(1.6, 1.85), u(1.35, 1.6), u(3.8, 4.8)
     paint = _colour(rng, _VEHICLE_PAINT, _VEHICLE_PAINT_P)
-    parts = [_part((-w / 2 + 0.06, -0.25 * h, -l / 2 + 0.45), (w / 2 - 0.06, 0, l / 2 - 0.45), _TYRE),
+    parts = [_part((-w / 2 + 0.06, -0.25 * h, -l / 2 + 0.45), (w / 2 - 0.06, 0, l / 2 - 0.45),
+                   _TYRE),
              _part((-w / 2, -0.62 * h, -l / 2), (w / 2, -0.22 * h, l / 2), paint,
                    lamps=(-0.5 * h, -0.38 * h)),
              _part((-0.43 * w, -h, -0.32 * l), (0.43 * w, -0.62 * h, 0.18 * l), paint,
@@ -259,7 +265,8 @@ def _object_parts(rng: np.random.Generator, category: str) -> tuple[tuple, list[
     s = h / 1.75
     w, l = 0.48 * s, 0.3
     parts = [_part((-0.17 * s, -0.47 * h, -0.12), (0.17 * s, 0, 0.12), _colour(rng, _CLOTHES)),
-             _part((-0.24 * s, -0.83 * h, -0.15), (0.24 * s, -0.47 * h, 0.15), _colour(rng, _CLOTHES)),
+             _part((-0.24 * s, -0.83 * h, -0.15), (0.24 * s, -0.47 * h, 0.15),
+                   _colour(rng, _CLOTHES)),
              _part((-0.09 * s, -h, -0.1), (0.09 * s, -0.85 * h, 0.1), _colour(rng, _SKIN))]
   elif category == 'cyclist':
     h, l = u(1.6, 1.9), u(1.6, 1.8)
@@ -282,7 +289,8 @@ def _facades(rng: np.random.Generator) -> dict:
   n = len(edges) - 1
   heights = np.where(rng.random(n) < 0.15, 0.0, rng.uniform(5.0, 22.0, n))
   return {'edges': np.array(edges), 'heights': heights,
-          'colours': np.stack([_colour(rng, _FACADES, jitter=0.12) for _ in range(n)]).astype(np.float32),
+          'colours': np.stack([_colour(rng, _FACADES, jitter=0.12)
+                               for _ in range(n)]).astype(np.float32),
           'period': rng.uniform(2.4, 4.0, n), 'floor': rng.uniform(2.8, 3.5, n),
           'duty_x': rng.uniform(0.4, 0.65, n), 'duty_y': rng.uniform(0.4, 0.6, n),
           'window': np.stack([rng.uniform(0.08, 0.25) * np.array([0.9, 1.0, 1.15])
@@ -339,24 +347,33 @@ def _motion(rng: np.random.Generator, scene: dict, category: str, kind: str, wid
   family = _family(category)
   if kind == 'parked':
     right = rng.random() < 0.65
-    x = road['right'] - width / 2 - rng.uniform(0.1, 0.4) if right else \
-        road['left'] + width / 2 + rng.uniform(0.1, 0.4)
+    x = (road['right'] - width / 2 - rng.uniform(0.1, 0.4) if right else
+         road['left'] + width / 2 + rng.uniform(0.1, 0.4))
     heading = 0.0 if right or rng.random() < 0.5 else math.pi
-    return x, heading + jitter, 0.0
+    return x, heading + jitter, np.zeros(2)
   if kind == 'stopped':
     lane = int(rng.integers(0, road['lanes']))
-    return lane_x(lane) + rng.normal(0, 0.3), (math.pi if lane < road['oncoming'] else 0.0) + jitter, 0.0
+    heading = (math.pi if lane < road['oncoming'] else 0.0) + jitter
+    return lane_x(lane) + rng.normal(0, 0.3), heading, np.zeros(2)
   if kind == 'standing':
-    x = _pavement_x(rng, road) if rng.random() < 0.75 else (
-        road['right'] - rng.uniform(0.3, 0.8) if rng.random() < 0.7 else road['left'] + rng.uniform(0.3, 0.8))
-    heading = rng.uniform(-math.pi, math.pi) if category == 'pedestrian' else rng.choice([0, math.pi]) + jitter
-    return x, heading, 0.0
+    if rng.random() < 0.75:
+      x = _pavement_x(rng, road)
+    elif rng.random() < 0.7:
+      x = road['right'] - rng.uniform(0.3, 0.8)                         # at the kerb
+    else:
+      x = road['left'] + rng.uniform(0.3, 0.8)
+    if category == 'pedestrian':
+      heading = rng.uniform(-math.pi, math.pi)
+    else:
+      heading = rng.choice([0.0, math.pi]) + jitter
+    return x, heading, np.zeros(2)
   if kind == 'with_ego':
     ego = scene['ego']['displacement']
     return own_lane + rng.normal(0, 0.3), math.atan2(ego[0], ego[1]), rng.uniform(0.9, 1.1) * ego
   speed = rng.uniform(*_SPEEDS[family][kind])
   if kind == 'along':
-    x = road['right'] - rng.uniform(0.5, 1.0) if family == 'cyclist' else own_lane + rng.normal(0, 0.3)
+    x = (road['right'] - rng.uniform(0.5, 1.0) if family == 'cyclist' else
+         own_lane + rng.normal(0, 0.3))
     heading = jitter
   elif kind == 'oncoming':
     x = (road['left'] + rng.uniform(0.5, 1.0) if family == 'cyclist' else
@@ -410,7 +427,12 @@ def _acceptable(scene: dict, obj: dict, others: list[dict]) -> bool:
 
 def _place_object(rng: np.random.Generator, scene: dict, others: list[dict], category: str,
                   moving: bool, tries: int) -> dict | None:
-  """Draws the object's appearance once, then motion and placement until they are acceptable."""
+  """Draws the object's appearance once, then placements until one is acceptable.
+
+  The distance ahead is kept for `_TRIES_PER_DEPTH` motions before it is redrawn, so that movers
+  (which must show a visible separation, easier when near) are not much nearer than static
+  objects: size on the image says little about motion.
+  """
   size, parts = _object_parts(rng, category)
   texture = rng.uniform(0.0, _NOISE_SIZE, 2)
   family = _family(category)
@@ -418,15 +440,16 @@ def _place_object(rng: np.random.Generator, scene: dict, others: list[dict], cat
   if scene['ego']['forward'] == 0.0:
     kinds = tuple(k for k in kinds if k[0] != 'with_ego')
   lo, hi = _AHEAD[family]
-  for _ in range(tries):
+  camera = scene['camera']
+  for i in range(tries):
+    if i % _TRIES_PER_DEPTH == 0:
+      ahead = lo * (hi / lo) ** rng.random()
     kind = _pick(rng, kinds)
     x, heading, velocity = _motion(rng, scene, category, kind, size[0])
-    ahead = lo * (hi / lo) ** rng.random()
-    camera = scene['camera']
     z = camera[1] + ahead * math.cos(camera[2]) + (x - camera[0]) * math.tan(camera[2])
     obj = {'category': category, 'moving': moving, 'motion': kind, 'size': size, 'parts': parts,
            'texture': texture, 'position': np.array([x, z]), 'heading': float(heading),
-           'velocity': np.asarray(velocity, np.float64) * np.ones(2)}
+           'velocity': velocity}
     obj['rect'] = _image_rect(camera, _object_corners(obj, 0.0))
     obj['depth'] = float(to_camera(camera, _object_centre(obj, 0.0)[None])[0, 2])
     if _acceptable(scene, obj, others):
@@ -435,18 +458,24 @@ def _place_object(rng: np.random.Generator, scene: dict, others: list[dict], cat
 
 
 def sample_scene(rng: np.random.Generator, negative: bool, negative_fraction: float = 0.2) -> dict:
-  """A scene without rendering it: world, ego-motion and the object list (dicts with `category`,
-  `moving`, `motion`, `size`, `position`, `heading`, `velocity`, `parts`)."""
+  """A scene without rendering it: world, camera poses, ego-motion and the object list.
+
+  Objects are dicts: `category`, `moving`, `motion` (kind, e.g. 'parked', 'crossing',
+  'with_ego'), `size` (w, h, l), `position` [2] (x, z of the footprint centre at frame t),
+  `heading`, `velocity` [2] (world displacement from t-1 to t), `parts` (boxes), `rect` and
+  `depth` (normalised image rectangle and camera depth at frame t).
+  """
   scene = _sample_world(rng)
   first, rest, static = cell_probabilities(float(negative_fraction))
-  n = OBJECTS_PER_FRAME[0] + int(rng.binomial(OBJECTS_PER_FRAME[1] - OBJECTS_PER_FRAME[0], _OBJECTS_P))
+  low, high = OBJECTS_PER_FRAME
+  n = low + int(rng.binomial(high - low, _OBJECTS_P))
   if negative:
     cells = [(int(c), False) for c in rng.choice(5, n, p=static)]
   else:
     cells = [(int(rng.choice(5, p=first)), True)]
     cells += [(int(c) // 2, bool(c % 2)) for c in rng.choice(10, n - 1, p=rest.reshape(-1))]
   for i, (c, moving) in enumerate(cells):
-    obj = _place_object(rng, scene, scene['objects'], CATEGORIES[c], moving, 60 if i == 0 else 25)
+    obj = _place_object(rng, scene, scene['objects'], CATEGORIES[c], moving, 60 if i == 0 else 30)
     if obj is not None:
       scene['objects'].append(obj)
   return scene
@@ -507,9 +536,11 @@ def _ground_colour(scene: dict, x, z, fx, fz) -> np.ndarray:
   pixel footprints across and along the street."""
   road, table = scene['road'], scene['noise']
   f = np.maximum(fx, fz)
-  asphalt = road['asphalt'] * (1 + 0.5 * _fbm(table, x, z, f, 2.0, 4) + 0.25 * _fbm(table, x, z, f, 0.2, 1, 57.0))
+  asphalt = road['asphalt'] * (1 + 0.5 * _fbm(table, x, z, f, 2.0, 4)
+                               + 0.25 * _fbm(table, x, z, f, 0.2, 1, 57.0))
   tiles = _stripe_coverage(x, fx, 0.6, 0.9) * _stripe_coverage(z, fz, 0.6, 0.9)
-  pavement = road['pavement'] * (1 + 0.35 * _fbm(table, x, z, f, 1.5, 3, 91.0)) * (0.88 + 0.12 * tiles)
+  pavement = (road['pavement'] * (1 + 0.35 * _fbm(table, x, z, f, 1.5, 3, 91.0))
+              * (0.88 + 0.12 * tiles))
   on_road = _interval_coverage(x, fx, road['left'], road['right'])
   lum = on_road * asphalt + (1 - on_road) * pavement
   kerb = (_interval_coverage(x, fx, road['left'] - 0.25, road['left']) +
@@ -563,7 +594,8 @@ def _sky_colour(scene: dict, dx, dy, dz) -> np.ndarray:
   azimuth = np.arctan2(dx, dz)
   top, horizon = scene['sky'], np.array([0.8, 0.86, 0.93], np.float32)
   t = np.clip(elevation / 0.6, 0.0, 1.0)[:, None]
-  clouds = np.clip(2.5 * _value_noise(scene['noise'], azimuth * 8 + 5.0, elevation * 14 + 50.0), 0, 1)
+  clouds = _value_noise(scene['noise'], azimuth * 8 + 5.0, elevation * 14 + 50.0)
+  clouds = np.clip(2.5 * clouds, 0, 1)
   return (horizon + t * (top - horizon)) * (1 - 0.3 * clouds[:, None]) + 0.3 * clouds[:, None]
 
 
@@ -596,8 +628,8 @@ def _object_colour(scene: dict, obj: dict, local, part, axis, sign, footprint) -
 
 
 def _diffuse(sun: np.ndarray, normal_x, normal_y, normal_z):
-  return _AMBIENT + (1 - _AMBIENT) * np.clip(normal_x * sun[0] + normal_y * sun[1] + normal_z * sun[2],
-                                            0.0, None)
+  lambert = normal_x * sun[0] + normal_y * sun[1] + normal_z * sun[2]
+  return _AMBIENT + (1 - _AMBIENT) * np.clip(lambert, 0.0, None)
 
 
 # ----------------------------------------------------------------------------- rendering
@@ -624,7 +656,8 @@ def _cast_background(scene: dict, camera, dx, dy, dz, height: int, width: int):
       t = (np.float32(wall_x) - ox) / dx                                # [1, W]
       z = oz + t * dz
       seg = np.clip(np.searchsorted(facade['edges'], z, 'right') - 1, 0, len(facade['heights']) - 1)
-      top = np.where((z >= facade['edges'][0]) & (z < facade['edges'][-1]), facade['heights'][seg], 0)
+      inside = (z >= facade['edges'][0]) & (z < facade['edges'][-1])
+      top = np.where(inside, facade['heights'][seg], 0)
       y = oy + t * dy                                                   # [H, W]
       hit = (t > 0) & (y < 0) & (-y < top) & (t < depth)
       depth = np.where(hit, t, depth)
@@ -653,8 +686,9 @@ def _cast_objects(scene: dict, camera, time: float, dx, dy, dz, depth, labels):
     o = (origin - _object_centre(obj, time)) @ rot                    # ray origin, local frame
     c, s = math.cos(obj['heading']), math.sin(obj['heading'])
     for p, part in enumerate(obj['parts']):
-      corners = np.array([(x, y, z) for x in (part['lo'][0], part['hi'][0])
-                          for y in (part['lo'][1], part['hi'][1]) for z in (part['lo'][2], part['hi'][2])])
+      lo, hi = part['lo'], part['hi']
+      corners = np.array([(x, y, z) for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                          for z in (lo[2], hi[2])])
       cam = to_camera(camera, corners @ rot.T + _object_centre(obj, time))
       if cam[:, 2].min() <= 0.05:
         x0, y0, x1, y1 = 0, 0, width, height
@@ -666,15 +700,15 @@ def _cast_objects(scene: dict, camera, time: float, dx, dy, dz, depth, labels):
           continue
       rdx, rdz = dx[:, x0:x1], dz[:, x0:x1]
       local_dir = (c * rdx - s * rdz, dy[y0:y1], s * rdx + c * rdz)  # [1, w], [h, 1], [1, w]
-      far, axis_near = None, []
+      axis_near, axis_far = [], []                                   # slab test per axis
       with np.errstate(divide='ignore', invalid='ignore'):
         for a in range(3):
-          t1 = (np.float32(part['lo'][a] - o[a])) / local_dir[a]
-          t2 = (np.float32(part['hi'][a] - o[a])) / local_dir[a]
+          t1 = np.float32(lo[a] - o[a]) / local_dir[a]
+          t2 = np.float32(hi[a] - o[a]) / local_dir[a]
           axis_near.append(np.minimum(t1, t2))
-          t_far = np.maximum(t1, t2)
-          far = t_far if far is None else np.minimum(far, t_far)
+          axis_far.append(np.maximum(t1, t2))
       near = np.maximum(np.maximum(axis_near[0], axis_near[1]), axis_near[2])   # [h, w]
+      far = np.minimum(np.minimum(axis_far[0], axis_far[1]), axis_far[2])
       window = depth[y0:y1, x0:x1]
       hit = (near <= far) & (near > 1e-3) & (near < window)
       if not hit.any():
@@ -695,15 +729,18 @@ def _shade(scene: dict, camera, time: float, dx, dy, dz, depth, labels, part_buf
   height, width = depth.shape
   f = np.float32(FOCAL * width)
   origin = camera_origin(camera, np.float32)
-  rgb = np.zeros((height, width, 3), np.float32)
+  rgb = np.zeros((height * width, 3), np.float32)
   sun = scene['sun']
-  for label in np.unique(labels):
-    ys, xs = np.nonzero(labels == label)
+  flat = labels.reshape(-1)
+  order = np.argsort(flat, kind='stable')                             # pixels grouped by label
+  found, starts = np.unique(flat[order], return_index=True)
+  for label, pixels in zip(found, np.split(order, starts[1:])):
+    ys, xs = np.divmod(pixels, width)
     rx, ry, rz = dx[0, xs], dy[ys, 0], dz[0, xs]
     norm = np.sqrt(rx * rx + ry * ry + rz * rz)
-    t = depth[ys, xs]
+    t = depth.reshape(-1)[pixels]
     if label == SKY:
-      rgb[ys, xs] = _sky_colour(scene, rx, ry, rz)
+      rgb[pixels] = _sky_colour(scene, rx, ry, rz)
       continue
     px, py, pz = origin[0] + t * rx, origin[1] + t * ry, origin[2] + t * rz
     spread = t * norm / f                                              # m per px across the ray
@@ -727,11 +764,12 @@ def _shade(scene: dict, camera, time: float, dx, dy, dz, depth, labels, part_buf
       normal = np.zeros((len(ys), 3), np.float32)
       normal[np.arange(len(ys)), axis] = sign
       normal = normal @ rot.T
-      cos = np.maximum(np.abs(rx * normal[:, 0] + ry * normal[:, 1] + rz * normal[:, 2]) / norm, 0.2)
+      facing = np.abs(rx * normal[:, 0] + ry * normal[:, 1] + rz * normal[:, 2]) / norm
+      cos = np.maximum(facing, 0.2)
       colour = _object_colour(scene, obj, local, part_buf[ys, xs], axis, sign, spread / cos)
       colour = colour * _diffuse(sun, normal[:, 0], normal[:, 1], normal[:, 2])[:, None]
-    rgb[ys, xs] = colour
-  return rgb * np.float32(scene['exposure'])
+    rgb[pixels] = colour
+  return rgb.reshape(height, width, 3) * np.float32(scene['exposure'])
 
 
 def _cast(scene: dict, camera, time: float, height: int, width: int):
@@ -818,7 +856,9 @@ def make_frame(seed: int, split: str, index: int, height: int, width: int,
   A positive frame whose movers all end up hidden (or under MIN_AREA) is drawn again, up to
   _MAX_ATTEMPTS scenes; the last one is kept whatever it holds.
   """
-  rng = np.random.default_rng([seed, 0 if split == 'train' else 1 + sum(map(ord, split)), index])
+  if split not in SPLITS:
+    raise ValueError(f'synthetic data: split must be one of {SPLITS}, got {split!r}')
+  rng = np.random.default_rng([seed, SPLITS.index(split), index])
   negative = is_negative(index, negative_fraction)
   for _ in range(_MAX_ATTEMPTS):
     scene = sample_scene(rng, negative, negative_fraction)
@@ -856,7 +896,8 @@ def _arguments(num_train, num_val, height, width, seed, negative_fraction) -> di
   if num_train + num_val == 0:
     raise ValueError('synthetic data: num_train + num_val must be positive')
   if not 0.0 <= float(negative_fraction) <= 1.0:
-    raise ValueError(f'synthetic data: negative_fraction must be in [0, 1], got {negative_fraction}')
+    raise ValueError(f'synthetic data: negative_fraction must be in [0, 1], '
+                     f'got {negative_fraction}')
   return {'num_train': int(num_train), 'num_val': int(num_val), 'height': int(height),
           'width': int(width), 'seed': int(seed), 'negative_fraction': float(negative_fraction)}
 
@@ -888,7 +929,9 @@ def generate(root, num_train: int, num_val: int, height: int, width: int, seed: 
   summary: `arguments`, per-split `splits` counts, `seconds`, `frames_per_second`.
 
   Frames are rendered into a temporary folder beside `root` that is renamed into place at the end,
-  so an interrupted run never leaves a half-written root.
+  so an interrupted run never leaves a half-written root. With `workers` > 1 frames render in
+  spawned processes (safe beside JAX's threads), so a calling script needs the usual
+  `if __name__ == '__main__':` guard.
   """
   args = _arguments(num_train, num_val, height, width, seed, negative_fraction)
   workers = _default_workers() if workers is None else int(workers)
@@ -900,10 +943,10 @@ def generate(root, num_train: int, num_val: int, height: int, width: int, seed: 
   tmp = pathlib.Path(tempfile.mkdtemp(prefix=f'.{root.name}.tmp-', dir=root.parent))
   start = time.perf_counter()
   try:
+    sizes = {'train': args['num_train'], 'val': args['num_val']}
     tasks = [(str(tmp), split, i, args['seed'], args['height'], args['width'],
-              args['negative_fraction'])
-             for split, n in (('train', args['num_train']), ('val', args['num_val'])) for i in range(n)]
-    results = {'train': [], 'val': []}
+              args['negative_fraction']) for split in SPLITS for i in range(sizes[split])]
+    results = {split: [] for split in SPLITS}
     bar = tqdm.tqdm(total=len(tasks), desc='synthetic frames', unit='frame', disable=not progress)
     if workers == 1:
       for task in tasks:

@@ -4,7 +4,9 @@ On XLA:CPU a grouped `conv_general_dilated` is very slow for depthwise convoluti
 1x138x138x144, backward ~11x forward) and a 1x1 convolution is 2.5x faster as a matmul
 (REFERENCE.md section 7). So depthwise convolutions and max pooling are computed as k*k shifted
 (strided) slices of the padded input, and 1x1 convolutions as `x @ W`; dense k x k convolutions
-stay on `conv_general_dilated`, which runs near the machine's peak.
+stay on `conv_general_dilated`, which runs near the machine's peak. The depthwise and 1x1 layers
+have custom gradients (`jax.custom_vjp`, so reverse mode only) for the kernel: autodiff's
+formulations of those are 3-10x slower on XLA:CPU than the forward pass warrants.
 
 Padding is always explicit and symmetric like PyTorch (k // 2 on each side by default, never flax
 'SAME', which pads stride-2 layers bottom/right), so an odd kernel with stride 2 maps n pixels to
@@ -15,6 +17,7 @@ batch_stats `mean`, `var`), so one init and one weight-import path serve every b
 
 from __future__ import annotations
 
+import functools
 from typing import Callable, Iterator
 
 import flax.linen as nn
@@ -23,6 +26,8 @@ import jax.numpy as jnp
 
 # torchvision's conv init: kaiming_normal_(mode='fan_out', nonlinearity='relu').
 KERNEL_INIT = nn.initializers.variance_scaling(2.0, 'fan_out', 'normal')
+# Size of the row blocks of g in the depthwise kernel gradient (fastest of 64 KiB..4 MiB measured).
+_GRAD_BLOCK_BYTES = 1 << 16
 
 
 def make_divisible(value: float, divisor: int = 8) -> int:
@@ -60,16 +65,67 @@ def _shifted_windows(x: jax.Array, kernel_size: int, strides: int, padding: int,
           (1, strides, strides, 1))
 
 
-def depthwise_conv(x: jax.Array, kernel: jax.Array, strides: int = 1,
-                   padding: int | None = None) -> jax.Array:
-  """[B, H, W, C] depthwise-convolved with kernel [k, k, 1, C]: k*k shifted multiply-adds."""
-  kernel_size = kernel.shape[0]
-  padding = kernel_size // 2 if padding is None else padding
+def _depthwise_forward(x: jax.Array, kernel: jax.Array, strides: int,
+                       padding: int) -> jax.Array:
   out = None
-  for i, j, window in _shifted_windows(x, kernel_size, strides, padding):
+  for i, j, window in _shifted_windows(x, kernel.shape[0], strides, padding):
     term = window * kernel[i, j, 0]
     out = term if out is None else out + term
   return out
+
+
+def _depthwise_kernel_grad(x: jax.Array, g: jax.Array, kernel_size: int, strides: int,
+                           padding: int) -> jax.Array:
+  """Gradient w.r.t. the kernel: per tap, the sum of input window times g over B, H, W.
+
+  Done in blocks of output rows so each block's windows stay in cache: as k*k whole-image
+  reductions (what autodiff gives) XLA:CPU copies every window out first, 3-4x slower.
+  """
+  b, ho, wo, c = g.shape
+  rows = max(1, min(ho, _GRAD_BLOCK_BYTES // (b * wo * c * g.dtype.itemsize)))
+  blocks = -(-ho // rows)
+  in_rows = strides * (rows - 1) + kernel_size  # input rows read by one block of output rows
+  g = jnp.pad(g, ((0, 0), (0, blocks * rows - ho), (0, 0), (0, 0)))
+  xp = _pad_hw(x, padding)
+  extra = strides * (blocks * rows - 1) + kernel_size - xp.shape[1]
+  xp = jnp.pad(xp, ((0, 0), (0, max(0, extra)), (0, 0), (0, 0)))
+
+  def block(r, acc):
+    xs = jax.lax.dynamic_slice_in_dim(xp, r * rows * strides, in_rows, axis=1)
+    gs = jax.lax.dynamic_slice_in_dim(g, r * rows, rows, axis=1)
+    taps = [jnp.sum(window * gs, axis=(0, 1, 2), dtype=jnp.float32)
+            for _, _, window in _shifted_windows(xs, kernel_size, strides, 0)]
+    return acc + jnp.stack(taps)  # [k * k, C]
+
+  grad = jax.lax.fori_loop(0, blocks, block, jnp.zeros((kernel_size ** 2, c), jnp.float32))
+  return grad.reshape(kernel_size, kernel_size, 1, c)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _depthwise(x: jax.Array, kernel: jax.Array, strides: int, padding: int) -> jax.Array:
+  return _depthwise_forward(x, kernel, strides, padding)
+
+
+def _depthwise_fwd(x, kernel, strides, padding):
+  return _depthwise_forward(x, kernel, strides, padding), (x, kernel)
+
+
+def _depthwise_bwd(strides, padding, residuals, g):
+  x, kernel = residuals
+  _, input_vjp = jax.vjp(lambda x: _depthwise_forward(x, kernel, strides, padding), x)
+  (grad_x,) = input_vjp(g)
+  grad_kernel = _depthwise_kernel_grad(x, g, kernel.shape[0], strides, padding)
+  return grad_x, grad_kernel.astype(kernel.dtype)
+
+
+_depthwise.defvjp(_depthwise_fwd, _depthwise_bwd)
+
+
+def depthwise_conv(x: jax.Array, kernel: jax.Array, strides: int = 1,
+                   padding: int | None = None) -> jax.Array:
+  """[B, H, W, C] depthwise-convolved with kernel [k, k, 1, C]: k*k shifted multiply-adds."""
+  padding = kernel.shape[0] // 2 if padding is None else padding
+  return _depthwise(x, kernel, strides, padding)
 
 
 def max_pool(x: jax.Array, kernel_size: int = 3, strides: int = 2,
@@ -82,6 +138,28 @@ def max_pool(x: jax.Array, kernel_size: int = 3, strides: int = 2,
   return out
 
 
+@jax.custom_vjp
+def _matmul(x: jax.Array, w: jax.Array) -> jax.Array:
+  """[..., Cin] @ [Cin, Cout]."""
+  return x @ w
+
+
+def _matmul_fwd(x, w):
+  return x @ w, (x, w)
+
+
+def _matmul_bwd(residuals, g):
+  # Autodiff contracts g with x and transposes the result, which makes XLA:CPU copy a transposed
+  # g first (10x slower for big images); contracting x with g gives [Cin, Cout] directly.
+  x, w = residuals
+  grad_w = jax.lax.dot_general(x.reshape(-1, w.shape[0]), g.reshape(-1, w.shape[1]),
+                               (((0,), (0,)), ((), ())))
+  return g @ w.T, grad_w.astype(w.dtype)
+
+
+_matmul.defvjp(_matmul_fwd, _matmul_bwd)
+
+
 def conv(x: jax.Array, kernel: jax.Array, strides: int = 1,
          padding: int | None = None) -> jax.Array:
   """Dense convolution of [B, H, W, Cin] with kernel [k, k, Cin, Cout]; 1x1 runs as a matmul."""
@@ -89,7 +167,7 @@ def conv(x: jax.Array, kernel: jax.Array, strides: int = 1,
   padding = kernel_size // 2 if padding is None else padding
   if kernel_size == 1:
     x = _pad_hw(x, padding)[:, ::strides, ::strides]
-    return x @ kernel[0, 0]
+    return _matmul(x, kernel[0, 0])
   return jax.lax.conv_general_dilated(
       x, kernel, (strides, strides), ((padding, padding), (padding, padding)),
       dimension_numbers=('NHWC', 'HWIO', 'NHWC'))

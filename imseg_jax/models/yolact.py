@@ -3,10 +3,15 @@
 image (+ motion) -> backbone(s) -> FPN(s) -> fused P3..P7 -> shared protonet on P3 and, per task,
 a prediction head over P3..P7 (REFERENCE.md section 2; fusion variants in `two_stream.py`).
 
-Parameter tree (top level): `backbone`, `fpn`, and for two streams `motion_backbone`,
-`motion_fpn` (not with shared streams, nor `motion_fpn` when fusing features) and `fusion`
-(concatenation only); `protonet`; `motion_head` and/or `semantic_head`, each holding all of its
-head including the auxiliary segmentation conv. Everything but the heads is the shared trunk.
+Parameter tree (top level):
+- `backbone`, `fpn`: the image stream (the only stream for RGB-only and shared-stream WS models);
+- `motion_backbone`: the motion stream of two unshared streams, and `motion_fpn` its FPN when the
+  streams are fused after the FPNs;
+- `fusion`: the 1x1 projections of the concatenation fusions;
+- `protonet`;
+- `motion_head`, `semantic_head`: everything of each head, its auxiliary segmentation conv too.
+Everything but the heads is the shared trunk. Motion inputs: `motion_channels(model_cfg)`; a WS
+model extends a 2-channel flow with its magnitude internally (`two_stream.with_magnitude`).
 """
 
 from __future__ import annotations
@@ -165,8 +170,10 @@ def frozen_stage_prefixes(model_cfg) -> tuple[str, ...]:
   """'/'-joined parameter path prefixes of the first `model.freeze_stages` backbone stages (the
   stem is stage 0, `stage{i}_{j}` is stage i; see `backbones.param_stage`) of every backbone."""
   n = int(model_cfg.freeze_stages)
+  if n <= 0:
+    return ()
   prefixes = []
-  for key in backbone_keys(model_cfg) if n > 0 else ():
+  for key in backbone_keys(model_cfg):
     prefixes.append(f'{key}/stem/')
     prefixes.extend(f'{key}/stage{i}_' for i in range(1, n))
   return tuple(prefixes)
@@ -183,7 +190,14 @@ def init_variables(model: Yolact, rng: jax.Array, height: int, width: int,
   init_rng = jax.random.wrap_key_data(jax.random.bits(rng, (4,), jnp.uint32), impl='rbg')
   image = jnp.zeros((1, height, width, 3), jnp.float32)
   motion = jnp.zeros((1, height, width, motion_channels), jnp.float32) if motion_channels else None
-  return jax.jit(functools.partial(model.init, train=False))(init_rng, image, motion)
+  return _jitted_init(model)(init_rng, image, motion)
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted_init(model: Yolact):
+  """One jitted init per model (modules compare by their fields), so repeated inits of the same
+  architecture reuse the compilation."""
+  return jax.jit(functools.partial(model.init, train=False))
 
 
 def count_params(params, exclude_aux: bool = True) -> int:

@@ -1,0 +1,274 @@
+"""The synthetic road scenes are physically consistent, match the paper's statistics, and the
+generator writes deterministic canonical roots."""
+
+import collections
+import filecmp
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from imseg_jax.data import flow as flow_io
+from imseg_jax.data import format as fmt
+from imseg_jax.data import synthetic
+from imseg_jax.data import validate
+
+H, W = 96, 128
+PX = W / synthetic.REFERENCE_WIDTH  # separation thresholds are px at 256 px wide
+
+
+@pytest.fixture(scope='module')
+def frames():
+  """A handful of rendered frames (scene, views, annotations), positives and negatives."""
+  return [synthetic.make_frame(3, 'train', i, H, W) for i in range(14)]
+
+
+def _ego_flow(scene, depth):
+  """Flow of a static world from depth and the two camera poses (written independently of the
+  renderer: back-project, move into the t-1 camera, project)."""
+  f, cx, cy = synthetic.FOCAL * W, (W - 1) / 2, synthetic.HORIZON * (H - 1)
+  ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
+  x, z, yaw = scene['camera']
+  px, pz, pyaw = scene['camera_prev']
+  a, b = (xs - cx) / f, (ys - cy) / f
+  finite = np.isfinite(depth)
+  d = np.where(finite, depth, 1.0)
+  # Camera-t point (a d, b d, d) -> world (yaw about the vertical axis) -> camera t-1.
+  wx = math.cos(yaw) * a * d + math.sin(yaw) * d + np.where(finite, x - px, 0.0)
+  wy = b * d
+  wz = -math.sin(yaw) * a * d + math.cos(yaw) * d + np.where(finite, z - pz, 0.0)
+  qx = math.cos(pyaw) * wx - math.sin(pyaw) * wz
+  qz = math.sin(pyaw) * wx + math.cos(pyaw) * wz
+  return np.stack([f * qx / qz + cx - xs, f * wy / qz + cy - ys], -1)
+
+
+def _ego_flow_at(scene, x, y, depth):
+  """Static flow at image point (x, y) of a point at camera depth `depth`."""
+  f, cx, cy = synthetic.FOCAL * W, (W - 1) / 2, synthetic.HORIZON * (H - 1)
+  cam_x, cam_z, yaw = scene['camera']
+  px, pz, pyaw = scene['camera_prev']
+  a, b = (x - cx) / f, (y - cy) / f
+  wx = math.cos(yaw) * a * depth + math.sin(yaw) * depth + cam_x - px
+  wz = -math.sin(yaw) * a * depth + math.cos(yaw) * depth + cam_z - pz
+  qx = math.cos(pyaw) * wx - math.sin(pyaw) * wz
+  qz = math.sin(pyaw) * wx + math.cos(pyaw) * wz
+  return np.array([f * qx / qz + cx - x, f * b * depth / qz + cy - y])
+
+
+def test_warping_the_pair_by_the_flow_reproduces_the_frame(frames):
+  moved, mover_pixels, mover_valid = 0, 0, 0
+  for scene, views, anns in frames:
+    valid = views['valid']
+    assert valid.mean() > 0.6
+    for ann in anns:
+      if ann['moving']:
+        mask = views['labels'] == synthetic.OBJECT_BASE + ann['object_index']
+        mover_pixels += mask.sum()
+        mover_valid += (mask & valid).sum()
+    image = views['image'].astype(np.float64)
+    error = np.abs(flow_io.warp(views['pair'], views['flow']) - image).mean(-1)[valid]
+    assert error.mean() < 3.0 and np.percentile(error, 95) < 12.0
+    still = np.abs(views['pair'].astype(np.float64) - image).mean(-1)[valid]
+    if np.abs(views['flow'][valid]).max() > 2.0:
+      moved += 1
+      assert still.mean() > 2 * error.mean()  # the flow explains the change
+  assert moved >= len(frames) // 2
+  assert mover_valid > 0.6 * mover_pixels  # movers are checked too, not just masked out
+
+
+def test_static_world_flow_follows_from_depth_and_ego_motion(frames):
+  checked = 0
+  for scene, views, anns in frames:
+    ego = _ego_flow(scene, views['depth'].astype(np.float64))
+    static = views['labels'] < synthetic.OBJECT_BASE
+    for ann in anns:
+      if not ann['moving']:
+        static |= views['labels'] == synthetic.OBJECT_BASE + ann['object_index']
+    np.testing.assert_allclose(views['flow'][static], ego[static], atol=2e-2)
+    checked += 1
+  assert checked == len(frames)
+
+
+def _moves_with_ground(scene, views, ann):
+  """Share of the object's central bottom pixels (above the ground) whose flow is the ground's
+  ego flow at the contact line, within half a row of ground flow; None if none is on the ground."""
+  cy = synthetic.HORIZON * (H - 1)
+  labels = views['labels']
+  mask = labels == synthetic.OBJECT_BASE + ann['object_index']
+  cols = np.flatnonzero(mask.any(0))
+  lo, hi = np.percentile(cols, [30, 70])
+  ground_depth = lambda y: synthetic.FOCAL * W * synthetic.CAMERA_HEIGHT / (y - cy)
+  hits = []
+  for x in cols[(cols >= lo) & (cols <= hi)]:
+    y = np.flatnonzero(mask[:, x])[-1]
+    if y + 1 >= H or labels[y + 1, x] != synthetic.GROUND or y + 0.5 <= cy:
+      continue
+    contact = _ego_flow_at(scene, x, y + 0.5, ground_depth(y + 0.5))
+    below = _ego_flow_at(scene, x, y + 1.0, ground_depth(y + 1.0))
+    tolerance = 1.2 * np.linalg.norm(below - contact) + 0.02
+    hits.append(np.linalg.norm(views['flow'][y, x] - contact) <= tolerance)
+  return np.mean(hits) if hits else None
+
+
+def test_static_objects_move_like_the_ground_they_stand_on_and_movers_do_not(frames):
+  """At the bottom edge of a vehicle or pedestrian (cyclists stand on a thin wheel), a static
+  object's flow is the ground's ego flow; a mover's is not."""
+  checked = collections.Counter()
+  for scene, views, anns in frames:
+    for ann in anns:
+      obj = scene['objects'][ann['object_index']]
+      if obj['category'] == 'cyclist' or ann['area'] < 40:
+        continue
+      share = _moves_with_ground(scene, views, ann)
+      if share is None:
+        continue
+      if not ann['moving']:
+        assert share >= 0.8, (obj['category'], obj['motion'], share)
+      elif obj['motion'] != 'with_ego':
+        assert share <= 0.5, (obj['category'], obj['motion'], share)
+      checked[bool(ann['moving'])] += 1
+  assert checked[False] >= 5 and checked[True] >= 3
+
+
+def test_moving_objects_flow_differs_from_the_static_flow(frames):
+  movers = 0
+  for scene, views, anns in frames:
+    ego = _ego_flow(scene, views['depth'].astype(np.float64))
+    for ann in anns:
+      if not ann['moving']:
+        continue
+      obj = scene['objects'][ann['object_index']]
+      mask = views['labels'] == synthetic.OBJECT_BASE + ann['object_index']
+      difference = np.linalg.norm(views['flow'][mask] - ego[mask], axis=-1).mean()
+      needed = (synthetic.MIN_SEPARATION_WITH_EGO if obj['motion'] == 'with_ego'
+                else 0.9 * synthetic.MIN_SEPARATION)
+      assert difference >= needed * PX, (obj['category'], obj['motion'], difference)
+      movers += 1
+  assert movers >= 8
+
+
+def test_annotations_are_the_visible_masks(frames):
+  for scene, views, anns in frames:
+    for ann in anns:
+      mask = fmt.decode_segmentation(ann['segmentation'], H, W)
+      np.testing.assert_array_equal(mask, views['labels'] == synthetic.OBJECT_BASE
+                                    + ann['object_index'])
+      ys, xs = np.nonzero(mask)
+      assert ann['bbox'] == [xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1]
+      assert ann['area'] == mask.sum() >= synthetic.MIN_AREA and ann['iscrowd'] == 0
+      assert ann['moving'] == int(scene['objects'][ann['object_index']]['moving'])
+
+
+def test_frames_with_and_without_ego_motion_and_nearly_still_movers():
+  scenes = [synthetic.sample_scene(np.random.default_rng([1, i]), False) for i in range(150)]
+  forward = np.array([s['ego']['forward'] for s in scenes])
+  assert 0.05 < (forward == 0).mean() < 0.3 and forward.max() > 0.9
+  motions = collections.Counter(o['motion'] for s in scenes for o in s['objects'] if o['moving'])
+  assert motions['with_ego'] > 0 and motions['crossing'] > 0 and motions['oncoming'] > 0
+
+
+def test_class_and_moving_frequencies_follow_the_paper():
+  counts = collections.Counter()
+  for i in range(400):
+    negative = synthetic.is_negative(i, 0.2)
+    scene = synthetic.sample_scene(np.random.default_rng([2, i]), negative, 0.2)
+    moving = [o['moving'] for o in scene['objects']]
+    assert not any(moving) if negative else any(moving)
+    assert len(moving) <= synthetic.OBJECTS_PER_FRAME[1]
+    counts.update((o['category'], o['moving']) for o in scene['objects'])
+  total = sum(counts.values())
+  paper_total = sum(sum(c) for c in synthetic.PAPER_COUNTS.values())
+  for name, (static, moving) in synthetic.PAPER_COUNTS.items():
+    n = counts[(name, False)] + counts[(name, True)]
+    assert abs(n / total - (static + moving) / paper_total) < 0.03, name
+    assert abs(counts[(name, True)] / n - moving / (static + moving)) < 0.15, name
+  car_moving = counts[('car', True)] / (counts[('car', True)] + counts[('car', False)])
+  assert abs(car_moving - 8788 / (29656 + 8788)) < 0.05
+
+
+def test_negative_schedule_is_exact():
+  assert sum(synthetic.is_negative(i, 0.2) for i in range(1000)) == 200
+  assert sum(synthetic.is_negative(i, 0.35) for i in range(200)) == 70
+  assert not any(synthetic.is_negative(i, 0.0) for i in range(50))
+  assert all(synthetic.is_negative(i, 1.0) for i in range(50))
+
+
+def _files(root):
+  return sorted(os.path.relpath(os.path.join(d, f), root) for d, _, fs in os.walk(root) for f in fs)
+
+
+@pytest.fixture(scope='module')
+def generated(tmp_path_factory):
+  """The same small root written by the CLI (one worker) and by generate() (two workers)."""
+  base = tmp_path_factory.mktemp('synthetic')
+  args = ['--num-train', '6', '--num-val', '3', '--height', '48', '--width', '64', '--seed', '5']
+  assert synthetic.main(['--out', str(base / 'cli'), '--workers', '1', '--no-progress'] + args) == 0
+  summary = synthetic.generate(base / 'pool', 6, 3, 48, 64, 5, workers=2, progress=False)
+  return base, summary
+
+
+def test_generation_is_deterministic_across_worker_counts(generated):
+  base, summary = generated
+  a, b = base / 'cli', base / 'pool'
+  assert _files(a) == _files(b) and len(_files(a)) == 3 * 9 + 3
+  match, mismatch, errors = filecmp.cmpfiles(a, b, _files(a), shallow=False)
+  assert not mismatch and not errors
+  assert summary['splits']['train']['frames'] == 6 and summary['frames_per_second'] > 0
+
+
+def test_root_is_canonical_and_holds_the_rendered_frames(generated):
+  base, _ = generated
+  root = base / 'cli'
+  assert not validate.validate_root(root).errors
+  split = fmt.load_split(root, 'train')
+  assert [c['name'] for c in split.categories] == ['car', 'van', 'truck', 'pedestrian', 'cyclist']
+  assert [c['id'] for c in split.categories] == [1, 2, 3, 4, 5]
+  image = split.images[1]
+  assert image['sequence'] and image['frame_index'] == 1
+  assert (image['height'], image['width']) == (48, 64)
+  frame = fmt.read_frame(root, image, need_flow=True)
+  _, views, anns = synthetic.make_frame(5, 'train', 1, 48, 64)
+  np.testing.assert_array_equal(frame['image'], views['image'])
+  np.testing.assert_array_equal(frame['pair'], views['pair'])
+  np.testing.assert_array_equal(frame['flow'], views['flow'])
+  assert len(split.anns_by_image[image['id']]) == len(anns)
+  assert len(fmt.load_split(root, 'val').images) == 3
+  info = json.loads((root / 'synthetic.json').read_text())
+  assert info['arguments'] == {'num_train': 6, 'num_val': 3, 'height': 48, 'width': 64, 'seed': 5,
+                               'negative_fraction': 0.2}
+
+
+def test_ensure_synthetic_reuses_or_regenerates(generated, tmp_path):
+  base, _ = generated
+  root = base / 'pool'
+  stamp = os.stat(fmt.split_path(root, 'train')).st_mtime_ns
+  kept = synthetic.ensure_synthetic(root, 6, 3, 48, 64, 5, workers=1, progress=False)
+  assert not kept['generated'] and os.stat(fmt.split_path(root, 'train')).st_mtime_ns == stamp
+  fresh = tmp_path / 'root'
+  made = synthetic.ensure_synthetic(fresh, 2, 1, 32, 40, 0, workers=1, progress=False)
+  assert made['generated']
+  remade = synthetic.ensure_synthetic(fresh, 3, 1, 32, 40, 0, workers=1, progress=False)
+  assert remade['generated'] and len(fmt.load_split(fresh, 'train').images) == 3
+  assert sorted(os.listdir(tmp_path)) == ['root']  # no temporary folders left behind
+
+
+def test_interrupted_generation_leaves_no_root(tmp_path, monkeypatch):
+  def broken(task):
+    raise KeyboardInterrupt
+  monkeypatch.setattr(synthetic, '_frame_task', broken)
+  with pytest.raises(KeyboardInterrupt):
+    synthetic.generate(tmp_path / 'root', 2, 1, 32, 40, 0, workers=1, progress=False)
+  assert os.listdir(tmp_path) == []
+
+
+def test_refuses_to_replace_other_data_and_bad_arguments(tmp_path):
+  (tmp_path / 'mine').mkdir()
+  (tmp_path / 'mine' / 'notes.txt').write_text('keep')
+  with pytest.raises(FileExistsError, match='not a synthetic root'):
+    synthetic.generate(tmp_path / 'mine', 1, 1, 32, 40, 0, workers=1, progress=False)
+  with pytest.raises(ValueError, match='negative_fraction'):
+    synthetic.generate(tmp_path / 'x', 1, 1, 32, 40, 0, negative_fraction=1.5)
+  with pytest.raises(ValueError, match='height'):
+    synthetic.generate(tmp_path / 'x', 1, 1, 8, 40, 0)
