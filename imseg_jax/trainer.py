@@ -172,7 +172,7 @@ def abstract_state(setup: Setup) -> TrainState:
 
 
 def _global_norm_clip(grads, max_norm):
-  norm = optax.global_norm(grads)
+  norm = optax.tree.norm(grads)
   scale = jnp.where(norm > max_norm, max_norm / (norm + 1e-12), 1.0)
   return jax.tree_util.tree_map(lambda g: g * scale, grads), norm
 
@@ -207,7 +207,7 @@ def train_step(setup: Setup, state: TrainState, batch: dict, rng: jax.Array, tas
     batch_stats = jax.lax.pmean(batch_stats, axis_name)
     loss = jax.lax.psum(loss, axis_name)
     terms = jax.lax.psum(terms, axis_name)
-  grad_norm = optax.global_norm(grads)
+  grad_norm = optax.tree.norm(grads)
   if cfg.train.grad_clip > 0:
     grads, _ = _global_norm_clip(grads, cfg.train.grad_clip)
 

@@ -1,15 +1,18 @@
-"""Test-wide settings: keep XLA's CPU compiles and thread use small on the 2-core machines."""
+"""Test-wide settings: a persistent XLA compilation cache shared by every test (and the
+subprocesses tests start), so identical computations compile once per CI run on the 2-core CPU."""
 
 import os
-
-os.environ.setdefault('XLA_FLAGS', '--xla_cpu_multi_thread_eigen=true')
-os.environ.setdefault('TF_CPP_MIN_LOG_LEVEL', '3')
-
 import pathlib
+import tempfile
 
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
+CACHE = os.environ.setdefault('JAX_COMPILATION_CACHE_DIR',
+                              os.path.join(tempfile.gettempdir(), 'imseg_jax_test_xla_cache'))
+os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS', '0')
+os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES', '0')
+os.environ.setdefault('TF_CPP_MIN_LOG_LEVEL', '3')
 
 
 @pytest.fixture(scope='session')

@@ -40,7 +40,8 @@ def cache(tmp_path_factory):
 @pytest.fixture(scope='module')
 def multitask(repo_root, cache):
   """A resolved multi-task config, its setup, runner and a batch per task."""
-  cfg = trainer.resolve_datasets(tiny_config(repo_root, 'multitask'))
+  cfg = trainer.resolve_datasets(tiny_config(repo_root, 'multitask', **{
+      'train.lr': 0.05, 'train.warmup_steps': 0}))
   setup = trainer.make_setup(cfg)
   runner = trainer.Runner(setup)
   iterators = trainer.make_train_iterators(cfg)
@@ -74,11 +75,11 @@ def test_lr_schedule_warmup_and_decay():
 
 def test_step_updates_trunk_and_own_head_only(multitask):
   cfg, setup, runner, batches = multitask
-  state = runner.replicate(trainer.init_state(setup, jax.random.key(0)))
-  before = jax.device_get(state)
   for task, other in (('motion', 'semantic_head'), ('semantic', 'motion_head')):
-    new_state, metrics = runner.step(jax.device_put(before, runner.replicated), batches[task],
-                                     jax.random.key(1), task)
+    state = trainer.init_state(setup, jax.random.key(0))
+    before = jax.device_get(state)
+    new_state, metrics = runner.step(runner.replicate(state), batches[task], jax.random.key(1),
+                                     task)
     after = jax.device_get(new_state)
     assert int(metrics['nonfinite']) == 0
     own = trainer.HEAD_PARTS[task]

@@ -107,7 +107,11 @@ def _depthwise(x: jax.Array, kernel: jax.Array, strides: int, padding: int) -> j
 
 
 def _depthwise_fwd(x, kernel, strides, padding):
-  return _depthwise_forward(x, kernel, strides, padding), (x, kernel)
+  # Under autodiff the output is materialised: otherwise XLA:CPU fuses the k*k shifted products
+  # into the consumers' gradient reductions (e.g. BatchNorm's scale), copying every window and
+  # broadcast weight out first (~8x slower for a depthwise conv + BatchNorm).
+  out = jax.lax.optimization_barrier(_depthwise_forward(x, kernel, strides, padding))
+  return out, (x, kernel)
 
 
 def _depthwise_bwd(strides, padding, residuals, g):
