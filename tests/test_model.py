@@ -177,10 +177,15 @@ def test_kitti_configs_share_the_paper_settings():
     assert cfg.datasets.main.root == 'data/kitti_instancemotseg'
     assert (cfg.train.batch_size, cfg.train.lr, cfg.train.lr_steps) == (4, 1e-4, (280_000, 600_000))
     assert cfg.train.weight_decay == 5e-4 and cfg.train.momentum == 0.9
-    expected_heads = {'multitask': ('motion', 'semantic'), 'semantic': ('semantic',)}
+    expected_heads = {'multitask': ('semantic', 'motion'), 'semantic': ('semantic',)}
     assert cfg.model.heads == expected_heads.get(name.split('_')[0], ('motion',))
     if name.startswith(('semantic', 'rgb_')):
       assert cfg.model.motion_mode == 'rgb'
+    if name.startswith('multitask'):
+      davis = config_lib.load_config(str(ROOT / 'configs' / 'kitti' / f'{name}.py') + ':davis')
+      assert davis.train.tasks.motion.dataset == 'davis'
+      assert davis.train.tasks.semantic.dataset == 'main'
+      assert davis.datasets.davis.root == 'data/davis2017_motion'
 
 
 def test_frozen_stage_prefixes_name_real_parameters():

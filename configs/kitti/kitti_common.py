@@ -6,9 +6,12 @@ lr 1e-4 divided by 10 at 280k and 600k steps, frozen BatchNorm (batch below 6), 
 The dataset root is the converted release (`python -m imseg_jax.data.kitti_moseg`).
 """
 
+import ml_collections
+
 from imseg_jax import config
 
 KITTI_ROOT = 'data/kitti_instancemotseg'
+DAVIS_ROOT = 'data/davis2017_motion'
 
 
 def kitti_config(backbone: str, motion_mode: str = 'rgb_of', *, shared_streams: bool = False,
@@ -35,4 +38,21 @@ def kitti_config(backbone: str, motion_mode: str = 'rgb_of', *, shared_streams: 
   c.train.lr_steps = (280_000, 600_000)
   c.train.lr_decay = 0.1
   c.train.num_steps = 800_000
+  return c
+
+
+def multitask_config(backbone: str, arg=None):
+  """Motion + semantic heads; arg 'davis' trains the motion head on DAVIS'17 instead.
+
+  The paper alternates k steps on semantic labels and k steps on motion labels, the latter from
+  InstanceMotSeg itself (default) or DAVIS'17 (converted with `python -m imseg_jax.data.davis`,
+  flow precomputed with `python -m imseg_jax.data.flow`).
+  """
+  if arg not in (None, 'davis'):
+    raise ValueError(f"multi-task configs take no arg or 'davis', got {arg!r}")
+  c = kitti_config(backbone, 'rgb_of', heads=('semantic', 'motion'))
+  if arg == 'davis':
+    c.datasets.davis = ml_collections.ConfigDict(c.datasets.main.to_dict())
+    c.datasets.davis.root = DAVIS_ROOT
+    c.train.tasks.motion.dataset = 'davis'
   return c

@@ -1,7 +1,12 @@
 """KITTI InstanceMotSeg: multi-task RGB+OF MobileNetV2, motion and semantic heads.
 
+With ':davis' the motion head trains on DAVIS'17 while the semantic head trains on
+InstanceMotSeg (the paper's semantic + DAVIS alternation).
+
   python -m imseg_jax.train --config configs/kitti/multitask_mobilenet_v2.py \
       --workdir workdirs/kitti/multitask_mobilenet_v2
+  python -m imseg_jax.train --config configs/kitti/multitask_mobilenet_v2.py:davis \
+      --config.datasets.davis.root=data/davis2017_motion
   python -m imseg_jax.benchmark --config configs/kitti/multitask_mobilenet_v2.py
 """
 
@@ -9,9 +14,8 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from kitti_common import kitti_config  # pylint: disable=wrong-import-position
+from kitti_common import multitask_config  # pylint: disable=wrong-import-position
 
 
 def get_config(arg=None):
-  del arg
-  return kitti_config('mobilenet_v2', 'rgb_of', heads=('motion', 'semantic'))
+  return multitask_config('mobilenet_v2', arg)
