@@ -58,7 +58,7 @@ def test_depthwise_matches_grouped_conv(size, kernel_size, strides, small_grad_b
   assert shape[1:3] == tuple(-(-n // strides) for n in size)  # ceil(n / strides)
 
 
-def test_depthwise_explicit_padding(small_grad_blocks):
+def test_depthwise_explicit_padding():
   x = _normal((1, 9, 7, 4))
   kernel = _normal((3, 3, 1, 4), seed=1)
   _assert_same(lambda a, b: layers.depthwise_conv(a, b, 2, padding=0),

@@ -78,11 +78,14 @@ def _depthwise_kernel_grad(x: jax.Array, g: jax.Array, kernel_size: int, strides
                            padding: int) -> jax.Array:
   """Gradient w.r.t. the kernel: per tap, the sum of input window times g over B, H, W.
 
-  Done in blocks of output rows so each block's windows stay in cache: as k*k whole-image
-  reductions (what autodiff gives) XLA:CPU copies every window out first, 3-4x slower.
+  On the CPU this runs in blocks of output rows so each block's windows stay in cache: as k*k
+  whole-image reductions (what autodiff gives) XLA:CPU copies every window out first, 3-4x
+  slower. Other backends take the whole image as one block.
   """
   b, ho, wo, c = g.shape
-  rows = max(1, min(ho, _GRAD_BLOCK_BYTES // (b * wo * c * g.dtype.itemsize)))
+  rows = ho
+  if jax.default_backend() == 'cpu':
+    rows = max(1, min(ho, _GRAD_BLOCK_BYTES // (b * wo * c * g.dtype.itemsize)))
   blocks = -(-ho // rows)
   in_rows = strides * (rows - 1) + kernel_size  # input rows read by one block of output rows
   g = jnp.pad(g, ((0, 0), (0, blocks * rows - ho), (0, 0), (0, 0)))
@@ -101,35 +104,13 @@ def _depthwise_kernel_grad(x: jax.Array, g: jax.Array, kernel_size: int, strides
   return grad.reshape(kernel_size, kernel_size, 1, c)
 
 
-def _row_blocks(x, g_shape, kernel_size, strides, padding):
-  b, ho, wo, c = g_shape
-  rows = max(1, min(ho, _GRAD_BLOCK_BYTES // (b * wo * c * 4)))
-  blocks = -(-ho // rows)
-  xp = _pad_hw(x, padding)
-  extra = strides * (blocks * rows - 1) + kernel_size - xp.shape[1]
-  xp = jnp.pad(xp, ((0, 0), (0, max(0, extra)), (0, 0), (0, 0)))
-  return xp, rows, blocks, strides * (rows - 1) + kernel_size
-
-
-def _depthwise_forward_blocked(x, kernel, strides, padding):
-  k = kernel.shape[0]
-  b, h, w, c = x.shape
-  ho, wo = _out_size(h, k, strides, padding), _out_size(w, k, strides, padding)
-  xp, rows, blocks, in_rows = _row_blocks(x, (b, ho, wo, c), k, strides, padding)
-  def block(r, out):
-    xs = jax.lax.dynamic_slice_in_dim(xp, r * rows * strides, in_rows, axis=1)
-    return jax.lax.dynamic_update_slice_in_dim(out, _depthwise_forward(xs, kernel, strides, 0), r * rows, axis=1)
-  out = jax.lax.fori_loop(0, blocks, block, jnp.zeros((b, blocks * rows, wo, c), x.dtype))
-  return out[:, :ho]
-
-
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
 def _depthwise(x: jax.Array, kernel: jax.Array, strides: int, padding: int) -> jax.Array:
   return _depthwise_forward(x, kernel, strides, padding)
 
 
 def _depthwise_fwd(x, kernel, strides, padding):
-  return _depthwise_forward_blocked(x, kernel, strides, padding), (x, kernel)
+  return _depthwise_forward(x, kernel, strides, padding), (x, kernel)
 
 
 def _depthwise_bwd(strides, padding, residuals, g):
