@@ -34,7 +34,7 @@ def channel_shuffle(x: jax.Array, groups: int = 2) -> jax.Array:
 
 
 class ShuffleUnit(nn.Module):
-  """ShuffleNetV2 unit: split (stride 1) or two downsampling branches (stride 2), concat, shuffle."""
+  """ShuffleNetV2 unit: split (stride 1) or two stride-2 branches, then concat and shuffle."""
   features: int
   strides: int
   frozen_bn: bool = True
