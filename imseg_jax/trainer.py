@@ -71,12 +71,17 @@ def merge_params(parts) -> dict:
 
 
 def trainable_labels(trunk_params, model_cfg) -> Any:
-  """'train' / 'frozen' label per trunk leaf (the first `freeze_stages` backbone stages frozen)."""
+  """'train' / 'frozen' label per trunk leaf.
+
+  Frozen: the first `model.freeze_stages` backbone stages, and with `model.frozen_bn` every
+  BatchNorm scale and bias too (as YOLACT freezes BatchNorm entirely: statistics and affine).
+  """
   prefixes = yolact.frozen_stage_prefixes(model_cfg)
 
   def label(path, _):
     name = '/'.join(str(getattr(k, 'key', k)) for k in path)
-    return 'frozen' if any(name.startswith(p) for p in prefixes) else 'train'
+    frozen = any(name.startswith(p) for p in prefixes) or (model_cfg.frozen_bn and '/bn/' in name)
+    return 'frozen' if frozen else 'train'
 
   return jax.tree_util.tree_map_with_path(label, trunk_params)
 
@@ -497,12 +502,11 @@ def write_overlays(setup: Setup, state: TrainState, cfg, out_dir: str, progress:
   return paths
 
 
-def train_and_evaluate(cfg, workdir: str, *, progress: bool = True,
-                       stop_after: int | None = None) -> dict:
+def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
   """Trains `cfg` in `workdir` (resuming if it holds checkpoints), then evaluates it.
 
-  `stop_after` stops (with a checkpoint) once that many steps are done, as an interruption
-  would: used to test exact resumption. Returns the final validation metrics ({} if stopped).
+  SIGINT/SIGTERM stop the run after the current step with a checkpoint. Returns the final
+  validation metrics, or {} when the run was stopped early.
   """
   import tqdm
   os.makedirs(workdir, exist_ok=True)
@@ -524,7 +528,6 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True,
   logger = MetricLogger(workdir)
   step = int(jax.device_get(state.step))
   num_steps = int(cfg.train.num_steps)
-  end = num_steps if stop_after is None else min(num_steps, stop_after)
   history, pending = [], None
   last_time, last_step = time.time(), step
   data_state = lambda: {h: it.get_state() for h, it in iterators.items()}
@@ -542,7 +545,7 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True,
           f'{done_step}, task {task!r}); the last finite state is in {workdir}/checkpoints. '
           'Lower train.lr, enable train.grad_clip or check the data.')
     history.append({f'{task}/{k}': v for k, v in metrics.items()})
-    if done_step % cfg.train.log_every == 0 or done_step == end:
+    if done_step % cfg.train.log_every == 0 or done_step == num_steps:
       now = time.time()
       merged = {}
       for h in history:
@@ -563,7 +566,7 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True,
                   dynamic_ncols=True)
   try:
     with _StopFlag() as stop:
-      while step < end and not stop.requested:
+      while step < num_steps and not stop.requested:
         task = cycle[step % len(cycle)]
         batch = runner.shard_batch(model_batch(next(iterators[task])))
         rng = jax.random.fold_in(state.rng, step)
@@ -581,12 +584,16 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True,
         elif step % cfg.train.ckpt_every == 0:
           save_checkpoint(manager, state, data_state())
       finish_pending()
-      if step < num_steps:
-        save_checkpoint(manager, state, data_state())
-        return {}
+  except TrainingError:
+    save_checkpoint(manager, state, data_state())   # non-finite steps never changed the state
+    raise
   finally:
     bar.close()
     manager.wait_until_finished()
+  if step < num_steps:
+    save_checkpoint(manager, state, data_state())
+    manager.wait_until_finished()
+    return {}
 
   results = validate(setup, state, cfg, progress=progress)
   if step not in manager.all_steps():

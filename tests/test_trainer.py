@@ -3,6 +3,7 @@ checkpoint robustness, and data-parallel equality (4 fake CPU devices, jit shard
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -89,6 +90,12 @@ def test_step_updates_trunk_and_own_head_only(multitask):
     assert _leaves_equal(after.params[other], before.params[other])
     assert _leaves_equal(after.opt_state[other], before.opt_state[other])
     assert int(after.step) == 1
+    # Frozen BatchNorm: its scale and bias stay fixed too; the convs around them train.
+    paths = jax.tree_util.tree_leaves_with_path(before.params['trunk'])
+    new_leaves = jax.tree_util.tree_leaves(after.params['trunk'])
+    bn = [np.array_equal(v, w) for (p, v), w in zip(paths, new_leaves) if '/bn/' in
+          '/'.join(str(k.key) for k in p)]
+    assert bn and all(bn)
 
 
 def test_nonfinite_loss_skips_update(multitask):
@@ -116,13 +123,46 @@ def test_loss_goes_down_on_repeated_batch(multitask):
   assert np.mean(losses[-3:]) < 0.8 * np.mean(losses[:3]), losses
 
 
-def test_resume_equals_uninterrupted(repo_root, cache, tmp_path):
+class _Wrapped:
+  """A training iterator that calls `hook(n, batch)` on its n-th batch (from 1)."""
+
+  def __init__(self, it, hook):
+    self.it, self.hook, self.n = it, hook, 0
+
+  def __next__(self):
+    self.n += 1
+    return self.hook(self.n, next(self.it))
+
+  def get_state(self):
+    return self.it.get_state()
+
+  def set_state(self, state):
+    self.it.set_state(state)
+
+
+def _hook_iterators(monkeypatch, hook):
+  make = trainer.make_train_iterators
+  monkeypatch.setattr(trainer, 'make_train_iterators',
+                      lambda cfg: {h: _Wrapped(it, hook) for h, it in make(cfg).items()})
+
+
+def test_sigint_checkpoints_and_resume_equals_uninterrupted(repo_root, cache, tmp_path,
+                                                            monkeypatch):
   overrides = {'train.num_steps': 6, 'train.ckpt_every': 100, 'train.eval_max_images': 2}
   full = tiny_config(repo_root, **overrides)
   trainer.train_and_evaluate(full, str(tmp_path / 'full'), progress=False)
-  interrupted = tiny_config(repo_root, **overrides)
-  assert trainer.train_and_evaluate(interrupted, str(tmp_path / 'resumed'), progress=False,
-                                    stop_after=3) == {}
+
+  def interrupt(n, batch):
+    if n == 3:        # SIGINT while step 3 runs: the run saves after it and stops
+      os.kill(os.getpid(), signal.SIGINT)
+    return batch
+
+  with monkeypatch.context() as patch:
+    _hook_iterators(patch, interrupt)
+    interrupted = tiny_config(repo_root, **overrides)
+    assert trainer.train_and_evaluate(interrupted, str(tmp_path / 'resumed'), progress=False) == {}
+  manager = trainer.checkpoint_manager(str(tmp_path / 'resumed'), interrupted, read_only=True)
+  assert manager.all_steps() == [3]
   results = trainer.train_and_evaluate(interrupted, str(tmp_path / 'resumed'), progress=False)
   assert 'motion/mask_AP50' in results
   _, _, full_vars = trainer.load_for_inference(str(tmp_path / 'full'))
@@ -133,6 +173,17 @@ def test_resume_equals_uninterrupted(repo_root, cache, tmp_path):
   assert any('val/motion/mask_AP50' in json.loads(line) for line in lines)
   config = json.loads((tmp_path / 'resumed' / 'config.json').read_text())
   assert config['datasets']['main']['root'].startswith(str(cache))
+  assert len(list((tmp_path / 'resumed' / 'overlays').glob('*.png'))) == 2
+
+
+def test_consecutive_nonfinite_losses_stop_the_run(repo_root, cache, tmp_path, monkeypatch):
+  cfg = tiny_config(repo_root, **{'train.num_steps': 6, 'train.max_nonfinite': 2})
+  _hook_iterators(monkeypatch, lambda n, b: dict(b, image=b['image'] * np.nan) if n > 1 else b)
+  with pytest.raises(trainer.TrainingError, match='2 consecutive steps had a non-finite loss'):
+    trainer.train_and_evaluate(cfg, str(tmp_path / 'nan'), progress=False)
+  # The checkpoint written on the way out holds the last finite parameters.
+  _, _, variables = trainer.load_for_inference(str(tmp_path / 'nan'))
+  assert all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(variables))
 
 
 def test_interrupted_save_leaves_previous_checkpoint_loadable(repo_root, cache, tmp_path):
