@@ -154,11 +154,16 @@ def main(argv=None) -> int:
   args, overrides = parser.parse_known_args(argv)
   if args.batch < 1 or args.repeats < 1:
     parser.error('--batch and --repeats must be >= 1')
-  cfg = config_lib.load_config(args.config)
   for item in overrides:
     if not item.startswith('--config.'):
       parser.error(f'unknown argument {item!r} (config overrides are --config.a.b=value)')
-    config_lib.apply_override(cfg, item[2:])
+  try:
+    cfg = config_lib.load_config(args.config)
+    for item in overrides:
+      config_lib.apply_override(cfg, item[2:])
+  except (FileNotFoundError, KeyError, ValueError) as e:
+    print(f'error: {e.args[0] if e.args else e}', file=sys.stderr)
+    return 2
   height, width = args.size or (cfg.data.height, cfg.data.width)
   result = run_benchmark(cfg, height, width, args.batch, args.repeats)
   if args.json:

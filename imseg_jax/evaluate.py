@@ -4,16 +4,18 @@
       [--out F.json] [--max-images N] [--no-progress]
 
 Instance metrics use faster-coco-eval's COCOeval (the same numbers as pycocotools' COCOeval,
-several times faster; the tests check the equality) on COCO ground truth built from the canonical
-JSON (iscrowd honoured) and detections in COCO results format with RLE masks, at each frame's
-original size. Every frame of the split counts, with or without ground truth or detections.
+several times faster; the tests check the equality) on COCO ground truth built from the split's
+annotations (iscrowd honoured; ROOT is a canonical root or a TFDS dataset directory) and detections
+in COCO results format with RLE masks, at each frame's original size. Every frame of the split
+counts, with or without ground truth or detections.
 
 - motion head: class-agnostic; the ground truth is the moving objects only, one category 'moving'.
 - semantic head: the dataset's categories that the config's `data.categories` names, overall and
   per class.
-- pixels: one 2-class confusion matrix (background, moving) over every pixel of the split; the
-  predicted moving mask is the union of motion instances scoring >= `eval.moving_score`, the
-  ground truth the union of moving instances. IoU = TP / (TP + FP + FN) per class, mIoU their mean.
+- pixels: one 2-class confusion matrix (background, moving) over every pixel of the split but the
+  crowd (ignore) regions, such as DAVIS's void, outside the moving objects; the predicted moving
+  mask is the union of motion instances scoring >= `eval.moving_score`, the ground truth the union
+  of moving non-crowd instances. IoU = TP / (TP + FP + FN) per class, mIoU their mean.
 - moving/static breakdown per class: how many static objects the motion head fires on (a motion
   instance scoring >= `eval.moving_score` with mask IoU >= 0.5) and how many moving ones it finds.
 - latency: milliseconds per frame of the jitted network + post-processing + masks at the
@@ -104,6 +106,20 @@ def confusion_update(confusion: np.ndarray, gt_moving: np.ndarray, pred_moving: 
   return confusion
 
 
+def moving_ground_truth(anns: list[dict], gt_masks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  """One frame's pixel ground truth from its annotations and their masks [N, H, W].
+
+  Returns (moving, counted), bool [H, W]: the union of the moving non-crowd instances, and the
+  pixels the confusion matrix counts (all but crowd regions outside `moving`: a crowd is an
+  ignore region, e.g. DAVIS's void, never moving or background ground truth).
+  """
+  gt_masks = np.asarray(gt_masks, bool)
+  crowd = np.array([bool(a.get('iscrowd', 0)) for a in anns], bool)
+  moving = np.array([format_lib.is_moving(a) for a in anns], bool)
+  moving_union = gt_masks[moving & ~crowd].any(0)
+  return moving_union, ~(gt_masks[crowd].any(0) & ~moving_union)
+
+
 def confusion_iou(confusion: np.ndarray) -> dict:
   """Background IoU, moving IoU and their mean (0..100) from a [2, 2] confusion matrix."""
   confusion = np.asarray(confusion, np.float64)
@@ -190,9 +206,9 @@ class _Accumulator:
     rles = infer.encode_masks(motion['masks'])
     self.results['motion'] += infer.coco_results(motion, image_id, [MOVING_CATEGORY['id']], rles)
     fired = motion['scores'] >= self.moving_score
-    gt_union = gt_masks[moving_gt].any(0) if moving_gt.any() else np.zeros((h, w), bool)
+    gt_union, counted = moving_ground_truth(anns, gt_masks)
     pred_union = motion['masks'][fired].any(0) if fired.any() else np.zeros((h, w), bool)
-    confusion_update(self.confusion, gt_union, pred_union)
+    confusion_update(self.confusion, gt_union[counted], pred_union[counted])
     if not anns:
       return
     fired_rles = [r for r, f in zip(rles, fired) if f]
@@ -251,11 +267,12 @@ def _rates(c: dict) -> dict:
 
 def evaluate_model(model, variables, cfg, root: str, split: str, *, max_images: int = 0,
                    progress: bool = True) -> dict:
-  """Runs `model` over `root`'s split `split` and returns every metric (module docstring).
+  """Runs `model` over split `split` of `root` (a canonical root or a TFDS dataset directory) and
+  returns every metric (module docstring).
 
   `max_images` > 0 evaluates only the first that many frames (the metrics then cover those).
   """
-  data = format_lib.load_split(root, split)
+  data = pipeline.load_split(root, split)
   total = len(data.images) if max_images <= 0 else min(max_images, len(data.images))
   images = {im['id']: im for im in data.images}
   predict = infer.make_predict_fn(model, cfg)
@@ -375,7 +392,8 @@ def parse_args(argv):
   parser.add_argument('--workdir', required=True,
                       help='training workdir (config.json, checkpoints)')
   parser.add_argument('--checkpoint', type=int, default=None, help='step (default: the latest)')
-  parser.add_argument('--data', default=None, help='canonical dataset root (default: the config)')
+  parser.add_argument('--data', default=None,
+                      help='canonical root or TFDS dataset directory (default: the config)')
   parser.add_argument('--split', default=None, help='split name (default: the config val split)')
   parser.add_argument('--out', default=None, help='JSON file (default: WORKDIR/eval_<split>.json)')
   parser.add_argument('--max-images', type=int, default=0, help='evaluate only the first N frames')

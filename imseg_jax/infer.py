@@ -72,10 +72,8 @@ def _cached_predict_fn(model, key: str):
   anchors = anchors_lib.make_anchors(cfg.model, height, width)
   heads = tuple(cfg.model.heads)
   eval_cfg = cfg.eval
-  threshold = float(cfg.eval.mask_threshold)
-
-  def one_image_masks(soft_masks):                               # [D, Hp, Wp] -> [D, H, W]
-    return masks_lib.binarize(masks_lib.resize_masks(soft_masks, (height, width)), threshold)
+  one_image_masks = functools.partial(masks_lib.image_masks, out_hw=(height, width),
+                                      threshold=float(cfg.eval.mask_threshold))
 
   def predict(variables, image, motion):
     out = model.apply(variables, image, motion, train=False)
@@ -88,19 +86,6 @@ def _cached_predict_fn(model, key: str):
     return result
 
   return jax.jit(predict)
-
-
-def resize_bool_masks(masks: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
-  """Bilinear resize of binary masks [D, H, W] to [D, oh, ow], thresholded at one half."""
-  masks = np.asarray(masks, bool)
-  out_h, out_w = out_hw
-  if masks.shape[1:] == (out_h, out_w):
-    return masks
-  scaled = masks.view(np.uint8) * np.uint8(255)
-  out = np.empty((masks.shape[0], out_h, out_w), bool)
-  for i, mask in enumerate(scaled):                               # one at a time: no big transposes
-    out[i] = cv2.resize(mask, (out_w, out_h), interpolation=cv2.INTER_LINEAR) >= 128
-  return out
 
 
 def to_original(head_dets: dict, index: int, original_hw: tuple[int, int],
@@ -117,12 +102,15 @@ def to_original(head_dets: dict, index: int, original_hw: tuple[int, int],
   keep = keep[np.argsort(-scores[keep], kind='stable')]
   boxes = np.asarray(head_dets['boxes'][index])[keep] * np.array([w, h, w, h], np.float32)
   boxes = np.clip(boxes, 0, np.array([w, h, w, h], np.float32))
+  masks = np.asarray(head_dets['masks'][index], bool)[keep]          # [D, H_in, W_in]
+  if masks.shape[1:] != (h, w):
+    masks = augment.resize_binary_masks(masks, (h, w)).view(bool)
   return {
       'boxes': boxes.astype(np.float32),
       'scores': scores[keep].astype(np.float32),
       'classes': np.asarray(head_dets['classes'][index])[keep].astype(np.int32),
       'coeffs': np.asarray(head_dets['coeffs'][index])[keep].astype(np.float32),
-      'masks': resize_bool_masks(np.asarray(head_dets['masks'][index])[keep], (h, w)),
+      'masks': masks,
   }
 
 

@@ -132,11 +132,6 @@ def _bce_with_logits(logits, targets):
   return jax.nn.softplus(logits) - logits * targets
 
 
-def _downsample_masks(masks, out_hw):
-  """GT masks [N, H, W] (any non-zero = object) -> bool [N, oh, ow], bilinear then > 0.5."""
-  return mask_lib.binarize(mask_lib.resize_masks(masks > 0, out_hw), 0.5)
-
-
 def _frame_mask_loss(prototypes, coeffs, gt_masks, gt_boxes, gt_index, positive, key, max_masks):
   """Mask loss of one frame before the weight: see `mask_loss`. Returns (sum, num_kept)."""
   hp, wp = prototypes.shape[:2]
@@ -145,7 +140,7 @@ def _frame_mask_loss(prototypes, coeffs, gt_masks, gt_boxes, gt_index, positive,
   _, slot = jax.lax.top_k(priority, num_slots)                         # [M]
   kept = positive[slot]                                                # [M]
   gt = gt_index[slot]                                                  # [M]
-  targets = _downsample_masks(gt_masks, (hp, wp))[gt].astype(jnp.float32)  # [M, Hp, Wp]
+  targets = mask_lib.image_masks(gt_masks > 0, (hp, wp))[gt].astype(jnp.float32)  # [M, Hp, Wp]
   boxes = gt_boxes[gt]                                                 # [M, 4]
   logits = mask_lib.mask_logits(prototypes.astype(jnp.float32), coeffs[slot].astype(jnp.float32))
   bce = jnp.where(mask_lib.box_window(boxes, hp, wp, padding=1),
@@ -177,7 +172,7 @@ def mask_loss(prototypes, mask_coeffs, gt_masks, gt_boxes, gt_index, state, loss
 
 def _frame_segm_loss(segm_logits, gt_masks, labels, valid):
   h3, w3, num_classes = segm_logits.shape
-  small = _downsample_masks(gt_masks, (h3, w3)).astype(jnp.float32)    # [N, H3, W3]
+  small = mask_lib.image_masks(gt_masks > 0, (h3, w3)).astype(jnp.float32)  # [N, H3, W3]
   onehot = jax.nn.one_hot(labels - 1, num_classes) * valid[:, None]    # [N, C]
   targets = (jnp.einsum('nc,nhw->hwc', onehot, small) > 0).astype(jnp.float32)
   return _bce_with_logits(segm_logits.astype(jnp.float32), targets).sum() / (h3 * w3)

@@ -71,13 +71,18 @@ def binarize(masks: jax.Array, threshold: float = 0.5) -> jax.Array:
   return masks > threshold
 
 
-def detection_masks(prototypes: jax.Array, coeffs: jax.Array, boxes: jax.Array, out_hw,
-                    threshold: float = 0.5) -> jax.Array:
-  """Final masks of one image's detections (REFERENCE.md section 4).
+def detection_masks(prototypes: jax.Array, coeffs: jax.Array, boxes: jax.Array) -> jax.Array:
+  """Soft masks of one image's detections at prototype resolution (REFERENCE.md section 4).
 
-  prototypes [Hp, Wp, K], coeffs [D, K], predicted corner boxes [D, 4] -> bool [D, oh, ow]:
-  sigmoid(P @ c^T) at prototype resolution, cropped with the box (1 px padding), bilinear to
-  `out_hw`, thresholded.
+  prototypes [Hp, Wp, K], coeffs [D, K], predicted corner boxes [D, 4] -> [D, Hp, Wp]:
+  sigmoid(P @ c^T) cropped with the box (1 px padding). `image_masks` makes the final masks.
   """
-  masks = crop_masks(assemble_masks(prototypes, coeffs), boxes, padding=1)
+  return crop_masks(assemble_masks(prototypes, coeffs), boxes, padding=1)
+
+
+def image_masks(masks: jax.Array, out_hw, threshold: float = 0.5) -> jax.Array:
+  """Hard masks at `out_hw`: masks [D, H, W] (soft, or binary GT) bilinearly resized, thresholded.
+
+  Returns bool [D, oh, ow].
+  """
   return binarize(resize_masks(masks, out_hw), threshold)

@@ -60,7 +60,7 @@ def _detect_image(box_deltas, class_logits, mask_coeffs, prototypes, anchors, ev
   anchor = index[pick]
   det_boxes = jnp.where(valid[:, None], boxes[anchor], 0.0)
   det_coeffs = jnp.where(valid[:, None], mask_coeffs[anchor], 0.0)
-  masks = mask_lib.crop_masks(mask_lib.assemble_masks(prototypes, det_coeffs), det_boxes)
+  masks = mask_lib.detection_masks(prototypes, det_coeffs, det_boxes)   # [D, Hp, Wp]
   return {
       'boxes': det_boxes,
       'scores': jnp.where(valid, det_scores, 0.0),
@@ -79,8 +79,8 @@ def detect(head_out, prototypes, anchors, eval_cfg, class_agnostic: bool) -> dic
   Returns, with D = eval_cfg.max_detections and detections sorted by descending score:
   boxes [B, D, 4] (decoded, clipped, normalised corner), scores [B, D], classes [B, D] int32
   (1..C, 0 on padding), coeffs [B, D, K], masks [B, D, Hp, Wp] (soft masks at prototype
-  resolution cropped with the box, 1 px padding; resize and threshold with `masks.resize_masks`
-  and `masks.binarize`), valid [B, D] bool. Padding entries are zero.
+  resolution cropped with the box, 1 px padding: `masks.detection_masks`; `masks.image_masks`
+  resizes and thresholds them), valid [B, D] bool. Padding entries are zero.
   """
   detect_image = functools.partial(_detect_image, anchors=jnp.asarray(anchors, jnp.float32),
                                    eval_cfg=eval_cfg, class_agnostic=class_agnostic)

@@ -1,6 +1,6 @@
 """Functional training: TrainState, the pure train step, task alternation, checkpoints, logging.
 
-The train step is one pure function `train_step(state, batch, rng, task)`. The default runner jits
+The train step is one pure function `train_step(setup, state, batch, rng, task)`. The default runner jits
 it with the batch sharded over a `data` mesh axis of every device (all hosts), so XLA averages the
 gradients; `jax.pmap(functools.partial(train_step, ..., axis_name='data'), axis_name='data')` runs
 the same function per device, its loss normalisers and gradients reduced over the named axis.
@@ -373,7 +373,7 @@ def cache_dir() -> str:
                                                         'imseg_jax'))
 
 
-def resolve_datasets(cfg) -> ml_collections.ConfigDict:
+def resolve_datasets(cfg, progress: bool = True) -> ml_collections.ConfigDict:
   """Returns a copy of `cfg` whose datasets all have a root; '' makes the synthetic set (cached)."""
   from imseg_jax.data import synthetic
   cfg = ml_collections.ConfigDict(cfg.to_dict())
@@ -387,7 +387,8 @@ def resolve_datasets(cfg) -> ml_collections.ConfigDict:
     key = f'{s.num_train}-{s.num_val}-{s.height}x{s.width}-seed{s.seed}-neg{s.negative_fraction}'
     root = os.path.join(cache_dir(), 'synthetic', key)
     synthetic.ensure_synthetic(root, num_train=s.num_train, num_val=s.num_val, height=s.height,
-                               width=s.width, seed=s.seed, negative_fraction=s.negative_fraction)
+                               width=s.width, seed=s.seed, negative_fraction=s.negative_fraction,
+                               progress=progress)
     ds.root = root
   return cfg
 
@@ -471,32 +472,30 @@ def write_overlays(setup: Setup, state: TrainState, cfg, out_dir: str, progress:
   from imseg_jax import fusion, infer, viz
   from imseg_jax.data import flow as flow_lib
   from imseg_jax.data import format as fmt
+  from imseg_jax.data import pipeline
   head = 'motion' if 'motion' in cfg.model.heads else cfg.model.heads[0]
   ds = cfg.datasets[cfg.train.tasks[head].dataset]
-  split = fmt.load_split(ds.root, ds.val_split)
+  mode = cfg.model.motion_mode
+  source = pipeline.open_source(ds.root, ds.val_split, cfg.data.categories, mode == 'rgb_of',
+                                cfg.data.flow_source)
   variables = {'params': merge_params(state.params), 'batch_stats': state.batch_stats}
   predictor = infer.Predictor(cfg, setup.model, variables)
   os.makedirs(out_dir, exist_ok=True)
   paths = []
-  for image in tqdm.tqdm(split.images[:int(cfg.train.num_overlays)], desc='overlays',
-                         disable=not progress):
-    need_flow = cfg.model.motion_mode == 'rgb_of'
-    frame = fmt.read_frame(ds.root, image, need_flow and cfg.data.flow_source == 'file')
-    if need_flow and 'flow' not in frame:
-      frame['flow'] = flow_lib.compute_flow(frame['image'], frame['pair'], cfg.data.flow_source)
-    motion = {'rgb_of': frame.get('flow'), 'rgb_rgb': frame['pair']}.get(cfg.model.motion_mode)
-    dets = predictor(frame['image'], motion, min_score=cfg.eval.moving_score)
+  for i in tqdm.tqdm(range(min(int(cfg.train.num_overlays), len(source))), desc='overlays',
+                     disable=not progress):
+    raw = source[i]
+    motion = {'rgb_of': raw.get('flow'), 'rgb_rgb': raw['pair']}.get(mode)
+    dets = predictor(raw['image'], motion, min_score=cfg.eval.moving_score)
     fused = (fusion.fuse(dets['semantic'], dets['motion'])
              if 'semantic' in dets and 'motion' in dets else None)
-    panels = [viz.overlay(frame['image'], dets, predictor.class_names, fused)]
-    anns = [a for a in split.anns_by_image[image['id']] if fmt.is_moving(a)]
-    gt = fmt.annotation_masks(anns, image['height'], image['width']).any(axis=0) if anns else (
-        np.zeros((image['height'], image['width']), bool))
-    panels.append(np.where(gt[..., None], np.array([255, 64, 64], np.uint8),
-                           (frame['image'] * 0.4).astype(np.uint8)))
-    if 'flow' in frame:
-      panels.append(flow_lib.flow_to_color(frame['flow']))
-    path = os.path.join(out_dir, f'{image["id"]:06d}.png')
+    moving = raw['masks'][(raw['moving'] == 1) & ~raw['crowd']].any(axis=0)
+    panels = [viz.overlay(raw['image'], dets, predictor.class_names, fused),
+              np.where(moving[..., None], np.array([255, 64, 64], np.uint8),
+                       (raw['image'] * 0.4).astype(np.uint8))]
+    if 'flow' in raw:
+      panels.append(flow_lib.flow_to_color(raw['flow']))
+    path = os.path.join(out_dir, f'{int(raw["image_id"]):06d}.png')
     fmt.write_image(path, np.concatenate(panels, axis=1))
     paths.append(path)
   return paths
@@ -510,7 +509,7 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
   """
   import tqdm
   os.makedirs(workdir, exist_ok=True)
-  cfg = resolve_datasets(cfg)
+  cfg = resolve_datasets(cfg, progress)
   write_config(workdir, cfg)
   setup = make_setup(cfg)
   runner = Runner(setup)

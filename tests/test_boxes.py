@@ -4,6 +4,7 @@ import jax
 import numpy as np
 import pytest
 
+from helpers import iou_np
 from imseg_jax import boxes
 
 MATCH = jax.jit(jax.vmap(boxes.match, in_axes=(None, 0, 0, 0)))
@@ -16,14 +17,6 @@ DECODE = jax.jit(boxes.decode)
 def _corner_to_center_np(b):
   b = np.asarray(b, np.float32)
   return np.concatenate([(b[:, :2] + b[:, 2:]) / 2, b[:, 2:] - b[:, :2]], axis=1)
-
-
-def _iou_np(a, b):
-  iw = max(min(a[2], b[2]) - max(a[0], b[0]), 0.0)
-  ih = max(min(a[3], b[3]) - max(a[1], b[1]), 0.0)
-  inter = iw * ih
-  union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-  return inter / union if union > 0 else 0.0
 
 
 def _ioa_np(crowd, anchor):
@@ -41,7 +34,7 @@ def _match_np(anchors, gt, valid, crowd, pos=0.5, neg=0.4, crowd_ioa=0.7):
   for n in range(num_gt):
     if valid[n] and not crowd[n]:
       for a in range(num_anchors):
-        overlaps[n, a] = _iou_np(gt[n], corners[a])
+        overlaps[n, a] = iou_np(gt[n], corners[a])
   best, index = overlaps.max(0), overlaps.argmax(0)
   pool = overlaps.copy()
   for _ in range(num_gt):

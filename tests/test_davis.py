@@ -122,16 +122,20 @@ def test_converted_root(converted):
   assert report['counts']['train']['negative_frames'] == 1
 
 
-def test_duplicate_sequence_in_lists_is_an_error(tmp_path):
+def test_duplicate_sequence_in_lists_is_an_error(tmp_path, capsys):
   make_davis(tmp_path, {'bear': 2}, {'train': ['bear'], 'val': ['bear']})
   with pytest.raises(fmt.DataError, match='also in the train list'):
     davis.convert(tmp_path, tmp_path / 'out', progress=False)
+  assert davis.main([str(tmp_path), str(tmp_path / 'out')]) == 2
+  err = capsys.readouterr().err
+  assert 'also in the train list' in err and 'Traceback' not in err
 
 
 def test_tfds_builder_from_manual_dir(tmp_path):
   data_dir = tmp_path / 'tfds'
   with pytest.raises(fmt.DataError, match='DAVIS-2017-trainval-480p.zip'):
     tfds_datasets.build_davis2017_motion(data_dir)
+  assert tfds_datasets.main(['davis2017_motion', '--data-dir', str(data_dir)]) == 2
   make_davis(data_dir / 'downloads' / 'manual' / 'DAVIS')
   builder = tfds_datasets.build_davis2017_motion(data_dir)
   train = builder.as_data_source('train')

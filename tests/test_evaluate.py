@@ -1,8 +1,4 @@
-"""Evaluation: COCO AP equal to pycocotools' COCOeval, pixel IoU, and the command end to end.
-
-`make_workdir` (also used by test_infer.py) writes a tiny synthetic root and a training workdir
-whose checkpoint holds random weights drawn from the state's shapes, so no test compiles an init.
-"""
+"""Evaluation: COCO AP equal to pycocotools' COCOeval, pixel IoU, and the command end to end."""
 
 import contextlib
 import copy
@@ -10,56 +6,17 @@ import io
 import json
 import os
 
-import jax
 import numpy as np
 import pytest
 from pycocotools.coco import COCO
 from pycocotools.cocoeval import COCOeval
 
-from imseg_jax import config as config_lib
+from helpers import NUM_VAL
+from helpers import ROOT_HW
+from helpers import make_workdir
 from imseg_jax import evaluate
-from imseg_jax import trainer
 from imseg_jax.data import format as format_lib
-from imseg_jax.data import synthetic
-
-ROOT_HW = (48, 64)          # differs from the model's 64x64 input: results are mapped back
-NUM_VAL = 3                 # with eval batch 2: the last batch is padded
-
-
-def random_tree(abstract, seed: int = 0):
-  """Concrete arrays for a tree of shapes: fan-in scaled normal kernels, unit BN scale/variance."""
-  rng = np.random.default_rng(seed)
-
-  def fill(path, leaf):
-    name = jax.tree_util.keystr(path)
-    if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
-      return jax.random.key(seed)
-    if name.endswith(("['var']", "['scale']")):
-      return np.ones(leaf.shape, leaf.dtype)
-    if 'params' in name.split(']')[0] and len(leaf.shape) >= 2:
-      fan_in = int(np.prod(leaf.shape[:-1]))
-      return (rng.normal(size=leaf.shape) / np.sqrt(fan_in)).astype(leaf.dtype)
-    return np.zeros(leaf.shape, leaf.dtype)
-
-  return jax.tree_util.tree_map_with_path(fill, abstract)
-
-
-def make_workdir(base, repo_root):
-  """(workdir, root): a synthetic root at ROOT_HW and a workdir with a random-weight checkpoint."""
-  root = os.path.join(base, 'root')
-  synthetic.generate(root, num_train=1, num_val=NUM_VAL, height=ROOT_HW[0], width=ROOT_HW[1],
-                     seed=0, workers=1, progress=False)
-  cfg = config_lib.load_config(str(repo_root / 'configs/synthetic/tiny.py') + ':multitask')
-  with cfg.unlocked():
-    cfg.datasets.main.root = root
-  workdir = os.path.join(base, 'workdir')
-  os.makedirs(workdir)
-  trainer.write_config(workdir, cfg)
-  setup = trainer.make_setup(cfg)
-  manager = trainer.checkpoint_manager(workdir, cfg)
-  trainer.save_checkpoint(manager, random_tree(trainer.abstract_state(setup)), {})
-  manager.wait_until_finished()
-  return workdir, root
+from imseg_jax.data import tfds_builder
 
 
 @pytest.fixture(scope='module')
@@ -183,6 +140,21 @@ def test_confusion_matrix_iou_over_all_pixels():
     evaluate.confusion_update(confusion, gt1, pr2)
 
 
+def test_crowd_regions_are_left_out_of_the_pixel_ground_truth():
+  masks = np.zeros((4, 4, 6), np.uint8)
+  masks[0, :2, :2] = 1                                           # moving object
+  masks[1, 2:, :2] = 1                                           # static object: background
+  masks[2, :, 1:4] = 1                                           # moving crowd (e.g. DAVIS void)
+  masks[3, 3, 5] = 1                                             # static crowd
+  anns = [{'id': 1, 'moving': 1}, {'id': 2, 'moving': 0}, {'id': 3, 'moving': 1, 'iscrowd': 1},
+          {'id': 4, 'moving': 0, 'iscrowd': 1}]
+  moving, counted = evaluate.moving_ground_truth(anns, masks)
+  np.testing.assert_array_equal(moving, masks[0] > 0)
+  np.testing.assert_array_equal(counted, ~((masks[2] | masks[3]) > 0) | (masks[0] > 0))
+  none_moving, all_counted = evaluate.moving_ground_truth([], np.zeros((0, 4, 6), np.uint8))
+  assert not none_moving.any() and all_counted.all() and all_counted.shape == (4, 6)
+
+
 # ----------------------------------------------------------------------------- end to end
 
 
@@ -230,3 +202,14 @@ def test_evaluate_command_max_images_and_errors(evaluated, tmp_path, capsys):
   assert evaluate.main(['--workdir', workdir, '--data', str(tmp_path / 'missing')]) == 2
   assert 'not a directory' in capsys.readouterr().err
 
+
+def test_evaluate_reads_a_tfds_dataset_like_its_root(evaluated, tmp_path):
+  workdir, root, results, _ = evaluated
+  data_dir = tfds_builder.build_tfds(root, tmp_path / 'tfds').data_dir
+  out = tmp_path / 'tfds.json'
+  assert evaluate.main(['--workdir', workdir, '--data', data_dir, '--out', str(out),
+                        '--no-progress']) == 0
+  from_tfds = json.loads(out.read_text())
+  assert from_tfds['data'] == dict(results['data'], root=data_dir)
+  for key in ('motion', 'semantic', 'pixel', 'moving_static'):
+    assert from_tfds[key] == results[key], key

@@ -181,6 +181,8 @@ def test_write_split_requires_extension_keys(tmp_path):
      'duplicate image id 1'),
     (json.dumps({'images': [_image(1)], 'annotations': [_ann(1, 5)], 'categories': []}),
      'unknown image 5'),
+    (json.dumps({'images': [_image(1)], 'annotations': [_ann(1, 1)], 'categories': []}),
+     'annotation 1 has unknown category_id 1'),
     (json.dumps({'images': [], 'categories': []}), '"annotations" must be a list'),
 ])
 def test_load_split_errors_name_the_json(tmp_path, content, reason):

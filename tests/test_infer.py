@@ -9,14 +9,14 @@ import cv2
 import numpy as np
 import pytest
 
+from helpers import ROOT_HW
+from helpers import make_workdir
 from imseg_jax import fusion
 from imseg_jax import infer
 from imseg_jax import trainer
 from imseg_jax.data import flow as flow_lib
 from imseg_jax.data import format as format_lib
 from imseg_jax.data import pipeline
-from test_evaluate import ROOT_HW
-from test_evaluate import make_workdir
 
 NAMES = ('car', 'van', 'truck', 'pedestrian', 'cyclist')
 

@@ -203,6 +203,12 @@ def test_parse_text_rejects_bad_lines(tmp_path, line, message):
   assert 'x.txt:2' in str(info.value)
 
 
+def test_command_reports_a_bad_source_without_a_traceback(tmp_path, capsys):
+  assert kitti_moseg.main([str(tmp_path / 'missing'), str(tmp_path / 'dst')]) == 2
+  err = capsys.readouterr().err
+  assert 'missing: not a directory' in err and 'Traceback' not in err
+
+
 def test_wrong_class_channel_order_is_detected(tmp_path):
   src = tmp_path / 'src'
   folder = _drive_folder(src, '2011_09_26_drive_0001_sync_output_Data')

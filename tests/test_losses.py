@@ -8,6 +8,7 @@ import pytest
 
 from imseg_jax import config
 from imseg_jax import losses
+from imseg_jax import masks as mask_lib
 
 
 def _loss_cfg(**changes):
@@ -44,7 +45,8 @@ SEGM = jax.jit(functools.partial(losses.segm_loss, loss_cfg=CFG))
 MATCH = jax.jit(functools.partial(losses.match_batch, ANCHORS, loss_cfg=CFG))
 TARGETS = jax.jit(losses.task_targets, static_argnums=1)
 HARD_NEGATIVES = jax.jit(losses.hard_negatives)
-DOWNSAMPLE = jax.jit(losses._downsample_masks, static_argnums=1)
+DOWNSAMPLE = jax.jit(lambda masks, out_hw: mask_lib.image_masks(masks > 0, out_hw),
+                     static_argnums=1)
 
 
 def _numpy(tree):

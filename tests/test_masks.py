@@ -1,7 +1,5 @@
 """Mask assembly, crop, resize and detection masks against NumPy."""
 
-import functools
-
 import jax
 import numpy as np
 
@@ -10,7 +8,8 @@ from imseg_jax import masks
 ASSEMBLE_BATCH = jax.jit(jax.vmap(masks.assemble_masks))
 CROP = jax.jit(masks.crop_masks, static_argnames='padding')
 RESIZE = jax.jit(masks.resize_masks, static_argnums=1)
-DETECTION_MASKS = jax.jit(functools.partial(masks.detection_masks, out_hw=(12, 16), threshold=0.5))
+DETECTION_MASKS = jax.jit(lambda prototypes, coeffs, boxes: masks.image_masks(
+    masks.detection_masks(prototypes, coeffs, boxes), (12, 16), 0.5))
 
 
 def _sigmoid(x):

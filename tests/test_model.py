@@ -272,3 +272,11 @@ def test_benchmark_cli_prints_json(tiny_multitask, capsys):
   for key in ('network', 'postprocess', 'end_to_end'):
     assert result[key]['median_ms'] > 0 and result[key]['min_ms'] <= result[key]['median_ms']
   assert result['fps'] > 0
+
+
+def test_benchmark_cli_config_errors(tmp_path, capsys):
+  assert benchmark.main(['--config', str(tmp_path / 'missing.py')]) == 2
+  assert 'missing.py' in capsys.readouterr().err
+  assert benchmark.main(['--config', TINY, '--config.model.no_such_key=1']) == 2
+  err = capsys.readouterr().err
+  assert 'no_such_key' in err and 'valid keys' in err

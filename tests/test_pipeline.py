@@ -188,6 +188,20 @@ def test_tfds_round_trip_matches_the_canonical_source(root, tfds_dir):
     assert_batches_equal(a, b)
 
 
+def test_tfds_split_matches_the_canonical_split(root, tfds_dir):
+  canonical, stored = pipeline.load_split(root, 'train'), pipeline.load_split(tfds_dir, 'train')
+  assert isinstance(canonical, fmt.Split) and isinstance(stored, fmt.Split)
+  assert stored.categories == canonical.categories
+  image_keys = ('id', 'file_name', 'width', 'height')
+  assert [{k: im[k] for k in image_keys} for im in stored.images] == [
+      {k: im[k] for k in image_keys} for im in canonical.images]
+  ann_keys = ('id', 'image_id', 'category_id', 'bbox', 'iscrowd', 'moving', 'segmentation')
+  assert stored.anns_by_image == {i: [{k: a[k] for k in ann_keys} for a in anns]
+                                  for i, anns in canonical.anns_by_image.items()}
+  with pytest.raises(fmt.DataError, match="no split 'val'"):
+    pipeline.load_split(tfds_dir, 'val')
+
+
 def test_computed_flow_and_missing_flow_files(tmp_path):
   root = write_root(tmp_path)
   (root / 'flow' / '003.flo').unlink()

@@ -6,6 +6,7 @@ import ml_collections
 import numpy as np
 import pytest
 
+from helpers import iou_np
 from imseg_jax import masks
 from imseg_jax import postprocess
 
@@ -28,14 +29,6 @@ CROPPED_MASKS = jax.jit(jax.vmap(lambda protos, coeffs, boxes: masks.crop_masks(
     masks.assemble_masks(protos, coeffs), boxes)))
 
 
-def _iou_np(a, b):
-  iw = max(min(a[2], b[2]) - max(a[0], b[0]), 0.0)
-  ih = max(min(a[3], b[3]) - max(a[1], b[1]), 0.0)
-  inter = iw * ih
-  union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-  return inter / union if union > 0 else 0.0
-
-
 def _detect_np(deltas, logits, anchors, agnostic):
   centre = anchors[:, :2] + deltas[:, :2] * 0.1 * anchors[:, 2:]
   size = anchors[:, 2:] * np.exp(deltas[:, 2:] * 0.2)
@@ -52,7 +45,7 @@ def _detect_np(deltas, logits, anchors, agnostic):
     candidates = [i for i in order if class_scores[i] > EVAL.score_threshold]
     num_candidates += len(candidates)
     for rank, j in enumerate(candidates):
-      if all(_iou_np(boxes[i], boxes[j]) <= EVAL.nms_iou for i in candidates[:rank]):
+      if all(iou_np(boxes[i], boxes[j]) <= EVAL.nms_iou for i in candidates[:rank]):
         found.append((class_scores[j], classes[j], j))
   found.sort(key=lambda d: -d[0])
   return found[:EVAL.max_detections], boxes, len(found) < num_candidates

@@ -241,7 +241,7 @@ DATA_PARALLEL_SCRIPT = textwrap.dedent('''
 def test_data_parallel_equals_single_device(repo_root, cache, tmp_path):
   script = tmp_path / 'dp.py'
   script.write_text(DATA_PARALLEL_SCRIPT)
-  env = dict(os.environ, IMSEG_JAX_CACHE=str(cache))
+  env = dict(os.environ, IMSEG_JAX_CACHE=str(cache), PYTHONPATH=str(repo_root))
   out = subprocess.run([sys.executable, str(script), str(repo_root / TINY) + ':rgb_of'],
                        capture_output=True, text=True, env=env, cwd=repo_root, timeout=600)
   assert out.returncode == 0, out.stderr[-3000:]

@@ -14,7 +14,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-MEAN_RGB = (123.68, 116.78, 103.94)
+MEAN_RGB = (123.68, 116.78, 103.94)   # YOLACT's mean in RGB order: expand's fill, normalisation
 INSTANCE_KEYS = ('boxes', 'masks', 'classes', 'moving', 'crowd')
 FRAME_KEYS = ('image', 'pair')
 
@@ -62,14 +62,18 @@ def resize_sample(sample: dict, out_hw: tuple[int, int]) -> dict:
   if 'flow' in s:
     flow = cv2.resize(s['flow'], (out_w, out_h), interpolation=cv2.INTER_LINEAR)
     s['flow'] = (flow * np.array([sx, sy], np.float32)).astype(np.float32)
-  s['masks'] = _resize_masks(s['masks'], out_hw)
+  s['masks'] = resize_binary_masks(s['masks'], out_hw)
   s['boxes'] = (np.asarray(s['boxes'], np.float32).reshape(-1, 4)
                 * np.array([sx, sy, sx, sy], np.float32))
   return s
 
 
-def _resize_masks(masks: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
-  """Bilinear resize of binary masks [N, H, W] thresholded at one half."""
+def resize_binary_masks(masks: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
+  """Bilinear resize of binary masks [N, H, W] (non-zero = object) thresholded at one half.
+
+  Returns uint8 {0, 1} [N, oh, ow]; masks are resized one at a time (no large transposes).
+  """
+  masks = np.asarray(masks)
   out_h, out_w = out_hw
   resized = np.zeros((masks.shape[0], out_h, out_w), np.uint8)
   for i, mask in enumerate(masks):

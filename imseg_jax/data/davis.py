@@ -24,7 +24,6 @@ import numpy as np
 import tqdm
 
 from imseg_jax.data import format as fmt
-from imseg_jax.data import kitti_moseg
 
 CATEGORIES = [{'id': 1, 'name': 'object'}]
 SPLITS = ('train', 'val')
@@ -201,7 +200,7 @@ def convert(src, dst, resolution: str = '480p', progress: bool = True) -> dict:
         'void_regions': sum(1 for a in annotations[split] if a['iscrowd'])}
   report = {'source': str(root), 'resolution': resolution, 'counts': counts,
             'unannotated_frames': unannotated, 'skipped_frames': skipped}
-  kitti_moseg.write_json(os.path.join(dst, 'conversion_report.json'), report)
+  fmt.write_json(os.path.join(dst, 'conversion_report.json'), report)
   return report
 
 
@@ -212,8 +211,7 @@ def main(argv=None) -> int:
   parser.add_argument('dst', help='canonical root to write')
   parser.add_argument('--resolution', default='480p', help='480p or Full-Resolution')
   args = parser.parse_args(argv)
-  print(kitti_moseg.format_report(convert(args.src, args.dst, args.resolution)))
-  return 0
+  return fmt.conversion_command(lambda: convert(args.src, args.dst, args.resolution))
 
 
 if __name__ == '__main__':

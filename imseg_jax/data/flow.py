@@ -1,7 +1,7 @@
 """Optical flow: Middlebury .flo and KITTI 16-bit PNG I/O, OpenCV flow, warping, colour coding.
 
-Convention (DESIGN.md): `flow[y, x] = (dx, dy)` means pixel (x, y) of the annotated frame is found at
-(x + dx, y + dy) in the paired frame, so `warp(pair, flow)` reproduces the annotated frame.
+Convention (DESIGN.md): `flow[y, x] = (dx, dy)` means pixel (x, y) of the annotated frame is found
+at (x + dx, y + dy) in the paired frame, so `warp(pair, flow)` reproduces the annotated frame.
 
 Command line: precompute flow for every frame of a canonical root (parallel, resumable) and record
 it in the split JSON files:
@@ -95,7 +95,8 @@ def read_kitti_flow(path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def write_kitti_flow(path, flow, valid=None) -> None:
-  """Writes flow as a KITTI PNG (1/64 px steps, +-512 px range); `valid` defaults to finite pixels."""
+  """Writes flow as a KITTI PNG (1/64 px steps, +-512 px range); `valid` defaults to finite
+  pixels."""
   if pathlib.Path(path).suffix.lower() != '.png':
     raise ValueError(f'{path}: KITTI flow files must end in .png')
   flow = _check_flow(flow, path)

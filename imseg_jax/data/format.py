@@ -18,6 +18,7 @@ import dataclasses
 import json
 import os
 import pathlib
+import sys
 import threading
 
 import cv2
@@ -61,18 +62,25 @@ def write_image(path, rgb: np.ndarray) -> None:
   write_bytes(path, data.tobytes())
 
 
-def read_image(path) -> np.ndarray:
-  """Reads an 8-bit 3-channel image (alpha dropped) as RGB uint8 [H, W, 3]."""
-  raw = read_bytes(path)
-  image = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED)
+def decode_image(data: bytes, what) -> np.ndarray:
+  """Decodes PNG/JPEG bytes of an 8-bit 3-channel image (alpha dropped) to RGB uint8 [H, W, 3].
+
+  `what` (the file, or the record the bytes come from) names the source in errors.
+  """
+  image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
   if image is None:
-    raise DataError(f'{path}: corrupt or unsupported image file')
+    raise DataError(f'{what}: corrupt or unsupported image file')
   if image.dtype != np.uint8:
-    raise DataError(f'{path}: image must be 8-bit, got {image.dtype}')
+    raise DataError(f'{what}: image must be 8-bit, got {image.dtype}')
   if image.ndim != 3 or image.shape[2] not in (3, 4):
     channels = 1 if image.ndim == 2 else image.shape[2]
-    raise DataError(f'{path}: image must have 3 channels (RGB), got {channels}')
+    raise DataError(f'{what}: image must have 3 channels (RGB), got {channels}')
   return cv2.cvtColor(image, cv2.COLOR_BGR2RGB if image.shape[2] == 3 else cv2.COLOR_BGRA2RGB)
+
+
+def read_image(path) -> np.ndarray:
+  """Reads an 8-bit 3-channel image (alpha dropped) as RGB uint8 [H, W, 3]."""
+  return decode_image(read_bytes(path), path)
 
 
 def read_bytes(path) -> bytes:
@@ -294,7 +302,7 @@ def _check_keys(path: str, kind: str, items, keys: tuple[str, ...]) -> None:
 
 def write_split(root, split: str, images: list[dict], annotations: list[dict],
                 categories: list[dict]) -> str:
-  """Writes `root/annotations/<split>.json` (COCO instances + motion extensions); returns its path."""
+  """Writes `root/annotations/<split>.json` (COCO instances + motion fields); returns its path."""
   path = split_path(root, split)
   _check_keys(path, 'images', images, IMAGE_KEYS)
   _check_keys(path, 'annotations', annotations, ANNOTATION_KEYS)
@@ -304,7 +312,8 @@ def write_split(root, split: str, images: list[dict], annotations: list[dict],
 
 
 def load_split(root, split: str) -> Split:
-  """Reads one split; DataError with the JSON path on missing keys, duplicate or dangling ids."""
+  """Reads one split; DataError with the JSON path on missing keys, duplicate or dangling ids
+  (an annotation's image or category that the split does not list)."""
   path = split_path(root, split)
   data = read_split_json(root, split)
   images = data.get('images')
@@ -318,9 +327,13 @@ def load_split(root, split: str) -> Split:
     if image['id'] in anns_by_image:
       raise DataError(f'{path}: duplicate image id {image["id"]}')
     anns_by_image[image['id']] = []
+  category_ids = {c['id'] for c in categories}
   for ann in annotations:
     if ann['image_id'] not in anns_by_image:
       raise DataError(f'{path}: annotation {ann["id"]} points to unknown image {ann["image_id"]}')
+    if ann['category_id'] not in category_ids:
+      raise DataError(f'{path}: annotation {ann["id"]} has unknown category_id '
+                      f'{ann["category_id"]}')
     anns_by_image[ann['image_id']].append(ann)
   return Split(root=str(root), split=split, images=images, anns_by_image=anns_by_image,
                categories=categories)
@@ -330,7 +343,10 @@ def load_split(root, split: str) -> Split:
 
 
 def read_frame(root, image: dict, need_flow: bool = False) -> dict:
-  """Reads an image entry's frame and pair (RGB uint8 [H, W, 3]) and, if asked, its flow [H, W, 2]."""
+  """Reads an image entry's frame and pair (RGB uint8 [H, W, 3]) and, if asked, its flow.
+
+  Flow is float32 [H, W, 2]; a DataError names the file of any size mismatch.
+  """
   from imseg_jax.data import flow as flow_io  # flow.py imports this module
   frame_file, pair_file = image_path(root, image), pair_path(root, image)
   frame, pair = read_image(frame_file), read_image(pair_file)
@@ -350,3 +366,42 @@ def read_frame(root, image: dict, need_flow: bool = False) -> dict:
                       f'({flow.shape[1]}x{flow.shape[0]}) differ in size')
     out['flow'] = flow
   return out
+
+
+# Conversion reports (written by the dataset converters).
+
+
+def write_json(path, data) -> None:
+  """Writes an indented JSON report file atomically."""
+  write_bytes(path, json.dumps(data, indent=1, default=_to_json).encode('utf-8'))
+
+
+def format_conversion_report(report: dict, max_lines: int = 10) -> str:
+  """A readable summary of a converter's `conversion_report.json` (KITTI or DAVIS): per split the
+  frames and objects, the optional summaries present, and the first `max_lines` of each list."""
+  lines = []
+  for split, c in report['counts'].items():
+    lines.append(f'{split}: {c["frames"]} frames, {c["negative_frames"]} without moving objects')
+    lines += [f'  {name:<12} moving {n.get("moving", 0):>7}  static {n.get("static", 0):>7}'
+              for name, n in c['objects'].items()]
+  for key in ('mask_sources', 'pairs', 'class_map_check'):
+    if report.get(key):
+      lines.append(f'{key.replace("_", " ")}: {report[key]}')
+  for key in ('skipped_frames', 'warnings', 'notes'):
+    items = report.get(key) or []
+    if items:
+      lines.append(f'{len(items)} {key.replace("_", " ")} (all in conversion_report.json):')
+      lines += [f'  {item}' for item in items[:max_lines]]
+  return '\n'.join(lines)
+
+
+def conversion_command(convert) -> int:
+  """Runs `convert()` (a converter returning its report) for a command line: prints the summary
+  and returns 0, or prints the error (naming the bad file or option) and returns 2."""
+  try:
+    report = convert()
+  except ValueError as e:                       # DataError included
+    print(f'error: {e}', file=sys.stderr)
+    return 2
+  print(format_conversion_report(report))
+  return 0

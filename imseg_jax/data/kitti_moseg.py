@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import collections
 import concurrent.futures
-import json
 import math
 import os
 import pathlib
@@ -475,11 +474,6 @@ def _class_channel_check(confusion: np.ndarray, class_channels) -> tuple[dict, l
   return table, warnings
 
 
-def write_json(path, data) -> None:
-  """Writes an indented JSON report file atomically."""
-  fmt.write_bytes(path, json.dumps(data, indent=1).encode('utf-8'))
-
-
 def convert(src, dst, kitti_raw=None, test_fraction: float = 0.2, seed: int = 0,
             scale: float = 0.5, image_format: str = 'png',
             class_channels=DEFAULT_CLASS_CHANNELS, workers: int = 1, progress: bool = True
@@ -560,28 +554,10 @@ def convert(src, dst, kitti_raw=None, test_fraction: float = 0.2, seed: int = 0,
       'moving_objects_without_instance_mask': stats['moving_objects_without_instance_mask'],
       'pairs': dict(sorted(pairs.items())), 'class_map_check': channel_table,
       'warnings': warnings + channel_warnings, 'notes': notes}
-  write_json(os.path.join(dst, 'splits.json'),
-             {'seed': seed, 'test_fraction': test_fraction, **splits})
-  write_json(os.path.join(dst, 'conversion_report.json'), report)
+  fmt.write_json(os.path.join(dst, 'splits.json'),
+                 {'seed': seed, 'test_fraction': test_fraction, **splits})
+  fmt.write_json(os.path.join(dst, 'conversion_report.json'), report)
   return report
-
-
-def format_report(report: dict, max_lines: int = 10) -> str:
-  """A readable summary of a conversion report (KITTI or DAVIS)."""
-  lines = []
-  for split, c in report['counts'].items():
-    lines.append(f'{split}: {c["frames"]} frames, {c["negative_frames"]} without moving objects')
-    lines += [f'  {name:<12} moving {n.get("moving", 0):>7}  static {n.get("static", 0):>7}'
-              for name, n in c['objects'].items()]
-  for key in ('mask_sources', 'pairs', 'class_map_check'):
-    if report.get(key):
-      lines.append(f'{key.replace("_", " ")}: {report[key]}')
-  for key in ('skipped_frames', 'warnings', 'notes'):
-    items = report.get(key) or []
-    if items:
-      lines.append(f'{len(items)} {key.replace("_", " ")} (all in conversion_report.json):')
-      lines += [f'  {item}' for item in items[:max_lines]]
-  return '\n'.join(lines)
 
 
 def main(argv=None) -> int:
@@ -600,11 +576,9 @@ def main(argv=None) -> int:
                       help='class id held by each channel of the class maps (0: background)')
   parser.add_argument('--workers', type=int, default=1, help='processes converting frames')
   args = parser.parse_args(argv)
-  report = convert(args.src, args.dst, args.kitti_raw, args.test_fraction, args.seed, args.scale,
-                   args.image_format, [int(c) for c in args.class_channels.split(',')],
-                   args.workers)
-  print(format_report(report))
-  return 0
+  return fmt.conversion_command(lambda: convert(
+      args.src, args.dst, args.kitti_raw, args.test_fraction, args.seed, args.scale,
+      args.image_format, [int(c) for c in args.class_channels.split(',')], args.workers))
 
 
 if __name__ == '__main__':

@@ -25,12 +25,12 @@ import jax
 import numpy as np
 import tensorflow_datasets as tfds
 
+from imseg_jax.data import augment as augment_lib
 from imseg_jax.data import flow as flow_io
 from imseg_jax.data import format as fmt
 from imseg_jax.data import tfds_builder
-from imseg_jax.data.augment import augment, resize_sample
 
-MEAN_RGB = np.array((123.68, 116.78, 103.94), np.float32)
+MEAN_RGB = np.array(augment_lib.MEAN_RGB, np.float32)
 STD_RGB = np.array((58.40, 57.12, 57.38), np.float32)
 MOTION_MODES = ('rgb', 'rgb_rgb', 'rgb_of')
 
@@ -103,10 +103,6 @@ class FrameSource:
     self._classes = {}                          # image id -> labels [N]
     for image in self._data.images:
       anns = self._data.anns_by_image[image['id']]
-      for ann in anns:
-        if ann['category_id'] not in id_to_name:
-          raise fmt.DataError(f'{json_path}: annotation {ann["id"]} has unknown category_id '
-                              f'{ann["category_id"]}')
       self._classes[image['id']] = _labels([id_to_name[ann['category_id']] for ann in anns],
                                            self._label_of, json_path)
       if need_flow and flow_source == 'file':
@@ -151,15 +147,13 @@ class TfdsFrameSource:
 
   def __init__(self, dataset, split: str, categories, need_flow: bool, flow_source: str = 'file'):
     _check_flow_source(flow_source)
-    builder = (tfds.builder_from_directory(os.fspath(dataset))
-               if isinstance(dataset, (str, os.PathLike)) else dataset)
+    builder, self._records = tfds_builder.open_split(dataset, split)
     self._where = f'{builder.data_dir} split {split}'
     if need_flow and flow_source == 'file' and 'flow' not in builder.info.features:
       raise fmt.DataError(
           f'{builder.data_dir}: built without flow (some frames had no flow file); compute flow '
           f'with `python -m imseg_jax.data.flow ROOT`, rebuild, or set data.flow_source to a '
           f'method such as dis-medium')
-    self._records = builder.as_data_source(split)
     self._need_flow, self._flow_source = need_flow, flow_source
     self._label_of = {name: i + 1 for i, name in enumerate(categories)}
 
@@ -169,8 +163,8 @@ class TfdsFrameSource:
   def __getitem__(self, index: int) -> dict:
     record = self._records[index]
     where = f'{self._where} image {int(record["image_id"])}'
-    image = tfds_builder.decode_image(record['image'], where)
-    sample = {'image': image, 'pair': tfds_builder.decode_image(record['pair'], where)}
+    image = fmt.decode_image(record['image'], where)
+    sample = {'image': image, 'pair': fmt.decode_image(record['pair'], where)}
     if self._need_flow:
       sample['flow'] = (record['flow'] if self._flow_source == 'file' else
                         flow_io.compute_flow(sample['image'], sample['pair'], self._flow_source))
@@ -185,12 +179,23 @@ class TfdsFrameSource:
     return sample
 
 
+def is_tfds(root_or_tfds) -> bool:
+  """True for a TFDS builder or a built dataset's directory, False for a canonical root."""
+  return (isinstance(root_or_tfds, tfds.core.DatasetBuilder)
+          or os.path.isfile(os.path.join(root_or_tfds, 'dataset_info.json')))
+
+
 def open_source(root_or_tfds, split: str, categories, need_flow: bool, flow_source: str):
   """A `TfdsFrameSource` for a TFDS builder or dataset directory, else a `FrameSource`."""
-  is_tfds = (isinstance(root_or_tfds, tfds.core.DatasetBuilder)
-             or os.path.isfile(os.path.join(root_or_tfds, 'dataset_info.json')))
-  cls = TfdsFrameSource if is_tfds else FrameSource
+  cls = TfdsFrameSource if is_tfds(root_or_tfds) else FrameSource
   return cls(root_or_tfds, split, categories, need_flow, flow_source)
+
+
+def load_split(root_or_tfds, split: str) -> fmt.Split:
+  """The image entries and annotations of a split of a canonical root or a TFDS dataset."""
+  if is_tfds(root_or_tfds):
+    return tfds_builder.load_split(root_or_tfds, split)
+  return fmt.load_split(root_or_tfds, split)
 
 
 def _blank_sample(out_hw: tuple[int, int]) -> dict:
@@ -242,9 +247,9 @@ def _prepare(position: int, index: int, *, source, data_cfg, motion_mode: str, t
     raw.pop('flow', None)
   if train:
     rng = np.random.default_rng((seed, position // epoch_length, index))
-    sample = augment(raw, rng, data_cfg.augment, out_hw)
+    sample = augment_lib.augment(raw, rng, data_cfg.augment, out_hw)
   else:
-    sample = resize_sample(raw, out_hw)
+    sample = augment_lib.resize_sample(raw, out_hw)
   return _fixed_sample(sample, data_cfg, motion_mode)
 
 

@@ -399,16 +399,16 @@ def _pavement_x(rng: np.random.Generator, road: dict) -> float:
 def _acceptable(scene: dict, obj: dict, others: list[dict]) -> bool:
   """Placement checks: ahead of the ego car in both frames, in the field of view, not inside
   another object, not hidden behind (or hiding) one, and, for movers, visibly moving."""
-  corners = {time: _object_corners(obj, time) for time in (0.0, -1.0)}
-  for time, camera in ((0.0, scene['camera']), (-1.0, scene['camera_prev'])):
-    if to_camera(camera, corners[time])[:, 2].min() < 2.0:
+  corners = {when: _object_corners(obj, when) for when in (0.0, -1.0)}
+  for when, camera in ((0.0, scene['camera']), (-1.0, scene['camera_prev'])):
+    if to_camera(camera, corners[when])[:, 2].min() < 2.0:
       return False
   centre = to_camera(scene['camera'], _object_centre(obj, 0.0)[None])[0]
   if abs(centre[0] / centre[2]) > 0.55 / FOCAL:
     return False
   for other in others:
-    for time in (0.0, -1.0):
-      a, b = corners[time], _object_corners(other, time)
+    for when in (0.0, -1.0):
+      a, b = corners[when], _object_corners(other, when)
       if (a[:, 0].min() - 0.25 < b[:, 0].max() and b[:, 0].min() - 0.25 < a[:, 0].max() and
           a[:, 2].min() - 0.25 < b[:, 2].max() and b[:, 2].min() - 0.25 < a[:, 2].max()):
         return False

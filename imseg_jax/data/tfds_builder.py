@@ -2,10 +2,11 @@
 
 Every feature is a `Tensor` (the `Image` feature needs TensorFlow): frames and pairs are their
 PNG/JPEG file bytes, flow (when every frame has a flow file) a zlib-compressed float32 [H, W, 2],
-and per instance the COCO fields with the mask as a compressed RLE string. Records keep the JSON
-order. Read back with `builder.as_data_source(split)` or `tfds.builder_from_directory(dir)`; the
-input pipeline's `TfdsFrameSource` decodes a record into the same raw sample as its canonical
-`FrameSource`.
+and per instance the COCO fields with the mask as a compressed RLE string; the metadata keeps each
+split's category list. Records keep the JSON order. Read back with `builder.as_data_source(split)`
+or `tfds.builder_from_directory(dir)`; the input pipeline's `TfdsFrameSource` decodes a record into
+the same raw sample as its canonical `FrameSource`, and `load_split` gives the split's entries as
+`format.load_split` does (for evaluation).
 
   builder = build_tfds('/data/kitti_canonical', '/data/tfds', name='kitti_instancemotseg')
   source = builder.as_data_source('train')
@@ -18,34 +19,18 @@ from __future__ import annotations
 
 import os
 
-import cv2
 import numpy as np
 import tensorflow_datasets as tfds
 
 from imseg_jax.data import format as fmt
 
 
-def decode_image(data: bytes, what: str) -> np.ndarray:
-  """Decodes stored PNG/JPEG bytes to RGB uint8 [H, W, 3]; `what` names the record in errors."""
-  image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-  if image is None or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-    raise fmt.DataError(f'{what}: stored image bytes are not an 8-bit 3-channel PNG/JPEG')
-  return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-
-
 def _image_bytes(path: str) -> bytes:
-  """The file's bytes if they decode to `fmt.read_image`'s pixels, else a lossless PNG of them."""
-  rgb = fmt.read_image(path)
+  """The file's bytes, once checked to decode as `fmt.read_image` (and so `TfdsFrameSource`)
+  decodes them."""
   raw = fmt.read_bytes(path)
-  try:
-    if np.array_equal(decode_image(raw, path), rgb):
-      return raw
-  except fmt.DataError:
-    pass                                        # e.g. an alpha channel: store the RGB as PNG
-  ok, png = cv2.imencode('.png', cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-  if not ok:
-    raise fmt.DataError(f'{path}: OpenCV could not re-encode the image as PNG')
-  return png.tobytes()
+  fmt.decode_image(raw, path)
+  return raw
 
 
 def _string():
@@ -92,7 +77,9 @@ class CanonicalBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
                                               encoding=tfds.features.Encoding.ZLIB)
     return tfds.core.DatasetInfo(
         builder=self, description=f'Canonical imseg-jax dataset built from {self._root}.',
-        features=tfds.features.FeaturesDict(features), disable_shuffling=True)
+        features=tfds.features.FeaturesDict(features), disable_shuffling=True,
+        metadata=tfds.core.MetadataDict(categories={
+            name: split.categories for name, split in self._splits.items()}))
 
   def _split_generators(self, dl_manager):
     del dl_manager                              # everything is local
@@ -101,14 +88,9 @@ class CanonicalBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
   def _generate_examples(self, split: fmt.Split):
     from imseg_jax.data import flow as flow_io
     categories = {c['id']: c['name'] for c in split.categories}
-    json_path = fmt.split_path(split.root, split.split)
     for key, image in enumerate(split.images):
       h, w = image['height'], image['width']
       anns = split.anns_by_image[image['id']]
-      for ann in anns:
-        if ann['category_id'] not in categories:
-          raise fmt.DataError(f'{json_path}: annotation {ann["id"]} has unknown category_id '
-                              f'{ann["category_id"]}')
       masks = fmt.annotation_masks(anns, h, w)
       example = {
           'image': _image_bytes(fmt.image_path(split.root, image)),
@@ -129,6 +111,46 @@ class CanonicalBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
       if self._with_flow:
         example['flow'] = flow_io.read_flow(fmt.flow_path(split.root, image))
       yield key, example
+
+
+def open_split(dataset, split: str):
+  """(builder, random-access records of `split`) of a prepared builder or its directory
+  (`data_dir/<name>/<version>`); DataError naming the directory for a split it lacks."""
+  builder = (tfds.builder_from_directory(os.fspath(dataset))
+             if isinstance(dataset, (str, os.PathLike)) else dataset)
+  if split not in builder.info.splits:
+    raise fmt.DataError(f'{builder.data_dir}: no split {split!r}; it has '
+                        f'{sorted(builder.info.splits)}')
+  return builder, builder.as_data_source(split)
+
+
+def load_split(dataset, split: str) -> fmt.Split:
+  """A built split as a `fmt.Split`, so code written for canonical roots (the evaluator) reads
+  built datasets too: image entries hold `id`, `file_name`, `width` and `height`, annotations the
+  COCO fields with RLE segmentations, categories those of the root's JSON (kept in the dataset's
+  metadata).
+  """
+  builder, records = open_split(dataset, split)
+  categories = (builder.info.metadata or {}).get('categories', {}).get(split)
+  if categories is None:
+    raise fmt.DataError(f'{builder.data_dir}: built without the category list (metadata.json); '
+                        'delete the folder and build it again')
+  category_id = {c['name']: c['id'] for c in categories}
+  images, anns_by_image = [], {}
+  for record in records:
+    image_id, h, w = int(record['image_id']), int(record['height']), int(record['width'])
+    images.append({'id': image_id, 'file_name': record['file_name'].decode(), 'width': w,
+                   'height': h})
+    objects = record['objects']
+    anns_by_image[image_id] = [
+        {'id': int(ident), 'image_id': image_id, 'category_id': category_id[name.decode()],
+         'bbox': [float(v) for v in bbox], 'iscrowd': int(crowd), 'moving': int(moving),
+         'segmentation': {'size': [h, w], 'counts': rle.decode()}}
+        for ident, bbox, name, crowd, moving, rle in zip(
+            objects['id'], objects['bbox'], objects['category'], objects['crowd'],
+            objects['moving'], objects['rle'])]
+  return fmt.Split(root=str(builder.data_dir), split=split, images=images,
+                   anns_by_image=anns_by_image, categories=list(categories))
 
 
 def build_tfds(root, data_dir, name: str = CanonicalBuilder.name, splits=None

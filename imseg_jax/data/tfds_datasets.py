@@ -108,7 +108,11 @@ def main(argv=None) -> int:
   parser.add_argument('--work-dir', help='canonical root to convert into (default '
                       '<data_dir>/downloads/extracted/<name>_canonical)')
   args = parser.parse_args(argv)
-  builder = BUILDERS[args.name](args.data_dir, args.manual_dir, args.work_dir)
+  try:
+    builder = BUILDERS[args.name](args.data_dir, args.manual_dir, args.work_dir)
+  except fmt.DataError as e:
+    print(f'error: {e}', file=sys.stderr)
+    return 2
   print(f'{args.name}: {builder.data_dir}')
   for split, info in builder.info.splits.items():
     print(f'  {split}: {info.num_examples} examples')

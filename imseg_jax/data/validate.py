@@ -78,7 +78,8 @@ def _entries(data: dict, key: str, json_file: str, errors: list[str]) -> list:
     return []
   good = [e for e in entries if isinstance(e, dict)]
   if len(good) != len(entries):
-    errors.append(f'{json_file}: "{key}" has {len(entries) - len(good)} entries that are not objects')
+    errors.append(f'{json_file}: "{key}" has {len(entries) - len(good)} entries that are not '
+                  'objects')
   return good
 
 
@@ -262,7 +263,8 @@ def main(argv=None) -> int:
   parser.add_argument('root')
   parser.add_argument('--splits', nargs='+', help='default: every split of the root')
   parser.add_argument('--check-images', action=argparse.BooleanOptionalAction, default=True,
-                      help='decode every image, pair and flow file (default) or only check they exist')
+                      help='decode every image, pair and flow file (default) or only check '
+                      'they exist')
   args = parser.parse_args(argv)
   report = validate_root(args.root, args.splits, args.check_images)
   if report.summary:
