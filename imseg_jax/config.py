@@ -50,6 +50,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.datasets.main.synthetic.width = 256
   c.datasets.main.synthetic.seed = 0
   c.datasets.main.synthetic.negative_fraction = 0.2
+  c.datasets.main.synthetic.min_separation = 1.0   # px at 256 px width: how visibly movers move
 
   # Model.
   c.model = ml_collections.ConfigDict()

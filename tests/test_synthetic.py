@@ -237,7 +237,7 @@ def test_root_is_canonical_and_holds_the_rendered_frames(generated):
   assert len(fmt.load_split(root, 'val').images) == 3
   info = json.loads((root / 'synthetic.json').read_text())
   assert info['arguments'] == {'num_train': 6, 'num_val': 3, 'height': 48, 'width': 64, 'seed': 5,
-                               'negative_fraction': 0.2}
+                               'negative_fraction': 0.2, 'min_separation': 1.0}
 
 
 def test_ensure_synthetic_reuses_or_regenerates(generated, tmp_path):
@@ -272,3 +272,15 @@ def test_refuses_to_replace_other_data_and_bad_arguments(tmp_path):
     synthetic.generate(tmp_path / 'x', 1, 1, 32, 40, 0, negative_fraction=1.5)
   with pytest.raises(ValueError, match='height'):
     synthetic.generate(tmp_path / 'x', 1, 1, 8, 40, 0)
+
+
+def test_min_separation_sets_how_visibly_movers_move():
+  for threshold in (1.0, 3.0):
+    separations = []
+    for i in range(60):
+      scene = synthetic.sample_scene(np.random.default_rng([7, i]), False, 0.2, threshold)
+      separations += [synthetic._separation(scene, obj)[0] for obj in scene['objects']
+                      if obj['moving'] and obj['motion'] != 'with_ego']
+    assert separations and min(separations) >= threshold
+  with pytest.raises(ValueError, match='min_separation'):
+    synthetic.generate('/nonexistent', 1, 1, 32, 32, 0, min_separation=0.0)

@@ -12,7 +12,7 @@ distributions, so only motion tells them apart, as on KITTI; class and moving fr
 the InstanceMotSeg table (`PAPER_COUNTS`, REFERENCE.md section 1). A share of frames
 (`negative_fraction`) holds static objects only; every other frame holds at least one mover.
 Units are metres and frames (10 Hz); a moving object's flow differs from the static flow of the
-ground it stands on by at least `MIN_SEPARATION` px (objects driving with the ego vehicle, which
+ground it stands on by at least `min_separation` px (default `MIN_SEPARATION`) (objects driving with the ego vehicle, which
 look nearly still, by at least `MIN_SEPARATION_WITH_EGO` px), at a 256 px wide image.
 
   python -m imseg_jax.data.synthetic --out ROOT --num-train 1000 --num-val 200 \
@@ -396,7 +396,7 @@ def _pavement_x(rng: np.random.Generator, road: dict) -> float:
   return rng.uniform(road['right'] + 0.4, road['wall_right'] - 0.5)
 
 
-def _acceptable(scene: dict, obj: dict, others: list[dict]) -> bool:
+def _acceptable(scene: dict, obj: dict, others: list[dict], min_separation: float) -> bool:
   """Placement checks: ahead of the ego car in both frames, in the field of view, not inside
   another object, not hidden behind (or hiding) one, and, for movers, visibly moving."""
   corners = {when: _object_corners(obj, when) for when in (0.0, -1.0)}
@@ -419,14 +419,14 @@ def _acceptable(scene: dict, obj: dict, others: list[dict]) -> bool:
       return False
   if obj['moving']:
     separation, flow = _separation(scene, obj)
-    needed = MIN_SEPARATION_WITH_EGO if obj['motion'] == 'with_ego' else MIN_SEPARATION
+    needed = MIN_SEPARATION_WITH_EGO if obj['motion'] == 'with_ego' else min_separation
     if separation < needed or flow > MAX_CONTACT_FLOW:
       return False
   return True
 
 
 def _place_object(rng: np.random.Generator, scene: dict, others: list[dict], category: str,
-                  moving: bool, tries: int) -> dict | None:
+                  moving: bool, tries: int, min_separation: float) -> dict | None:
   """Draws the object's appearance once, then placements until one is acceptable.
 
   The distance ahead is kept for `_TRIES_PER_DEPTH` motions before it is redrawn, so that movers
@@ -452,12 +452,13 @@ def _place_object(rng: np.random.Generator, scene: dict, others: list[dict], cat
            'velocity': velocity}
     obj['rect'] = _image_rect(camera, _object_corners(obj, 0.0))
     obj['depth'] = float(to_camera(camera, _object_centre(obj, 0.0)[None])[0, 2])
-    if _acceptable(scene, obj, others):
+    if _acceptable(scene, obj, others, min_separation):
       return obj
   return None
 
 
-def sample_scene(rng: np.random.Generator, negative: bool, negative_fraction: float = 0.2) -> dict:
+def sample_scene(rng: np.random.Generator, negative: bool, negative_fraction: float = 0.2,
+                 min_separation: float = MIN_SEPARATION) -> dict:
   """A scene without rendering it: world, camera poses, ego-motion and the object list.
 
   Objects are dicts: `category`, `moving`, `motion` (kind, e.g. 'parked', 'crossing',
@@ -475,7 +476,8 @@ def sample_scene(rng: np.random.Generator, negative: bool, negative_fraction: fl
     cells = [(int(rng.choice(5, p=first)), True)]
     cells += [(int(c) // 2, bool(c % 2)) for c in rng.choice(10, n - 1, p=rest.reshape(-1))]
   for i, (c, moving) in enumerate(cells):
-    obj = _place_object(rng, scene, scene['objects'], CATEGORIES[c], moving, 60 if i == 0 else 30)
+    obj = _place_object(rng, scene, scene['objects'], CATEGORIES[c], moving, 60 if i == 0 else 30,
+                        min_separation)
     if obj is not None:
       scene['objects'].append(obj)
   return scene
@@ -850,7 +852,8 @@ def annotations(scene: dict, labels: np.ndarray) -> list[dict]:
 
 
 def make_frame(seed: int, split: str, index: int, height: int, width: int,
-               negative_fraction: float = 0.2) -> tuple[dict, dict, list[dict]]:
+               negative_fraction: float = 0.2,
+               min_separation: float = MIN_SEPARATION) -> tuple[dict, dict, list[dict]]:
   """(scene, render(...), annotations) of frame `index` of `split`, from its own RNG stream.
 
   A positive frame whose movers all end up hidden (or under MIN_AREA) is drawn again, up to
@@ -861,7 +864,7 @@ def make_frame(seed: int, split: str, index: int, height: int, width: int,
   rng = np.random.default_rng([seed, SPLITS.index(split), index])
   negative = is_negative(index, negative_fraction)
   for _ in range(_MAX_ATTEMPTS):
-    scene = sample_scene(rng, negative, negative_fraction)
+    scene = sample_scene(rng, negative, negative_fraction, min_separation)
     views = render(scene, height, width)
     anns = annotations(scene, views['labels'])
     if negative or any(a['moving'] for a in anns):
@@ -874,8 +877,8 @@ def make_frame(seed: int, split: str, index: int, height: int, width: int,
 
 def _frame_task(task: tuple) -> tuple:
   """Renders and writes one frame (worker side); returns (split, index, image entry, anns)."""
-  root, split, index, seed, height, width, negative_fraction = task
-  _, views, anns = make_frame(seed, split, index, height, width, negative_fraction)
+  root, split, index, seed, height, width, negative_fraction, min_separation = task
+  _, views, anns = make_frame(seed, split, index, height, width, negative_fraction, min_separation)
   sequence = f'{split}_{index:06d}'
   image = {'id': index + 1, 'file_name': f'{sequence}/000001.png',
            'pair_file_name': f'{sequence}/000000.png', 'flow_file_name': f'{sequence}/000001.flo',
@@ -888,7 +891,7 @@ def _frame_task(task: tuple) -> tuple:
   return split, index, image, anns
 
 
-def _arguments(num_train, num_val, height, width, seed, negative_fraction) -> dict:
+def _arguments(num_train, num_val, height, width, seed, negative_fraction, min_separation) -> dict:
   for name, value, low in (('num_train', num_train, 0), ('num_val', num_val, 0),
                            ('height', height, 16), ('width', width, 16), ('seed', seed, 0)):
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
@@ -898,8 +901,11 @@ def _arguments(num_train, num_val, height, width, seed, negative_fraction) -> di
   if not 0.0 <= float(negative_fraction) <= 1.0:
     raise ValueError(f'synthetic data: negative_fraction must be in [0, 1], '
                      f'got {negative_fraction}')
+  if not float(min_separation) > 0.0:
+    raise ValueError(f'synthetic data: min_separation must be > 0, got {min_separation}')
   return {'num_train': int(num_train), 'num_val': int(num_val), 'height': int(height),
-          'width': int(width), 'seed': int(seed), 'negative_fraction': float(negative_fraction)}
+          'width': int(width), 'seed': int(seed), 'negative_fraction': float(negative_fraction),
+          'min_separation': float(min_separation)}
 
 
 def _counts(images: list[dict], anns: list[dict]) -> dict:
@@ -924,7 +930,7 @@ def _default_workers() -> int:
 
 def generate(root, num_train: int, num_val: int, height: int, width: int, seed: int,
              negative_fraction: float = 0.2, workers: int | None = None,
-             progress: bool = True) -> dict:
+             progress: bool = True, min_separation: float = MIN_SEPARATION) -> dict:
   """Writes a canonical synthetic root (replacing an older synthetic root there) and returns its
   summary: `arguments`, per-split `splits` counts, `seconds`, `frames_per_second`.
 
@@ -933,7 +939,7 @@ def generate(root, num_train: int, num_val: int, height: int, width: int, seed: 
   spawned processes (safe beside JAX's threads), so a calling script needs the usual
   `if __name__ == '__main__':` guard.
   """
-  args = _arguments(num_train, num_val, height, width, seed, negative_fraction)
+  args = _arguments(num_train, num_val, height, width, seed, negative_fraction, min_separation)
   workers = _default_workers() if workers is None else int(workers)
   if workers < 1:
     raise ValueError(f'synthetic data: workers must be >= 1, got {workers}')
@@ -945,7 +951,8 @@ def generate(root, num_train: int, num_val: int, height: int, width: int, seed: 
   try:
     sizes = {'train': args['num_train'], 'val': args['num_val']}
     tasks = [(str(tmp), split, i, args['seed'], args['height'], args['width'],
-              args['negative_fraction']) for split in SPLITS for i in range(sizes[split])]
+              args['negative_fraction'], args['min_separation'])
+             for split in SPLITS for i in range(sizes[split])]
     results = {split: [] for split in SPLITS}
     bar = tqdm.tqdm(total=len(tasks), desc='synthetic frames', unit='frame', disable=not progress)
     if workers == 1:
@@ -988,10 +995,10 @@ def generate(root, num_train: int, num_val: int, height: int, width: int, seed: 
 
 def ensure_synthetic(root, num_train: int, num_val: int, height: int, width: int, seed: int,
                      negative_fraction: float = 0.2, workers: int | None = None,
-                     progress: bool = True) -> dict:
+                     progress: bool = True, min_separation: float = MIN_SEPARATION) -> dict:
   """Generates the root unless `root/synthetic.json` records these arguments and this VERSION;
   returns the summary (`generated` False when the root was already there)."""
-  args = _arguments(num_train, num_val, height, width, seed, negative_fraction)
+  args = _arguments(num_train, num_val, height, width, seed, negative_fraction, min_separation)
   try:
     info = json.loads(pathlib.Path(root, 'synthetic.json').read_text())
   except (OSError, ValueError):
@@ -1013,12 +1020,16 @@ def main(argv=None) -> int:
   parser.add_argument('--seed', type=int, default=0)
   parser.add_argument('--negative-fraction', type=float, default=0.2,
                       help='share of frames with static objects only')
+  parser.add_argument('--min-separation', type=float, default=MIN_SEPARATION,
+                      help='px (at 256 px width) by which a mover\'s flow must differ from the '
+                      'static flow at its ground point')
   parser.add_argument('--workers', type=int, default=_default_workers())
   parser.add_argument('--no-progress', action='store_true')
   a = parser.parse_args(argv)
   try:
     summary = generate(a.out, a.num_train, a.num_val, a.height, a.width, a.seed,
-                       a.negative_fraction, a.workers, progress=not a.no_progress)
+                       a.negative_fraction, a.workers, progress=not a.no_progress,
+                       min_separation=a.min_separation)
   except (ValueError, FileExistsError) as e:
     print(f'error: {e}', file=sys.stderr)
     return 2
