@@ -44,10 +44,10 @@ def ablation(tmp_path_factory):
 
 def test_set_num_steps_scales_the_schedule(repo_root):
   cfg = config_lib.load_config(str(repo_root / 'configs/synthetic/default.py'))
-  assert (cfg.train.num_steps, cfg.train.warmup_steps, cfg.train.lr_steps) == (1500, 100,
-                                                                               (1100, 1400))
-  reproduce.set_num_steps(cfg, 300)
-  assert (cfg.train.num_steps, cfg.train.warmup_steps, cfg.train.lr_steps) == (300, 20, (220, 280))
+  assert (cfg.train.num_steps, cfg.train.warmup_steps, cfg.train.lr_steps) == (2400, 100,
+                                                                               (1900, 2250))
+  reproduce.set_num_steps(cfg, 600)
+  assert (cfg.train.num_steps, cfg.train.warmup_steps, cfg.train.lr_steps) == (600, 25, (475, 562))
   tiny = reproduce.run_config('rgb_of', reproduce.TINY_STEPS, tiny=True)
   base = config_lib.load_config(str(repo_root / 'configs/synthetic/tiny.py'))
   assert (tiny.train.warmup_steps, tiny.train.lr_steps) == (base.train.warmup_steps,

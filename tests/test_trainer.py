@@ -210,6 +210,7 @@ DATA_PARALLEL_SCRIPT = textwrap.dedent('''
     import functools, json, sys
     import jax
     jax.config.update('jax_num_cpu_devices', 4)
+    import jax.numpy as jnp
     import numpy as np
     from imseg_jax import config as config_lib, trainer
     cfg = config_lib.load_config(sys.argv[1])
@@ -217,28 +218,29 @@ DATA_PARALLEL_SCRIPT = textwrap.dedent('''
     cfg = trainer.resolve_datasets(cfg)
     setup = trainer.make_setup(cfg)
     local = trainer.model_batch(next(trainer.make_train_iterators(cfg)['motion']))
-    state0 = trainer.init_state(setup, jax.random.key(0))
+    fresh = lambda: trainer.init_state(setup, jax.random.key(0))   # steps donate their state
     rng = jax.random.key(3)
     results = {}
     for n in (1, 4):
       runner = trainer.Runner(setup, jax.sharding.Mesh(np.array(jax.devices()[:n]), ('data',)))
-      state, _ = runner.step(runner.replicate(state0), runner.shard_batch(local), rng, 'motion')
+      state, _ = runner.step(runner.replicate(fresh()), runner.shard_batch(local), rng, 'motion')
       results[n] = jax.device_get(state.params)
     step = jax.pmap(functools.partial(trainer.train_step, setup, task='motion',
                                       axis_name='data'), axis_name='data')
-    stack = lambda t: jax.tree_util.tree_map(lambda x: np.stack([x] * 4), t)
+    stack = lambda t: jax.tree_util.tree_map(lambda x: jnp.stack([x] * 4), t)
     shards = jax.tree_util.tree_map(lambda x: x.reshape((4, -1) + x.shape[1:]), local)
-    state, _ = step(stack(state0), shards, jax.random.split(rng, 1).repeat(4, 0).reshape(4))
+    state, _ = step(stack(fresh()), shards, jnp.stack([rng] * 4))
     results['pmap'] = jax.tree_util.tree_map(lambda x: x[0], jax.device_get(state.params))
     err = lambda a, b: max(float(np.max(np.abs(x - y))) for x, y in zip(
         jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
-    moved = err(results[1], jax.device_get(state0.params))
+    moved = err(results[1], jax.device_get(fresh().params))
     print(json.dumps({'devices': len(jax.devices()), 'sharded': err(results[1], results[4]),
                       'pmap': err(results[1], results['pmap']), 'moved': moved}))
 ''')
 
 
 def test_data_parallel_equals_single_device(repo_root, cache, tmp_path):
+  trainer.resolve_datasets(tiny_config(repo_root))   # generated here: the script has no main guard
   script = tmp_path / 'dp.py'
   script.write_text(DATA_PARALLEL_SCRIPT)
   env = dict(os.environ, IMSEG_JAX_CACHE=str(cache), PYTHONPATH=str(repo_root))
