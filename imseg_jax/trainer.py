@@ -176,12 +176,6 @@ def abstract_state(setup: Setup) -> TrainState:
 # ----------------------------------------------------------------------------- train step
 
 
-def _global_norm_clip(grads, max_norm):
-  norm = optax.tree.norm(grads)
-  scale = jnp.where(norm > max_norm, max_norm / (norm + 1e-12), 1.0)
-  return jax.tree_util.tree_map(lambda g: g * scale, grads), norm
-
-
 def train_step(setup: Setup, state: TrainState, batch: dict, rng: jax.Array, task: str,
                axis_name: str | None = None) -> tuple[TrainState, dict]:
   """One SGD step of `task` on `batch`: updates the trunk and `task`'s head, nothing else.
@@ -214,7 +208,9 @@ def train_step(setup: Setup, state: TrainState, batch: dict, rng: jax.Array, tas
     terms = jax.lax.psum(terms, axis_name)
   grad_norm = optax.tree.norm(grads)
   if cfg.train.grad_clip > 0:
-    grads, _ = _global_norm_clip(grads, cfg.train.grad_clip)
+    scale = jnp.where(grad_norm > cfg.train.grad_clip,
+                      cfg.train.grad_clip / (grad_norm + 1e-12), 1.0)
+    grads = jax.tree_util.tree_map(lambda g: g * scale, grads)
 
   lr = setup.schedule(state.step)
   new_params = dict(state.params)
@@ -451,11 +447,6 @@ class MetricLogger:
     self.tb.close()
 
 
-def _mean_metrics(history: list[dict]) -> dict:
-  keys = history[0].keys()
-  return {k: float(np.mean([h[k] for h in history])) for k in keys}
-
-
 def validate(setup: Setup, state: TrainState, cfg, progress: bool) -> dict:
   """Runs the evaluator on the motion (else first) task's validation split; flat metric dict."""
   from imseg_jax import evaluate
@@ -547,12 +538,11 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
     history.append({f'{task}/{k}': v for k, v in metrics.items()})
     if done_step % cfg.train.log_every == 0 or done_step == num_steps:
       now = time.time()
-      merged = {}
-      for h in history:
-        merged.setdefault(tuple(sorted(h)), []).append(h)
-      logged = {}
-      for group in merged.values():
-        logged.update(_mean_metrics(group))
+      values = {}
+      for h in history:                    # tasks log different keys: average each over its steps
+        for k, v in h.items():
+          values.setdefault(k, []).append(v)
+      logged = {k: float(np.mean(v)) for k, v in values.items()}
       logged['images_per_s'] = (done_step - last_step) * cfg.train.batch_size / max(now - last_time,
                                                                                      1e-9)
       logger.write(done_step, logged)
