@@ -32,6 +32,7 @@ from orbax.checkpoint import checkpoint_managers
 
 from imseg_jax import anchors as anchors_lib
 from imseg_jax import losses
+from imseg_jax.models import pretrained
 from imseg_jax.models import yolact
 
 HEAD_PARTS = {'motion': 'motion_head', 'semantic': 'semantic_head'}
@@ -156,10 +157,17 @@ def make_setup(cfg) -> Setup:
   return Setup(cfg=cfg, model=model, anchors=anchors, txs=txs, schedule=lr_schedule(cfg.train))
 
 
-def init_state(setup: Setup, rng: jax.Array) -> TrainState:
-  """Initialises parameters, batch statistics and the per-part optimiser states."""
+def init_state(setup: Setup, rng: jax.Array, load_pretrained: bool = True) -> TrainState:
+  """Initialises parameters, batch statistics and the per-part optimiser states.
+
+  With `model.pretrained` set (and `load_pretrained`), every backbone starts from those
+  torchvision ImageNet weights (`models/pretrained.py`) instead of its random initialisation.
+  """
   init_rng, state_rng = jax.random.split(rng)
   variables = _init_variables(setup.model, setup.cfg, init_rng)
+  if load_pretrained and setup.cfg.model.pretrained:
+    variables = pretrained.load_pretrained(flax.core.unfreeze(variables), setup.cfg.model,
+                                           setup.cfg.model.pretrained)
   parts = split_params(flax.core.unfreeze(variables['params']))
   opt_state = {name: setup.txs[name].init(p) for name, p in parts.items()}
   return TrainState(step=jnp.zeros((), jnp.int32), params=parts,
@@ -170,7 +178,8 @@ def init_state(setup: Setup, rng: jax.Array) -> TrainState:
 
 def abstract_state(setup: Setup) -> TrainState:
   """Shapes and dtypes of the state, for restoring a checkpoint without initialising twice."""
-  return jax.eval_shape(functools.partial(init_state, setup), jax.random.key(0))
+  return jax.eval_shape(functools.partial(init_state, setup, load_pretrained=False),
+                        jax.random.key(0))
 
 
 # ----------------------------------------------------------------------------- train step

@@ -4,6 +4,7 @@ Shapes and counts use jax.eval_shape (no compile); one tiny model is compiled an
 """
 
 import json
+import os
 import pathlib
 
 import jax
@@ -14,6 +15,7 @@ import pytest
 from imseg_jax import anchors as anchors_lib
 from imseg_jax import benchmark
 from imseg_jax import config as config_lib
+from imseg_jax.models import pretrained
 from imseg_jax.models import yolact
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -177,6 +179,8 @@ def test_kitti_configs_share_the_paper_settings():
     assert cfg.datasets.main.root == 'data/kitti_instancemotseg'
     assert (cfg.train.batch_size, cfg.train.lr, cfg.train.lr_steps) == (4, 1e-4, (280_000, 600_000))
     assert cfg.train.weight_decay == 5e-4 and cfg.train.momentum == 0.9
+    assert cfg.model.pretrained == 'weights/' + os.path.basename(
+        pretrained.TORCHVISION_WEIGHTS[cfg.model.backbone])
     expected_heads = {'multitask': ('semantic', 'motion'), 'semantic': ('semantic',)}
     assert cfg.model.heads == expected_heads.get(name.split('_')[0], ('motion',))
     if name.startswith(('semantic', 'rgb_')):

@@ -2,13 +2,19 @@
 
 Not an experiment itself: each `configs/kitti/<row>.py` calls `kitti_config(...)` with what its
 row of the paper's tables changes. Input 550x550, batch 4, SGD (momentum 0.9, weight decay 5e-4),
-lr 1e-4 divided by 10 at 280k and 600k steps, frozen BatchNorm (batch below 6), precomputed flow.
-The dataset root is the converted release (`python -m imseg_jax.data.kitti_moseg`).
+lr 1e-4 divided by 10 at 280k and 600k steps, frozen BatchNorm (batch below 6), precomputed flow,
+ImageNet-pretrained backbones. The dataset root is the converted release
+(`python -m imseg_jax.data.kitti_moseg`); the backbone weights are torchvision's ImageNet files,
+downloaded into `weights/` by `python -m imseg_jax.models.pretrained <backbone>`
+(`--config.model.pretrained=''` trains from scratch instead).
 """
+
+import os
 
 import ml_collections
 
 from imseg_jax import config
+from imseg_jax.models import pretrained
 
 KITTI_ROOT = 'data/kitti_instancemotseg'
 DAVIS_ROOT = 'data/davis2017_motion'
@@ -29,6 +35,8 @@ def kitti_config(backbone: str, motion_mode: str = 'rgb_of', *, shared_streams: 
   c.model.fusion = 'sum_fpn'
   c.model.heads = heads
   c.model.frozen_bn = True
+  c.model.pretrained = os.path.join(pretrained.WEIGHTS_DIR,
+                                    os.path.basename(pretrained.TORCHVISION_WEIGHTS[backbone]))
 
   c.train.batch_size = 4
   c.train.optimizer = 'sgd'
