@@ -137,13 +137,13 @@ def param_count(cfg) -> int:
 # ----------------------------------------------------------------------------- the budget
 
 
-def measure_step_seconds(cfg, repeats: int = 3) -> tuple[float, float]:
+def measure_step_seconds(cfg, repeats: int = 3, progress: bool = True) -> tuple[float, float]:
   """(seconds per train step, seconds of the first steps, compilation included) of `cfg`.
 
   Runs one task cycle to compile every task's step, then times `repeats` steps (at least one
   cycle) with their data loading, as the training loop runs them.
   """
-  cfg = trainer.resolve_datasets(cfg)
+  cfg = trainer.resolve_datasets(cfg, progress)
   setup = trainer.make_setup(cfg)
   runner = trainer.Runner(setup)
   iterators = trainer.make_train_iterators(cfg)
@@ -184,7 +184,7 @@ def plan_steps(names, budget_seconds: float, tiny: bool = False, progress: bool 
   step_seconds, overhead_seconds = {}, {}
   for name in tqdm.tqdm(names, desc='timing a step of each run', disable=not progress):
     cfg = run_config(name, TINY_STEPS if tiny else MIN_STEPS, tiny)
-    step, compile_seconds = measure_step_seconds(cfg)
+    step, compile_seconds = measure_step_seconds(cfg, progress=progress)
     num_val = int(cfg.datasets.main.synthetic.num_val)
     step_seconds[name] = step
     overhead_seconds[name] = compile_seconds + num_val / int(cfg.train.batch_size) * step
