@@ -4,7 +4,6 @@ Shapes and counts use jax.eval_shape (no compile); one tiny model is compiled an
 """
 
 import json
-import os
 import pathlib
 
 import jax
@@ -179,8 +178,9 @@ def test_kitti_configs_share_the_paper_settings():
     assert cfg.datasets.main.root == 'data/kitti_instancemotseg'
     assert (cfg.train.batch_size, cfg.train.lr, cfg.train.lr_steps) == (4, 1e-4, (280_000, 600_000))
     assert cfg.train.weight_decay == 5e-4 and cfg.train.momentum == 0.9
-    assert cfg.model.pretrained == 'weights/' + os.path.basename(
-        pretrained.TORCHVISION_WEIGHTS[cfg.model.backbone])
+    assert cfg.model.pretrained == pretrained.default_weights_path(cfg.model.backbone)
+    if name == 'rgbof_resnet101':
+      assert cfg.model.pretrained == 'weights/resnet101-63fe2227.pth'
     expected_heads = {'multitask': ('semantic', 'motion'), 'semantic': ('semantic',)}
     assert cfg.model.heads == expected_heads.get(name.split('_')[0], ('motion',))
     if name.startswith(('semantic', 'rgb_')):

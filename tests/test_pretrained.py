@@ -8,6 +8,8 @@ import os
 import pathlib
 import pickle
 import shutil
+import sys
+import types
 import zipfile
 
 import jax
@@ -36,15 +38,73 @@ def _backbone_shapes(name, width=1.0, channels=3, size=64):
   return model, jax.eval_shape(model.init, jax.random.key(0), x)
 
 
-def test_reader_matches_torch():
-  """Dtypes, a transposed view and an offset slice of one storage, under a 'state_dict' key."""
-  state = pretrained.read_state_dict(str(DATA / 'torchvision/reader.pth'))
+@pytest.mark.parametrize('file', ['reader.pth', 'reader_legacy.pth'])
+def test_reader_matches_torch(file):
+  """Both torch.save formats: dtypes, a transposed view and an offset slice of one storage,
+  under a 'state_dict' key."""
+  state = pretrained.read_state_dict(str(DATA / 'torchvision' / file))
   with np.load(DATA / 'torchvision/reader.npz') as expected:
     assert set(state) == set(expected.files)
     for key in expected.files:
+      if key == 'bfloat16':   # NumPy files have no bfloat16: stored as float32
+        assert state[key].dtype.name == 'bfloat16'
+        state[key] = state[key].astype(np.float32)
       assert state[key].dtype == expected[key].dtype, key
       np.testing.assert_array_equal(state[key], expected[key], err_msg=key)
   assert state['transposed'].shape == (4, 3, 2) and state['offset'].shape == (1, 2, 4)
+
+
+def _crafted_zip(path, monkeypatch, size, stride, offset=0, storage_bytes=8):
+  """A torch.save-like zip file whose one tensor has the given view of a 2-float storage."""
+  torch_module, utils_module = types.ModuleType('torch'), types.ModuleType('torch._utils')
+
+  class FloatStorage:
+    pass
+
+  def _rebuild_tensor_v2(*args):
+    return args
+
+  FloatStorage.__module__, FloatStorage.__qualname__ = 'torch', 'FloatStorage'
+  _rebuild_tensor_v2.__module__, _rebuild_tensor_v2.__qualname__ = 'torch._utils', '_rebuild_tensor_v2'
+  torch_module.FloatStorage, utils_module._rebuild_tensor_v2 = FloatStorage, _rebuild_tensor_v2
+  monkeypatch.setitem(sys.modules, 'torch', torch_module)
+  monkeypatch.setitem(sys.modules, 'torch._utils', utils_module)
+
+  class Storage:
+    pass
+
+  class Tensor:
+    pass
+
+  class Pickler(pickle.Pickler):
+    def persistent_id(self, obj):
+      return ('storage', FloatStorage, '0', 'cpu', 2) if isinstance(obj, Storage) else None
+
+    def reducer_override(self, obj):
+      if isinstance(obj, Tensor):
+        return _rebuild_tensor_v2, (Storage(), offset, size, stride, False, {})
+      return NotImplemented
+
+  buffer = io.BytesIO()
+  Pickler(buffer, protocol=2).dump({'w': Tensor()})
+  with zipfile.ZipFile(path, 'w') as z:
+    z.writestr('archive/data.pkl', buffer.getvalue())
+    z.writestr('archive/data/0', np.arange(2, dtype='<f4').tobytes()[:storage_bytes])
+  return str(path)
+
+
+def test_reader_refuses_views_outside_their_storage(tmp_path, monkeypatch):
+  """A corrupt or crafted file must not read memory past its storage."""
+  fits = _crafted_zip(tmp_path / 'fits.pth', monkeypatch, (2,), (1,))
+  np.testing.assert_array_equal(pretrained.read_state_dict(fits)['w'], [0.0, 1.0])
+  for name, size, stride, offset in (('long', (64,), (1,), 0), ('negative', (2,), (-1,), 1),
+                                     ('offset', (2,), (1,), 1), ('ranks', (2, 1), (1,), 0)):
+    path = _crafted_zip(tmp_path / f'{name}.pth', monkeypatch, size, stride, offset)
+    with pytest.raises(ValueError, match=f'{name}.pth: tensor w .* does not fit its storage'):
+      pretrained.read_state_dict(path)
+  truncated = _crafted_zip(tmp_path / 'truncated.pth', monkeypatch, (2,), (1,), storage_bytes=6)
+  with pytest.raises(ValueError, match='truncated.pth: storage 0 has 6 bytes.*truncated file'):
+    pretrained.read_state_dict(truncated)
 
 
 def test_reader_errors(tmp_path):
@@ -52,7 +112,7 @@ def test_reader_errors(tmp_path):
     pretrained.read_state_dict(str(tmp_path / 'missing.pth'))
   garbage = tmp_path / 'garbage.pth'
   garbage.write_bytes(b'\x80\x02not a zip file at all')
-  with pytest.raises(ValueError, match='garbage.pth.*older format'):
+  with pytest.raises(ValueError, match='garbage.pth: not a torch.save file'):
     pretrained.read_state_dict(str(garbage))
   empty = tmp_path / 'empty.pth'
   with zipfile.ZipFile(empty, 'w') as z:
@@ -120,7 +180,8 @@ def test_two_streams_and_flow_stem():
   shapes = jax.eval_shape(lambda r: yolact.init_variables(model, r, 64, 64, 2), jax.random.key(0))
   path = str(FIXTURES / 'mobilenet_v2.pth')
   loaded = pretrained.load_pretrained(shapes, cfg.model, path)
-  kernel = pretrained.read_state_dict(path)['features.0.0.weight'].transpose(2, 3, 1, 0)
+  kernel = pretrained.read_state_dict(path)['features.0.0.weight'].astype(np.float32).transpose(
+      2, 3, 1, 0)
   image_stem = loaded['params']['backbone']['stem']['conv']['kernel']
   flow_stem = loaded['params']['motion_backbone']['stem']['conv']['kernel']
   np.testing.assert_array_equal(image_stem, kernel)
@@ -142,6 +203,11 @@ def test_wrong_file_errors(tmp_path):
   with pytest.raises(ValueError, match='not torchvision mobilenet_v2 weights: .* missing'):
     pretrained.load_backbone('mobilenet_v2', variables['params'], variables['batch_stats'],
                              shufflenet, 'shufflenet_v2.pth')
+  extra = dict(variables['params'],
+               stage1_0=dict(variables['params']['stage1_0'], odd={'kernel': np.zeros(3)}))
+  with pytest.raises(ValueError, match='1 variables of backbone mobilenet_v2 have no torchvision '
+                     r'tensor \(first: params/stage1_0/odd/kernel'):
+    pretrained.load_backbone('mobilenet_v2', extra, variables['batch_stats'], {})
   _, wide = _backbone_shapes('mobilenet_v2', 0.5)
   mobilenet = pretrained.read_state_dict(str(FIXTURES / 'mobilenet_v2.pth'))
   with pytest.raises(ValueError, match=r'mobilenet_v2.pth: features.0.0.weight has shape'):
@@ -176,6 +242,10 @@ def test_fetch_checks_the_hash(tmp_path, capsys):
   assert pretrained.fetch_torchvision_weights('mobilenet_v2', str(weights), good.as_uri()) == path
   with pytest.raises(ValueError, match='does not start with 00000000'):
     pretrained.fetch_torchvision_weights('mobilenet_v2', str(weights), bad.as_uri())
+  assert sorted(p.name for p in weights.iterdir()) == [good.name]
+  with pytest.raises(OSError, match=r'download failed .* by hand to .*gone-1234abcd.pth'):
+    pretrained.fetch_torchvision_weights('mobilenet_v2', str(weights),
+                                         (tmp_path / 'gone-1234abcd.pth').as_uri())
   assert sorted(p.name for p in weights.iterdir()) == [good.name]
   with pytest.raises(ValueError, match='no torchvision weights for backbone'):
     pretrained.fetch_torchvision_weights('vgg16', str(weights))

@@ -9,8 +9,6 @@ downloaded into `weights/` by `python -m imseg_jax.models.pretrained <backbone>`
 (`--config.model.pretrained=''` trains from scratch instead).
 """
 
-import os
-
 import ml_collections
 
 from imseg_jax import config
@@ -35,8 +33,7 @@ def kitti_config(backbone: str, motion_mode: str = 'rgb_of', *, shared_streams: 
   c.model.fusion = 'sum_fpn'
   c.model.heads = heads
   c.model.frozen_bn = True
-  c.model.pretrained = os.path.join(pretrained.WEIGHTS_DIR,
-                                    os.path.basename(pretrained.TORCHVISION_WEIGHTS[backbone]))
+  c.model.pretrained = pretrained.default_weights_path(backbone)
 
   c.train.batch_size = 4
   c.train.optimizer = 'sgd'

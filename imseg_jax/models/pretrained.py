@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import hashlib
 import os
 import pickle
@@ -81,98 +82,175 @@ def _family(name: str) -> str:
 
 # ----------------------------------------------------------------------------- reading files
 
+# The first pickle of a file in PyTorch's legacy (pre-1.6) format.
+_LEGACY_MAGIC = 0x1950a86a20f9469cfc6c
 
-class _StorageType:
-  """Stands for a torch storage class in the pickle: only its element dtype matters."""
 
-  def __init__(self, dtype: str):
-    self.dtype = dtype
+@dataclasses.dataclass(frozen=True)
+class _Storage:
+  """A storage record of the pickle: its key in the file, element dtype and size, and the
+  element offset of a storage view (legacy files)."""
+  key: str
+  dtype: np.dtype
+  numel: int
+  view_offset: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class _Tensor:
+  """A tensor record: a strided view of a storage, materialised once the storages are read."""
+  storage: _Storage
+  offset: int
+  size: tuple
+  stride: tuple
 
 
 def _rebuild_tensor(storage, offset, size, stride, *unused):
-  """torch._utils._rebuild_tensor_v2 for NumPy: a (strided) view of the storage, copied."""
+  """Stands for torch._utils._rebuild_tensor_v2: records the view."""
   del unused
-  itemsize = storage.dtype.itemsize
-  view = np.lib.stride_tricks.as_strided(storage[offset:], shape=tuple(size),
-                                         strides=tuple(s * itemsize for s in stride))
-  return np.array(view)
+  return _Tensor(storage, offset, tuple(size), tuple(stride))
 
 
 def _rebuild_parameter(data, *unused):
+  """Stands for torch._utils._rebuild_parameter: a parameter is its tensor."""
   del unused
   return data
 
 
 class _TorchUnpickler(pickle.Unpickler):
-  """Unpickles the data.pkl of a torch zip file, reading storages from the archive; refuses
-  every class but tensors, storages and ordered dicts."""
+  """Unpickles torch.save's pickles into records; refuses every class but tensors, storages and
+  ordered dicts, so nothing in the file can run."""
 
   _ALLOWED = {('collections', 'OrderedDict'): collections.OrderedDict,
               ('torch._utils', '_rebuild_tensor_v2'): _rebuild_tensor,
               ('torch._utils', '_rebuild_parameter'): _rebuild_parameter}
 
-  def __init__(self, file, archive: zipfile.ZipFile, prefix: str, byteorder: str, path: str):
+  def __init__(self, file, path: str, byteorder: str = 'little'):
     super().__init__(file)
-    self._archive, self._prefix, self._path = archive, prefix, path
-    self._byteorder = '<' if byteorder == 'little' else '>'
-    self._storages = {}
+    self._path, self._byteorder = path, '<' if byteorder == 'little' else '>'
+    self.storages = {}   # key -> _Storage: every storage the pickle's tensors reference
 
   def find_class(self, module, name):
     if (module, name) in self._ALLOWED:
       return self._ALLOWED[(module, name)]
-    if module == 'torch' and name in _STORAGE_DTYPES:
-      return _StorageType(_STORAGE_DTYPES[name])
+    if module == 'torch' and name.endswith('Storage'):
+      if name not in _STORAGE_DTYPES:
+        raise pickle.UnpicklingError(f'{self._path}: holds tensors of unsupported type {name}')
+      dtype = np.dtype(_STORAGE_DTYPES[name])
+      return dtype.newbyteorder(self._byteorder) if dtype.itemsize > 1 else dtype
     raise pickle.UnpicklingError(
         f'{self._path}: holds a {module}.{name}, which is not a tensor or a dict of tensors; '
         'save the state dict alone (torch.save(model.state_dict(), path))')
 
   def persistent_load(self, pid):
-    kind, storage_type, key, _, numel = pid
-    if kind != 'storage' or not isinstance(storage_type, _StorageType):
-      raise pickle.UnpicklingError(f'{self._path}: unsupported storage record {pid[:2]}')
-    if key not in self._storages:
-      dtype = np.dtype(storage_type.dtype)
-      if dtype.itemsize > 1:
-        dtype = dtype.newbyteorder(self._byteorder)
-      data = self._archive.read(f'{self._prefix}data/{key}')
-      self._storages[key] = np.frombuffer(data, dtype, count=numel)
-    return self._storages[key]
+    # zip format: ('storage', type, key, location, numel); legacy adds a view (key, offset, size).
+    if (not isinstance(pid, tuple) or len(pid) not in (5, 6) or pid[0] != 'storage'
+        or not isinstance(pid[1], np.dtype)):
+      raise pickle.UnpicklingError(f'{self._path}: unsupported storage record {pid!r:.80}')
+    view = pid[5] if len(pid) == 6 else None
+    storage = _Storage(str(pid[2]), pid[1], int(pid[4]), int(view[1]) if view else 0)
+    self.storages[storage.key] = storage
+    return storage
 
 
-def _read_torch_zip(path: str) -> dict:
+def _materialise(obj, storages: dict[str, np.ndarray], path: str, name: str = ''):
+  """`obj` with every tensor record replaced by a copy of its view of `storages` (bounds checked:
+  a corrupt or crafted record must not read outside its storage)."""
+  if isinstance(obj, dict):
+    return type(obj)((k, _materialise(v, storages, path, f'{name}{k}.')) for k, v in obj.items())
+  if not isinstance(obj, _Tensor):
+    return obj
+  data = storages[obj.storage.key]
+  offset, size, stride = obj.offset + obj.storage.view_offset, obj.size, obj.stride
+  last = offset + sum((n - 1) * s for n, s in zip(size, stride))
+  if (len(size) != len(stride) or offset < 0 or min(stride, default=0) < 0
+      or min(size, default=1) < 0 or (min(size, default=1) > 0 and last >= data.size)):
+    raise ValueError(f'{path}: tensor {name[:-1]} (size {size}, stride {stride}, offset '
+                     f'{offset}) does not fit its storage of {data.size} elements (corrupt file)')
+  if min(size, default=1) == 0:
+    return np.zeros(size, data.dtype)
+  view = np.lib.stride_tricks.as_strided(data[offset:], shape=size,
+                                         strides=tuple(s * data.itemsize for s in stride))
+  return np.array(view)
+
+
+def _storage_array(buffer: bytes, storage: _Storage, path: str) -> np.ndarray:
+  if len(buffer) < storage.numel * storage.dtype.itemsize:
+    raise ValueError(f'{path}: storage {storage.key} has {len(buffer)} bytes, its record says '
+                     f'{storage.numel} elements of {storage.dtype.itemsize} bytes (truncated file)')
+  return np.frombuffer(buffer, storage.dtype, count=storage.numel)
+
+
+def _read_torch_zip(path: str):
+  """The object of a torch.save zip file (PyTorch >= 1.6): data.pkl plus one file per storage."""
   with zipfile.ZipFile(path) as archive:
     pickles = [n for n in archive.namelist() if n.endswith('data.pkl')]
     if len(pickles) != 1:
       raise ValueError(f'{path}: not a torch.save file (expected one data.pkl, found '
                        f'{len(pickles)})')
     prefix = pickles[0][:-len('data.pkl')]
-    names = set(archive.namelist())
     byteorder = (archive.read(prefix + 'byteorder').decode().strip()
-                 if prefix + 'byteorder' in names else 'little')
+                 if prefix + 'byteorder' in archive.namelist() else 'little')
     with archive.open(pickles[0]) as f:
-      return _TorchUnpickler(f, archive, prefix, byteorder, path).load()
+      unpickler = _TorchUnpickler(f, path, byteorder)
+      obj = unpickler.load()
+    storages = {key: _storage_array(archive.read(f'{prefix}data/{key}'), record, path)
+                for key, record in unpickler.storages.items()}
+  return _materialise(obj, storages, path)
+
+
+def _read_torch_legacy(path: str):
+  """The object of a file in PyTorch's legacy format (< 1.6, e.g. torchvision's MobileNetV2 and
+  ShuffleNetV2 weights): magic, protocol and system-info pickles, the object's pickle, the list of
+  storage keys, then per storage its element count (int64) and its bytes, little-endian."""
+  with open(path, 'rb') as f:
+    try:
+      magic = _TorchUnpickler(f, path).load()
+    except (pickle.UnpicklingError, EOFError, ValueError, IndexError):
+      magic = None
+    if magic != _LEGACY_MAGIC:
+      raise ValueError(f'{path}: not a torch.save file (zip or legacy format) nor a .npz file')
+    for _ in range(2):                # the protocol version and the system info
+      _TorchUnpickler(f, path).load()
+    unpickler = _TorchUnpickler(f, path)
+    obj, records = unpickler.load(), unpickler.storages
+    keys = _TorchUnpickler(f, path).load()
+    storages = {}
+    for key in keys:
+      numel = int(np.frombuffer(f.read(8), '<i8')[0])
+      record = records.get(str(key))
+      dtype = record.dtype if record else np.dtype('u1')
+      buffer = f.read(numel * dtype.itemsize)
+      if record:
+        storages[record.key] = _storage_array(
+            buffer, dataclasses.replace(record, dtype=dtype.newbyteorder('<')), path)
+  missing = sorted(set(records) - set(storages))
+  if missing:
+    raise ValueError(f'{path}: storages {missing[:4]} are referenced but not stored (corrupt file)')
+  return _materialise(obj, storages, path)
 
 
 def read_state_dict(path: str) -> dict[str, np.ndarray]:
-  """{name: array} from a torch.save file (zip format) or a .npz file.
+  """{name: array} from a torch.save file (zip or legacy format) or a .npz file.
 
   A checkpoint that wraps the state dict under 'state_dict' or 'model' is unwrapped, and a
   'module.' prefix (DataParallel) is dropped.
   """
   if not os.path.isfile(path):
     raise FileNotFoundError(f'{path}: no such pretrained weights file')
-  if path.endswith('.npz'):
-    with np.load(path) as f:
-      state = {k: f[k] for k in f.files}
-  elif zipfile.is_zipfile(path):
-    try:
+  try:
+    if path.endswith('.npz'):
+      with np.load(path) as f:
+        state = {k: f[k] for k in f.files}
+    elif zipfile.is_zipfile(path):
       state = _read_torch_zip(path)
-    except (zipfile.BadZipFile, KeyError, EOFError) as e:
-      raise ValueError(f'{path}: corrupt torch.save file ({e})') from e
-  else:
-    raise ValueError(f'{path}: not a .npz file nor a torch.save zip file (files saved by '
-                     'PyTorch < 1.6 use an older format: load and save them again with a newer '
-                     'PyTorch)')
+    else:
+      state = _read_torch_legacy(path)
+  except (zipfile.BadZipFile, KeyError, EOFError, IndexError, pickle.UnpicklingError,
+          ValueError) as e:
+    if str(e).startswith(path):
+      raise
+    raise ValueError(f'{path}: unreadable weights file ({type(e).__name__}: {e})') from e
   for key in ('state_dict', 'model'):
     if isinstance(state, dict) and isinstance(state.get(key), dict):
       state = state[key]
@@ -247,9 +325,6 @@ def backbone_tensor_map(name: str, params: dict) -> dict[tuple[str, str, ...], s
   'batch_stats'."""
   out = {}
   for path, (conv, bn) in _convbn_prefixes(name, params).items():
-    module = params
-    for p in path:
-      module = module[p]
     if not bn:  # squeeze-excitation: two biased 1x1 convs
       for fc in ('fc1', 'fc2'):
         out[('params', *path, fc, 'kernel')] = f'{conv}.{fc}.weight'
@@ -269,6 +344,7 @@ def backbone_tensor_map(name: str, params: dict) -> dict[tuple[str, str, ...], s
 def _convert(tensor: np.ndarray, shape: tuple[int, ...], key: str, path: str) -> np.ndarray:
   """A torch tensor in our layout and `shape`; a stem kernel for other than 3 input channels is
   the RGB kernel averaged over its inputs and repeated (TSN's cross-modality initialisation)."""
+  tensor = tensor.astype(np.float32)
   if tensor.ndim == 4:  # [out, in, kh, kw] -> [kh, kw, in, out]
     tensor = tensor.transpose(2, 3, 1, 0)
     if (tensor.shape[2] == 3 and len(shape) == 4 and shape[2] != 3
@@ -276,9 +352,9 @@ def _convert(tensor: np.ndarray, shape: tuple[int, ...], key: str, path: str) ->
       tensor = np.repeat(tensor.mean(axis=2, keepdims=True), shape[2], axis=2)
   if tensor.shape != tuple(shape):
     raise ValueError(f'{path}: {key} has shape {tensor.shape} in our layout, the model needs '
-                     f'{tuple(shape)} (another backbone or width? the file must be the '
-                     'torchvision model of the same name at width_multiplier 1.0)')
-  return tensor.astype(np.float32)
+                     f'{tuple(shape)} (another backbone or width? the file must hold '
+                     'torchvision\'s network of the same name and width)')
+  return np.ascontiguousarray(tensor)
 
 
 def _set(tree: dict, path: tuple[str, ...], value) -> None:
@@ -293,6 +369,14 @@ def _get(tree: dict, path: tuple[str, ...]):
   return tree
 
 
+def _leaf_paths(tree: dict, prefix: tuple[str, ...] = ()):
+  for key, value in tree.items():
+    if isinstance(value, dict):
+      yield from _leaf_paths(value, prefix + (key,))
+    else:
+      yield prefix + (key,)
+
+
 def load_backbone(name: str, params: dict, batch_stats: dict, state: dict[str, np.ndarray],
                   path: str = '<state dict>') -> tuple[dict, dict]:
   """(params, batch_stats) of backbone `name` taken from torchvision state dict `state`.
@@ -302,6 +386,12 @@ def load_backbone(name: str, params: dict, batch_stats: dict, state: dict[str, n
   layers and BatchNorm's num_batches_tracked; otherwise the error names the file and the keys.
   """
   mapping = backbone_tensor_map(name, params)
+  trees = {'params': params, 'batch_stats': batch_stats}
+  leaves = {(collection, *p) for collection, tree in trees.items() for p in _leaf_paths(tree)}
+  unmapped = sorted('/'.join(leaf) for leaf in leaves ^ set(mapping))
+  if unmapped:
+    raise ValueError(f'imseg_jax/models/pretrained.py: {len(unmapped)} variables of backbone '
+                     f'{name} have no torchvision tensor (first: {", ".join(unmapped[:4])})')
   missing = sorted(key for key in mapping.values() if key not in state)
   unused_patterns = _UNUSED[_family(name)] + (r'.*num_batches_tracked$',)
   extra = sorted(set(state) - set(mapping.values()) - {
@@ -314,7 +404,6 @@ def load_backbone(name: str, params: dict, batch_stats: dict, state: dict[str, n
       problems.append(f'{len(extra)} tensors are not part of {name} (first: '
                       f'{", ".join(extra[:4])})')
     raise ValueError(f'{path}: not torchvision {name} weights: {"; ".join(problems)}')
-  trees = {'params': params, 'batch_stats': batch_stats}
   out = {'params': {}, 'batch_stats': {}}
   for (collection, *leaf), key in mapping.items():
     target = _get(trees[collection], tuple(leaf))
@@ -341,6 +430,18 @@ def load_pretrained(variables: dict, model_cfg, path: str) -> dict:
 # ----------------------------------------------------------------------------- downloading
 
 
+def default_weights_path(backbone: str, folder: str = WEIGHTS_DIR) -> str:
+  """Where `fetch_torchvision_weights` puts `backbone`'s file: `folder/<torchvision file name>`."""
+  if backbone not in TORCHVISION_WEIGHTS:
+    raise ValueError(f'no torchvision weights for backbone {backbone!r}; known: '
+                     f'{", ".join(TORCHVISION_WEIGHTS)}')
+  return os.path.join(folder, _file_name(TORCHVISION_WEIGHTS[backbone]))
+
+
+def _file_name(url: str) -> str:
+  return os.path.basename(urllib.parse.urlparse(url).path)
+
+
 def fetch_torchvision_weights(backbone: str, folder: str = WEIGHTS_DIR,
                               url: str | None = None) -> str:
   """The path of torchvision's ImageNet weights for `backbone` in `folder`, downloaded first if
@@ -350,31 +451,35 @@ def fetch_torchvision_weights(backbone: str, folder: str = WEIGHTS_DIR,
   digits in the file name (torchvision's `name-<hash>.pth` convention) and it reads as a state
   dict, so an interrupted or corrupt download never sits where training looks.
   """
-  if url is None:
-    if backbone not in TORCHVISION_WEIGHTS:
-      raise ValueError(f'no torchvision weights for backbone {backbone!r}; known: '
-                       f'{", ".join(TORCHVISION_WEIGHTS)}')
-    url = TORCHVISION_WEIGHTS[backbone]
-  name = os.path.basename(urllib.parse.urlparse(url).path)
+  default = default_weights_path(backbone, folder)
+  url = url or TORCHVISION_WEIGHTS[backbone]
+  name = _file_name(url)
   path = os.path.join(folder, name)
   if os.path.isfile(path):
     return path
   os.makedirs(folder, exist_ok=True)
   partial = path + '.partial'
   print(f'downloading {url} to {path}')
-  with urllib.request.urlopen(url) as response, open(partial, 'wb') as f:
-    shutil.copyfileobj(response, f)
-  digest = hashlib.sha256()
-  with open(partial, 'rb') as f:
-    for chunk in iter(lambda: f.read(1 << 20), b''):
-      digest.update(chunk)
-  expected = re.search(r'-([0-9a-f]{6,})\.', name)
-  if expected and not digest.hexdigest().startswith(expected.group(1)):
-    os.remove(partial)
-    raise ValueError(f'{url}: the download\'s SHA-256 {digest.hexdigest()[:12]}... does not start '
-                     f'with {expected.group(1)} (corrupt download); nothing was kept')
-  read_state_dict(partial)
-  os.replace(partial, path)
+  try:
+    try:
+      with urllib.request.urlopen(url, timeout=60) as response, open(partial, 'wb') as f:
+        shutil.copyfileobj(response, f)
+    except OSError as e:
+      raise OSError(f'{url}: download failed ({e}); download it by hand to {path} (the configs '
+                    f'look for {default})') from e
+    digest = hashlib.sha256()
+    with open(partial, 'rb') as f:
+      for chunk in iter(lambda: f.read(1 << 20), b''):
+        digest.update(chunk)
+    expected = re.search(r'-([0-9a-f]{6,})\.', name)
+    if expected and not digest.hexdigest().startswith(expected.group(1)):
+      raise ValueError(f'{url}: the download\'s SHA-256 {digest.hexdigest()[:12]}... does not '
+                       f'start with {expected.group(1)} (corrupt download); nothing was kept')
+    read_state_dict(partial)
+    os.replace(partial, path)
+  finally:
+    if os.path.exists(partial):
+      os.remove(partial)
   return path
 
 
