@@ -4,9 +4,10 @@ The paper trains from ImageNet-pretrained backbones. The backbones here use torc
 padding and channel rounding (see `backbones/__init__.py`), so a torchvision classification
 checkpoint maps onto them one tensor for one tensor, with no PyTorch installed:
 
-- `read_state_dict(path)` reads a `torch.save` file (.pth/.pt: the zip format PyTorch writes
-  since 1.6, which is what torchvision's weight URLs serve) with a restricted unpickler that only
-  rebuilds tensors (nothing else in the file can run), or a NumPy .npz of name -> array.
+- `read_state_dict(path)` reads a `torch.save` file (.pth/.pt, in the zip format PyTorch writes
+  since 1.6 or the legacy format before it) with a restricted unpickler that only rebuilds
+  tensors (nothing else in the file can run) and bounds-checks every tensor view against its
+  storage, or a NumPy .npz of name -> array.
 - `backbone_tensor_map(name, params)` names, for each leaf of one of our backbone trees, the
   torchvision tensor it comes from; `load_backbone` converts them (conv kernels
   [out, in, kh, kw] -> [kh, kw, in, out]; BatchNorm weight/bias/running_mean/running_var ->
@@ -20,7 +21,7 @@ checkpoint maps onto them one tensor for one tensor, with no PyTorch installed:
 A stem that reads other than 3 channels (the 2-channel flow stream) is initialised the
 cross-modality way of two-stream networks (Wang et al., TSN, 2016): the RGB kernel averaged over
 its input channels and repeated for each input channel. The classifier layers (`fc`,
-`classifier`, ResNet/ShuffleNet's `conv5`, MobileNet/EfficientNet's last 1x1 conv) are not used.
+`classifier`, ShuffleNet's `conv5`, MobileNet/EfficientNet's last 1x1 conv) are not used.
 """
 
 from __future__ import annotations
