@@ -341,8 +341,10 @@ def write_report(out_dir: str, rows: list[dict], tiny: bool, failures: dict | No
 
 # ----------------------------------------------------------------------------- plots (OpenCV)
 
+# One colour per series: the ten of the report's runs and the multi-task run's second head.
 _PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
-            (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207))
+            (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207),
+            (0, 0, 128), (128, 128, 0))
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 _INK = (30, 30, 30)
 _GRID = (225, 225, 225)
@@ -354,6 +356,18 @@ def _ticks(lo: float, hi: float, count: int = 5) -> np.ndarray:
   magnitude = 10 ** math.floor(math.log10(raw))
   step = min((m * magnitude for m in (1, 2, 2.5, 5, 10) if m * magnitude >= raw))
   return np.arange(math.floor(lo / step) * step, hi + step * 0.5, step)
+
+
+def _log_ticks(lo: float, hi: float) -> np.ndarray:
+  """log10 of the round values 1, 2, 5 x 10^k within [10^lo, 10^hi] (of 1..9 x 10^k when those
+  are fewer than three, evenly spaced log values when still fewer than two)."""
+  for mantissas in ((1, 2, 5), range(1, 10)):
+    values = [math.log10(m) + k for k in range(math.floor(lo), math.ceil(hi) + 1)
+              for m in mantissas]
+    ticks = [v for v in values if lo - 1e-9 <= v <= hi + 1e-9]
+    if len(ticks) >= 3:
+      return np.array(ticks)
+  return np.array(ticks) if len(ticks) >= 2 else _ticks(lo, hi)
 
 
 def _limits(values: list[float]) -> tuple[float, float]:
@@ -394,7 +408,7 @@ def draw_chart(series: list[tuple[str, list, list]], title: str, xlabel: str, yl
       cv2.line(image, (px, top), (px, top + plot_h), _GRID, 1)
       cv2.putText(image, f'{x:.4g}', (px - 15, top + plot_h + 20), _FONT, 0.45, _INK, 1,
                   cv2.LINE_AA)
-  for y in _ticks(y_lo, y_hi):
+  for y in _log_ticks(y_lo, y_hi) if log_y else _ticks(y_lo, y_hi):
     if y_lo <= y <= y_hi:
       _, py = to_px(x_lo, y)
       cv2.line(image, (left, py), (left + plot_w, py), _GRID, 1)

@@ -121,6 +121,16 @@ def test_plots_are_drawn(ablation):
   assert empty.shape == (600, 1000, 3)
 
 
+def test_chart_ticks_and_colours():
+  # Every series of a full report (ten runs, the multi-task run with two heads) has its colour.
+  assert len(set(reproduce._PALETTE)) >= len(reproduce.RUNS) + 1
+  np.testing.assert_allclose(10 ** reproduce._log_ticks(np.log10(6), np.log10(40)),
+                             [6, 7, 8, 9, 10, 20, 30, 40])
+  np.testing.assert_allclose(10 ** reproduce._log_ticks(np.log10(0.3), np.log10(60)),
+                             [0.5, 1, 2, 5, 10, 20, 50])
+  assert len(reproduce._log_ticks(np.log10(1.2), np.log10(1.3))) >= 2
+
+
 def test_rerun_reuses_finished_runs(ablation, monkeypatch):
   out, _ = ablation
 
