@@ -166,8 +166,7 @@ def init_state(setup: Setup, rng: jax.Array, load_pretrained: bool = True) -> Tr
   init_rng, state_rng = jax.random.split(rng)
   variables = _init_variables(setup.model, setup.cfg, init_rng)
   if load_pretrained and setup.cfg.model.pretrained:
-    variables = pretrained.load_pretrained(flax.core.unfreeze(variables), setup.cfg.model,
-                                           setup.cfg.model.pretrained)
+    variables = pretrained.load_pretrained(variables, setup.cfg.model, setup.cfg.model.pretrained)
   parts = split_params(flax.core.unfreeze(variables['params']))
   opt_state = {name: setup.txs[name].init(p) for name, p in parts.items()}
   return TrainState(step=jnp.zeros((), jnp.int32), params=parts,

@@ -40,7 +40,9 @@ import urllib.request
 import zipfile
 
 import numpy as np
+from flax import traverse_util
 
+from imseg_jax.models import backbones
 from imseg_jax.models import yolact
 
 # torchvision's ImageNet weights (IMAGENET1K_V1) for each backbone at width 1.0.
@@ -219,12 +221,10 @@ def _read_torch_legacy(path: str):
     storages = {}
     for key in keys:
       numel = int(np.frombuffer(f.read(8), '<i8')[0])
-      record = records.get(str(key))
-      dtype = record.dtype if record else np.dtype('u1')
-      buffer = f.read(numel * dtype.itemsize)
+      record = records.get(str(key))      # its dtype is little-endian: the unpickler's default
+      buffer = f.read(numel * (record.dtype.itemsize if record else 1))
       if record:
-        storages[record.key] = _storage_array(
-            buffer, dataclasses.replace(record, dtype=dtype.newbyteorder('<')), path)
+        storages[record.key] = _storage_array(buffer, record, path)
   missing = sorted(set(records) - set(storages))
   if missing:
     raise ValueError(f'{path}: storages {missing[:4]} are referenced but not stored (corrupt file)')
@@ -264,11 +264,10 @@ def read_state_dict(path: str) -> dict[str, np.ndarray]:
 # ----------------------------------------------------------------------------- name mapping
 
 
-def _block_order(keys) -> list[str]:
-  """Our `stage{i}_{j}` keys in network order."""
-  blocks = [k for k in keys if k != 'stem']
-  return sorted(blocks, key=lambda k: tuple(map(int, re.fullmatch(r'stage(\d+)_(\d+)',
-                                                                    k).groups())))
+def _blocks(params: dict) -> list[tuple[str, int, int]]:
+  """(key, stage, block) of our `stage{i}_{j}` blocks, in network order."""
+  return sorted(((k, *backbones.param_block(k)) for k in params if k != 'stem'),
+                key=lambda item: item[1:])
 
 
 def _convbn_prefixes(name: str, params: dict) -> dict[tuple[str, ...], tuple[str, str]]:
@@ -278,8 +277,7 @@ def _convbn_prefixes(name: str, params: dict) -> dict[tuple[str, ...], tuple[str
   out = {}
   if family == 'resnet':
     out[('stem',)] = ('conv1', 'bn1')
-    for key in _block_order(params):
-      stage, block = re.fullmatch(r'stage(\d+)_(\d+)', key).groups()
+    for key, stage, block in _blocks(params):
       torch_block = f'layer{stage}.{block}'
       for n in (1, 2, 3):
         out[(key, f'conv{n}')] = (f'{torch_block}.conv{n}', f'{torch_block}.bn{n}')
@@ -292,21 +290,18 @@ def _convbn_prefixes(name: str, params: dict) -> dict[tuple[str, ...], tuple[str
              'branch2_reduce': ('branch2.0', 'branch2.1'),
              'branch2_depthwise': ('branch2.3', 'branch2.4'),
              'branch2_pointwise': ('branch2.5', 'branch2.6')}
-    for key in _block_order(params):
-      stage, block = re.fullmatch(r'stage(\d+)_(\d+)', key).groups()
+    for key, stage, block in _blocks(params):
       for part in params[key]:
         conv, bn = parts[part]
-        out[(key, part)] = (f'stage{int(stage) + 1}.{block}.{conv}',
-                            f'stage{int(stage) + 1}.{block}.{bn}')
+        out[(key, part)] = (f'stage{stage + 1}.{block}.{conv}', f'stage{stage + 1}.{block}.{bn}')
   else:  # mobilenet_v2 and efficientnet: sequential blocks, modules numbered in order
     out[('stem',)] = ('features.0.0', 'features.0.1')
-    for index, key in enumerate(_block_order(params), start=1):
+    for index, (key, stage, block) in enumerate(_blocks(params), start=1):
       if family == 'mobilenet_v2':
         torch_block = f'features.{index}.conv'
         order = ['expand', 'depthwise', 'project'] if 'expand' in params[key] else [
             'depthwise', 'project']
       else:
-        stage, block = re.fullmatch(r'stage(\d+)_(\d+)', key).groups()
         torch_block = f'features.{stage}.{block}.block'
         order = ['expand', 'depthwise', 'se', 'project'] if 'expand' in params[key] else [
             'depthwise', 'se', 'project']
@@ -358,26 +353,6 @@ def _convert(tensor: np.ndarray, shape: tuple[int, ...], key: str, path: str) ->
   return np.ascontiguousarray(tensor)
 
 
-def _set(tree: dict, path: tuple[str, ...], value) -> None:
-  for p in path[:-1]:
-    tree = tree.setdefault(p, {})
-  tree[path[-1]] = value
-
-
-def _get(tree: dict, path: tuple[str, ...]):
-  for p in path:
-    tree = tree[p]
-  return tree
-
-
-def _leaf_paths(tree: dict, prefix: tuple[str, ...] = ()):
-  for key, value in tree.items():
-    if isinstance(value, dict):
-      yield from _leaf_paths(value, prefix + (key,))
-    else:
-      yield prefix + (key,)
-
-
 def load_backbone(name: str, params: dict, batch_stats: dict, state: dict[str, np.ndarray],
                   path: str = '<state dict>') -> tuple[dict, dict]:
   """(params, batch_stats) of backbone `name` taken from torchvision state dict `state`.
@@ -387,9 +362,8 @@ def load_backbone(name: str, params: dict, batch_stats: dict, state: dict[str, n
   layers and BatchNorm's num_batches_tracked; otherwise the error names the file and the keys.
   """
   mapping = backbone_tensor_map(name, params)
-  trees = {'params': params, 'batch_stats': batch_stats}
-  leaves = {(collection, *p) for collection, tree in trees.items() for p in _leaf_paths(tree)}
-  unmapped = sorted('/'.join(leaf) for leaf in leaves ^ set(mapping))
+  targets = traverse_util.flatten_dict({'params': params, 'batch_stats': batch_stats})
+  unmapped = sorted('/'.join(leaf) for leaf in set(targets) ^ set(mapping))
   if unmapped:
     raise ValueError(f'imseg_jax/models/pretrained.py: {len(unmapped)} variables of backbone '
                      f'{name} have no torchvision tensor (first: {", ".join(unmapped[:4])})')
@@ -405,21 +379,20 @@ def load_backbone(name: str, params: dict, batch_stats: dict, state: dict[str, n
       problems.append(f'{len(extra)} tensors are not part of {name} (first: '
                       f'{", ".join(extra[:4])})')
     raise ValueError(f'{path}: not torchvision {name} weights: {"; ".join(problems)}')
-  out = {'params': {}, 'batch_stats': {}}
-  for (collection, *leaf), key in mapping.items():
-    target = _get(trees[collection], tuple(leaf))
-    _set(out[collection], tuple(leaf), _convert(state[key], target.shape, key, path))
-  return out['params'], out['batch_stats']
+  out = traverse_util.unflatten_dict({
+      leaf: _convert(state[key], targets[leaf].shape, key, path) for leaf, key in mapping.items()})
+  return out.get('params', {}), out.get('batch_stats', {})
 
 
 def load_pretrained(variables: dict, model_cfg, path: str) -> dict:
   """`variables` ({'params', 'batch_stats'} of the whole model) with every backbone replaced by
   the torchvision weights in `path`; the FPN, protonet and heads keep their initialisation."""
-  if not os.path.isfile(path):
+  try:
+    state = read_state_dict(path)
+  except FileNotFoundError as e:
     raise FileNotFoundError(
-        f'{path}: no such pretrained weights file (model.pretrained); torchvision\'s ImageNet '
-        f'weights for {model_cfg.backbone}: {TORCHVISION_WEIGHTS[model_cfg.backbone]}')
-  state = read_state_dict(path)
+        f'{e} (model.pretrained); torchvision\'s ImageNet weights for {model_cfg.backbone}: '
+        f'{TORCHVISION_WEIGHTS[model_cfg.backbone]}') from e
   params = dict(variables['params'])
   batch_stats = dict(variables.get('batch_stats', {}))
   for key in yolact.backbone_keys(model_cfg):

@@ -62,12 +62,18 @@ def feature_channels(name: str, width_multiplier: float = 1.0) -> tuple[int, int
   return efficientnet.feature_channels(name[-2:], width_multiplier)
 
 
-def param_stage(key: str) -> int:
-  """Stage index of a backbone's top-level parameter key: 0 for `stem`, i for `stage{i}_{j}`."""
+def param_block(key: str) -> tuple[int, int]:
+  """(stage, block) of a backbone's top-level parameter key: (0, 0) for `stem`, (i, j) for
+  `stage{i}_{j}`; sorting keys by it gives the network order."""
   if key == 'stem':
-    return 0
-  match = re.fullmatch(r'stage(\d+)_\d+', key)
+    return 0, 0
+  match = re.fullmatch(r'stage(\d+)_(\d+)', key)
   if match is None:
     raise ValueError(f'imseg_jax/models/backbones: {key!r} is not a backbone parameter key '
                      "(expected 'stem' or 'stage{i}_{j}')")
-  return int(match.group(1))
+  return int(match.group(1)), int(match.group(2))
+
+
+def param_stage(key: str) -> int:
+  """Stage index of a backbone's top-level parameter key: 0 for `stem`, i for `stage{i}_{j}`."""
+  return param_block(key)[0]
