@@ -148,22 +148,19 @@ def measure_step_seconds(cfg, repeats: int = 3, progress: bool = True) -> tuple[
   runner = trainer.Runner(setup)
   iterators = trainer.make_train_iterators(cfg)
   state = runner.replicate(trainer.init_state(setup, jax.random.key(cfg.seed)))
-  cycle = trainer.task_schedule(cfg)
+  cycle = len(runner.cycle)
 
   def run_steps(start: int, count: int) -> float:
     nonlocal state
     begin = time.perf_counter()
     for step in range(start, start + count):
-      task = cycle[step % len(cycle)]
-      batch = runner.shard_batch(trainer.model_batch(next(iterators[task])))
-      rng = jax.random.fold_in(state.rng, step)
-      state, metrics = runner.step(state, batch, rng, task)
+      _, state, metrics = runner.step_at(state, iterators, step)
     jax.block_until_ready(metrics)
     return time.perf_counter() - begin
 
-  compile_seconds = run_steps(0, len(cycle))
-  timed = max(repeats, len(cycle))
-  return run_steps(len(cycle), timed) / timed, compile_seconds
+  compile_seconds = run_steps(0, cycle)
+  timed = max(repeats, cycle)
+  return run_steps(cycle, timed) / timed, compile_seconds
 
 
 def steps_for_budget(budget_seconds: float, step_seconds: dict, overhead_seconds: dict) -> int:

@@ -257,6 +257,7 @@ class Runner:
     self.mesh = mesh or make_mesh()
     self.replicated = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec())
     self.data_sharding = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec('data'))
+    self.cycle = task_schedule(setup.cfg)
     self._steps = {}
 
   def shard_batch(self, local_batch: dict) -> dict:
@@ -274,6 +275,14 @@ class Runner:
           in_shardings=(self.replicated, self.data_sharding, self.replicated),
           out_shardings=(self.replicated, self.replicated), donate_argnums=(0,))
     return self._steps[task](state, batch, rng)
+
+  def step_at(self, state, iterators: dict, step: int):
+    """Runs step `step` of the task schedule: its task's next batch from `iterators` (one per
+    task), with the state's rng folded with the step. Returns (task, new state, metrics)."""
+    task = self.cycle[step % len(self.cycle)]
+    batch = self.shard_batch(model_batch(next(iterators[task])))
+    state, metrics = self.step(state, batch, jax.random.fold_in(state.rng, step), task)
+    return task, state, metrics
 
 
 def model_batch(batch: dict) -> dict:
@@ -523,7 +532,6 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
   else:
     state = init_state(setup, jax.random.key(cfg.seed))
   state = runner.replicate(state)
-  cycle = task_schedule(cfg)
   logger = MetricLogger(workdir)
   step = int(jax.device_get(state.step))
   num_steps = int(cfg.train.num_steps)
@@ -565,10 +573,7 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
   try:
     with _StopFlag() as stop:
       while step < num_steps and not stop.requested:
-        task = cycle[step % len(cycle)]
-        batch = runner.shard_batch(model_batch(next(iterators[task])))
-        rng = jax.random.fold_in(state.rng, step)
-        state, metrics = runner.step(state, batch, rng, task)
+        task, state, metrics = runner.step_at(state, iterators, step)
         finish_pending()
         pending = (step + 1, task, metrics)
         step += 1
