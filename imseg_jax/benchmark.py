@@ -14,6 +14,7 @@ computation is not included, as in the paper's FPS. `--config.a.b=value` overrid
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import statistics
 import sys
@@ -24,7 +25,8 @@ import jax.numpy as jnp
 
 from imseg_jax import anchors as anchors_lib
 from imseg_jax import config as config_lib
-from imseg_jax import postprocess
+from imseg_jax import errors
+from imseg_jax import predict
 from imseg_jax.models import yolact
 
 
@@ -53,8 +55,8 @@ def time_calls(fn, args, repeats: int) -> dict:
 
 def param_counts(params) -> dict:
   """Parameters by part (aux segmentation convs excluded): total, trunk and each head."""
-  heads = {k: yolact.count_params(params[k]) for k in ('motion_head', 'semantic_head')
-           if k in params}
+  heads = {k: yolact.count_params(params[k]) for k in map(config_lib.head_params_key,
+                                                          config_lib.HEADS) if k in params}
   total = yolact.count_params(params)
   return {'total': total, 'trunk': total - sum(heads.values()), **heads,
           'aux': yolact.count_params(params, exclude_aux=False) - total}
@@ -81,13 +83,10 @@ def run_benchmark(cfg, height: int, width: int, batch: int, repeats: int) -> dic
   def network(variables, image, motion):
     return model.apply(variables, image, motion, train=False)
 
-  def detections(out):
-    return {head: postprocess.detect(out[head], out['prototypes'], anchors, cfg.eval,
-                                     class_agnostic=head == 'motion') for head in cfg.model.heads}
-
   forward = jax.jit(network).lower(variables, image, motion).compile()
   out = forward(variables, image, motion)
-  post = jax.jit(detections).lower(out).compile()
+  post = jax.jit(functools.partial(predict.detect_heads, anchors=anchors, eval_cfg=cfg.eval,
+                                   heads=tuple(cfg.model.heads))).lower(out).compile()
   inputs = (variables, image, motion)
   latency = {
       'network': time_calls(forward, inputs, repeats),
@@ -143,6 +142,7 @@ def format_report(spec: str, r: dict) -> str:
   return '\n'.join(lines)
 
 
+@errors.command
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument('--config', required=True, help='path/to/config.py[:arg]')
@@ -151,19 +151,15 @@ def main(argv=None) -> int:
   parser.add_argument('--batch', type=int, default=1)
   parser.add_argument('--repeats', type=int, default=10)
   parser.add_argument('--json', action='store_true', help='print one JSON object')
-  args, overrides = parser.parse_known_args(argv)
+  args, rest = parser.parse_known_args(argv)
   if args.batch < 1 or args.repeats < 1:
     parser.error('--batch and --repeats must be >= 1')
-  for item in overrides:
-    if not item.startswith('--config.'):
-      parser.error(f'unknown argument {item!r} (config overrides are --config.a.b=value)')
   try:
-    cfg = config_lib.load_config(args.config)
-    for item in overrides:
-      config_lib.apply_override(cfg, item[2:])
-  except (FileNotFoundError, KeyError, ValueError) as e:
-    print(f'error: {e.args[0] if e.args else e}', file=sys.stderr)
-    return 2
+    overrides = config_lib.split_overrides(rest)
+  except ValueError as e:
+    parser.error(str(e))
+  cfg = config_lib.load_config(args.config)
+  config_lib.apply_overrides(cfg, overrides)
   height, width = args.size or (cfg.data.height, cfg.data.width)
   result = run_benchmark(cfg, height, width, args.batch, args.repeats)
   if args.json:

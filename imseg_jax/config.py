@@ -14,6 +14,14 @@ import os
 import ml_collections
 
 CATEGORIES = ('car', 'van', 'truck', 'pedestrian', 'cyclist')
+HEADS = ('motion', 'semantic')             # the model's heads; `model.heads` lists a subset
+
+
+def head_params_key(head: str) -> str:
+  """The top-level parameter entry of a head: 'motion' -> 'motion_head'."""
+  if head not in HEADS:
+    raise ValueError(f'unknown head {head!r}; valid: {HEADS}')
+  return f'{head}_head'
 
 
 def base_config() -> ml_collections.ConfigDict:
@@ -59,7 +67,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.model.motion_mode = 'rgb_of'           # 'rgb' (RGB-only) | 'rgb_rgb' (frame + paired frame) | 'rgb_of'
   c.model.shared_streams = False           # WS: both inputs through one backbone and FPN
   c.model.fusion = 'sum_fpn'               # 'sum_fpn' | 'concat_fpn' | 'sum_features' | 'concat_features'
-  c.model.heads = ('motion',)              # subset of ('motion', 'semantic'), in training order
+  c.model.heads = ('motion',)              # subset of HEADS, in training order
   c.model.fpn_channels = 256
   c.model.num_prototypes = 32
   c.model.protonet_channels = 256
@@ -198,3 +206,42 @@ def apply_override(cfg: ml_collections.ConfigDict, assignment: str) -> None:
     raise ValueError(f'config key {key!r}: {e}') from None
   with node.unlocked():
     node[parts[-1]] = value
+
+
+def validation_task(cfg) -> tuple[str, ml_collections.ConfigDict]:
+  """(head, dataset config) that validation, the best checkpoint and overlays use: the motion
+  head's task if the model has one, else its first head's."""
+  head = 'motion' if 'motion' in cfg.model.heads else cfg.model.heads[0]
+  return head, cfg.datasets[cfg.train.tasks[head].dataset]
+
+
+def best_metric_key(cfg) -> str:
+  """The validation metric that picks the best checkpoint: the validated head's mask AP50."""
+  return f'{validation_task(cfg)[0]}/mask_AP50'
+
+
+def split_overrides(args: list[str]) -> list[str]:
+  """`key=value` overrides from command-line arguments `--config.key=value` or `--config.key value`.
+
+  Raises ValueError naming the first argument that is not a config override.
+  """
+  overrides, i = [], 0
+  while i < len(args):
+    item = args[i]
+    if not item.startswith('--config.'):
+      raise ValueError(f'unrecognized argument {item!r} (config overrides are --config.a.b=value)')
+    if '=' in item:
+      overrides.append(item[2:])
+      i += 1
+    elif i + 1 < len(args):
+      overrides.append(f'{item[2:]}={args[i + 1]}')
+      i += 2
+    else:
+      raise ValueError(f'{item} needs a value')
+  return overrides
+
+
+def apply_overrides(cfg: ml_collections.ConfigDict, overrides: list[str]) -> None:
+  """Applies every `key=value` of `overrides` in order (`apply_override`)."""
+  for override in overrides:
+    apply_override(cfg, override)

@@ -20,6 +20,9 @@ counts, with or without ground truth or detections.
   instance scoring >= `eval.moving_score` with mask IoU >= 0.5) and how many moving ones it finds.
 - latency: milliseconds per frame of the jitted network + post-processing + masks at the
   evaluation batch size (compile excluded).
+
+Training calls `validation_metrics` (periodic and final validation) and `write_overlays` (sample
+pictures of the validation split) with the state it has in memory.
 """
 
 from __future__ import annotations
@@ -39,9 +42,18 @@ from faster_coco_eval import COCO
 from faster_coco_eval import COCOeval_faster
 from pycocotools import mask as mask_util
 
-from imseg_jax import infer
-from imseg_jax.data import format as format_lib
+from imseg_jax import checkpoints
+from imseg_jax import config as config_lib
+from imseg_jax import errors
+from imseg_jax import head_fusion
+from imseg_jax import predict as predict_lib
+from imseg_jax import viz
+from imseg_jax.data import datasets
+from imseg_jax.data import files
+from imseg_jax.data import flow as flow_lib
+from imseg_jax.data import format as fmt
 from imseg_jax.data import pipeline
+from imseg_jax.errors import DataError
 
 MOVING_CATEGORY = {'id': 1, 'name': 'moving'}
 BREAKDOWN_IOU = 0.5
@@ -115,7 +127,7 @@ def moving_ground_truth(anns: list[dict], gt_masks: np.ndarray) -> tuple[np.ndar
   """
   gt_masks = np.asarray(gt_masks, bool)
   crowd = np.array([bool(a.get('iscrowd', 0)) for a in anns], bool)
-  moving = np.array([format_lib.is_moving(a) for a in anns], bool)
+  moving = np.array([fmt.is_moving(a) for a in anns], bool)
   moving_union = gt_masks[moving & ~crowd].any(0)
   return moving_union, ~(gt_masks[crowd].any(0) & ~moving_union)
 
@@ -136,13 +148,13 @@ def _gt_annotation(ann: dict, category_id: int, h: int, w: int) -> dict:
   segmentation = ann['segmentation']
   area = ann.get('area')
   if area is None:
-    area = float(format_lib.decode_segmentation(segmentation, h, w).sum())
+    area = float(fmt.decode_segmentation(segmentation, h, w).sum())
   return {'id': ann['id'], 'image_id': ann['image_id'], 'category_id': int(category_id),
           'bbox': [float(v) for v in ann['bbox']], 'area': float(area),
           'iscrowd': int(ann.get('iscrowd', 0)), 'segmentation': segmentation}
 
 
-def coco_ground_truth(split: format_lib.Split, image_ids, category_ids=None) -> dict:
+def coco_ground_truth(split: fmt.Split, image_ids, category_ids=None) -> dict:
   """COCO GT of the images `image_ids`: the motion GT (moving objects as one category 'moving')
   if `category_ids` is None, else the semantic GT of those dataset categories."""
   images = {im['id']: im for im in split.images}
@@ -152,7 +164,7 @@ def coco_ground_truth(split: format_lib.Split, image_ids, category_ids=None) -> 
     gt_images.append({'id': im['id'], 'width': im['width'], 'height': im['height'],
                       'file_name': im['file_name']})
     for ann in split.anns_by_image[image_id]:
-      if category_ids is None and format_lib.is_moving(ann):
+      if category_ids is None and fmt.is_moving(ann):
         annotations.append(_gt_annotation(ann, MOVING_CATEGORY['id'], im['height'], im['width']))
       elif category_ids is not None and ann['category_id'] in category_ids:
         annotations.append(_gt_annotation(ann, ann['category_id'], im['height'], im['width']))
@@ -163,7 +175,7 @@ def coco_ground_truth(split: format_lib.Split, image_ids, category_ids=None) -> 
   return {'images': gt_images, 'annotations': annotations, 'categories': categories}
 
 
-def semantic_category_ids(cfg, split: format_lib.Split) -> list[int | None]:
+def semantic_category_ids(cfg, split: fmt.Split) -> list[int | None]:
   """Dataset category id of each semantic label 1..C (matched by name; None if absent)."""
   by_name = {c['name']: c['id'] for c in split.categories}
   return [by_name.get(name) for name in cfg.data.categories]
@@ -175,7 +187,7 @@ def semantic_category_ids(cfg, split: format_lib.Split) -> list[int | None]:
 class _Accumulator:
   """Host-side per-frame bookkeeping: COCO results, pixel confusion, moving/static counts."""
 
-  def __init__(self, cfg, split: format_lib.Split):
+  def __init__(self, cfg, split: fmt.Split):
     self.split = split
     self.heads = tuple(cfg.model.heads)
     self.moving_score = float(cfg.eval.moving_score)
@@ -192,19 +204,19 @@ class _Accumulator:
     image_id, h, w = image['id'], image['height'], image['width']
     self.image_ids.append(image_id)
     anns = self.split.anns_by_image[image_id]
-    gt_masks = format_lib.annotation_masks(anns, h, w)            # [N, H, W]
-    moving_gt = np.array([format_lib.is_moving(a) for a in anns], bool)
+    gt_masks = fmt.annotation_masks(anns, h, w)            # [N, H, W]
+    moving_gt = np.array([fmt.is_moving(a) for a in anns], bool)
     if 'semantic' in self.heads:
       ids = self.semantic_ids
       sem = dets['semantic']
       known = np.array([ids[c - 1] is not None for c in sem['classes']], bool)
       sem = {k: v[known] for k, v in sem.items()}
-      self.results['semantic'] += infer.coco_results(sem, image_id, ids)
+      self.results['semantic'] += predict_lib.coco_results(sem, image_id, ids)
     if 'motion' not in self.heads:
       return
     motion = dets['motion']
-    rles = infer.encode_masks(motion['masks'])
-    self.results['motion'] += infer.coco_results(motion, image_id, [MOVING_CATEGORY['id']], rles)
+    rles = predict_lib.encode_masks(motion['masks'])
+    self.results['motion'] += predict_lib.coco_results(motion, image_id, [MOVING_CATEGORY['id']], rles)
     fired = motion['scores'] >= self.moving_score
     gt_union, counted = moving_ground_truth(anns, gt_masks)
     pred_union = motion['masks'][fired].any(0) if fired.any() else np.zeros((h, w), bool)
@@ -213,7 +225,7 @@ class _Accumulator:
       return
     fired_rles = [r for r, f in zip(rles, fired) if f]
     if fired_rles:
-      gt_rles = infer.encode_masks(gt_masks)
+      gt_rles = predict_lib.encode_masks(gt_masks)
       best = mask_util.iou(fired_rles, gt_rles, [0] * len(gt_rles)).max(0)  # [N] per GT
     else:
       best = np.zeros(len(anns))
@@ -272,10 +284,10 @@ def evaluate_model(model, variables, cfg, root: str, split: str, *, max_images: 
 
   `max_images` > 0 evaluates only the first that many frames (the metrics then cover those).
   """
-  data = pipeline.load_split(root, split)
+  data = datasets.load_split(root, split)
   total = len(data.images) if max_images <= 0 else min(max_images, len(data.images))
   images = {im['id']: im for im in data.images}
-  predict = infer.make_predict_fn(model, cfg)
+  predict = predict_lib.make_predict_fn(model, cfg)
   loader = pipeline.make_loader(root, split, cfg.data, cfg.model.motion_mode,
                                 int(cfg.eval.batch_size), train=False, seed=0)
   acc = _Accumulator(cfg, data)
@@ -299,7 +311,7 @@ def evaluate_model(model, variables, cfg, root: str, split: str, *, max_images: 
           continue
         im = images[int(image_id)]
         hw = (im['height'], im['width'])
-        acc.add(im, {head: infer.to_original(out[head], b, hw) for head in cfg.model.heads})
+        acc.add(im, {head: predict_lib.to_original(out[head], b, hw) for head in cfg.model.heads})
         bar.update(1)
   results = acc.metrics()
   ms = seconds / max(timed_frames, 1) * 1000.0
@@ -328,6 +340,47 @@ def flatten_metrics(results: dict) -> dict:
       flat[f'pixel/{key}'] = results['pixel'][key]
   flat['latency/ms_per_frame'] = results['latency']['ms_per_frame']
   return flat
+
+
+# ----------------------------------------------------------------------------- during training
+
+
+def validation_metrics(model, variables, cfg, progress: bool) -> dict:
+  """The flat metrics (`flatten_metrics`) of the validated task's validation split (its first
+  `train.eval_max_images` frames; all if 0): what training logs and picks checkpoints by."""
+  _, ds = config_lib.validation_task(cfg)
+  results = evaluate_model(model, variables, cfg, ds.root, ds.val_split,
+                           max_images=cfg.train.eval_max_images, progress=progress)
+  return flatten_metrics(results)
+
+
+def write_overlays(model, variables, cfg, out_dir: str, progress: bool) -> list:
+  """Draws the first `train.num_overlays` frames of the validated task's validation split:
+  prediction overlay | ground-truth moving mask | flow (RGB+OF models). Returns the PNG paths."""
+  _, ds = config_lib.validation_task(cfg)
+  mode = cfg.model.motion_mode
+  source = pipeline.open_source(ds.root, ds.val_split, cfg.data.categories, mode == 'rgb_of',
+                                cfg.data.flow_source)
+  predictor = predict_lib.Predictor(cfg, model, variables)
+  os.makedirs(out_dir, exist_ok=True)
+  paths = []
+  for i in tqdm.tqdm(range(min(int(cfg.train.num_overlays), len(source))), desc='overlays',
+                     disable=not progress):
+    raw = source[i]
+    motion = {'rgb_of': raw.get('flow'), 'rgb_rgb': raw['pair']}.get(mode)
+    dets = predictor(raw['image'], motion, min_score=cfg.eval.moving_score)
+    fused = (head_fusion.fuse(dets['semantic'], dets['motion'])
+             if 'semantic' in dets and 'motion' in dets else None)
+    moving = raw['masks'][(raw['moving'] == 1) & ~raw['crowd']].any(axis=0)
+    panels = [viz.overlay(raw['image'], dets, predictor.class_names, fused),
+              np.where(moving[..., None], np.array([255, 64, 64], np.uint8),
+                       (raw['image'] * 0.4).astype(np.uint8))]
+    if 'flow' in raw:
+      panels.append(flow_lib.flow_to_color(raw['flow']))
+    path = os.path.join(out_dir, f'{int(raw["image_id"]):06d}.png')
+    files.write_image(path, np.concatenate(panels, axis=1))
+    paths.append(path)
+  return paths
 
 
 # ----------------------------------------------------------------------------- tables and CLI
@@ -380,13 +433,6 @@ def format_tables(results: dict) -> str:
   return '\n\n'.join(parts)
 
 
-def default_data(cfg) -> tuple[str, str]:
-  """The motion task's dataset root and validation split from a workdir's config."""
-  head = 'motion' if 'motion' in cfg.model.heads else cfg.model.heads[0]
-  ds = cfg.datasets[cfg.train.tasks[head].dataset]
-  return ds.root, ds.val_split
-
-
 def parse_args(argv):
   parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
   parser.add_argument('--workdir', required=True,
@@ -401,21 +447,17 @@ def parse_args(argv):
   return parser.parse_args(argv)
 
 
+@errors.command
 def main(argv=None) -> int:
-  from imseg_jax import trainer
   args = parse_args(sys.argv[1:] if argv is None else argv)
-  try:
-    cfg, model, variables = trainer.load_for_inference(args.workdir, args.checkpoint)
-    root, split = default_data(cfg)
-    root = args.data or root
-    split = args.split or split
-    if not root or not os.path.isdir(root):
-      raise format_lib.DataError(f'dataset root {root!r} is not a directory (pass --data ROOT)')
-    results = evaluate_model(model, variables, cfg, root, split, max_images=args.max_images,
-                             progress=not args.no_progress)
-  except (FileNotFoundError, ValueError, format_lib.DataError) as e:
-    print(f'error: {e}', file=sys.stderr)
-    return 2
+  cfg, model, variables = checkpoints.load_for_inference(args.workdir, args.checkpoint)
+  _, ds = config_lib.validation_task(cfg)
+  root = args.data or ds.root
+  split = args.split or ds.val_split
+  if not root or not os.path.isdir(root):
+    raise DataError(f'dataset root {root!r} is not a directory (pass --data ROOT)')
+  results = evaluate_model(model, variables, cfg, root, split, max_images=args.max_images,
+                           progress=not args.no_progress)
   results['checkpoint'] = {'workdir': args.workdir,
                            'step': 'latest' if args.checkpoint is None else args.checkpoint}
   out = args.out or os.path.join(args.workdir, f'eval_{split}.json')

@@ -10,231 +10,34 @@ or a video file. OUTPUT is a directory of overlay PNGs, or a video if it ends in
 (or OUTPUT.json beside a video) in COCO results format with RLE masks. With `--prototypes` the
 output is one PNG: the paper's prototype figure for detection `--instance` of the motion head.
 
-The predict function (network, post-processing and masks, jitted once for a batch shape) and the
-mapping back to a frame's original size live here; `evaluate.py` and the notebooks use them.
+The model runs through `predict.Predictor` (the same predict function as evaluation); this module
+reads the inputs, computes flow, draws and writes the outputs.
 """
 
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import os
 import sys
 
 import cv2
-import jax
-import ml_collections
 import numpy as np
+import tqdm
 
-from imseg_jax import anchors as anchors_lib
-from imseg_jax import fusion
-from imseg_jax import masks as masks_lib
-from imseg_jax import postprocess
+from imseg_jax import checkpoints
+from imseg_jax import errors
+from imseg_jax import head_fusion
 from imseg_jax import viz
-from imseg_jax.data import augment
+from imseg_jax.data import files
 from imseg_jax.data import flow as flow_lib
-from imseg_jax.data import format as format_lib
-from imseg_jax.data import pipeline
+from imseg_jax.errors import UserError
+from imseg_jax.predict import Predictor
+from imseg_jax.predict import fused_results
 
 VIDEO_EXTENSIONS = ('.mp4', '.avi', '.mov', '.mkv', '.webm', '.m4v')
 IMAGE_EXTENSIONS = ('.png', '.jpg', '.jpeg', '.bmp')
 FLOW_CHOICES = ('dis-medium', 'dis-fast', 'dis-ultrafast', 'farneback', 'file')
-
-
-class UserError(ValueError):
-  """Bad input (files, frames, options): the command reports it as one message, exit code 2."""
-
-
-# ----------------------------------------------------------------------------- prediction
-
-
-def make_predict_fn(model, cfg):
-  """Jitted `(variables, image [B, H, W, 3], motion [B, H, W, c] | None) -> outputs`.
-
-  Outputs: `prototypes` [B, Hp, Wp, K] and, per head in `cfg.model.heads`, the detections of
-  `postprocess.detect` (`boxes` [B, D, 4] normalised corner, `scores`, `classes`, `coeffs`,
-  `valid`) with `masks` bool [B, D, H, W]: its soft masks resized to the input resolution and
-  thresholded at `eval.mask_threshold`. Shapes are fixed, so it compiles once per batch size;
-  the function is cached per (model, input size, model and eval config), so periodic validation
-  and repeated predictors reuse its compilation.
-  """
-  key = json.dumps({'height': int(cfg.data.height), 'width': int(cfg.data.width),
-                    'model': cfg.model.to_dict(), 'eval': cfg.eval.to_dict()}, sort_keys=True,
-                   default=list)
-  return _cached_predict_fn(model, key)
-
-
-@functools.lru_cache(maxsize=8)
-def _cached_predict_fn(model, key: str):
-  cfg = ml_collections.ConfigDict(json.loads(key))
-  height, width = cfg.height, cfg.width
-  anchors = anchors_lib.make_anchors(cfg.model, height, width)
-  heads = tuple(cfg.model.heads)
-  eval_cfg = cfg.eval
-  one_image_masks = functools.partial(masks_lib.image_masks, out_hw=(height, width),
-                                      threshold=float(cfg.eval.mask_threshold))
-
-  def predict(variables, image, motion):
-    out = model.apply(variables, image, motion, train=False)
-    result = {'prototypes': out['prototypes']}
-    for head in heads:
-      dets = postprocess.detect(out[head], out['prototypes'], anchors, eval_cfg,
-                                class_agnostic=head == 'motion')
-      dets['masks'] = jax.vmap(one_image_masks)(dets['masks'])
-      result[head] = dets
-    return result
-
-  return jax.jit(predict)
-
-
-def to_original(head_dets: dict, index: int, original_hw: tuple[int, int],
-                min_score: float = 0.0) -> dict:
-  """One image's valid detections of one head mapped to its original size (NumPy).
-
-  `head_dets` is a head's entry of the predict function's outputs (batch arrays, already on the
-  host); returns `boxes` [D, 4] corner pixels, `scores` [D], `classes` [D], `coeffs` [D, K] and
-  `masks` bool [D, H, W], sorted by score.
-  """
-  h, w = original_hw
-  scores = np.asarray(head_dets['scores'][index])
-  keep = np.flatnonzero(np.asarray(head_dets['valid'][index]) & (scores >= min_score))
-  keep = keep[np.argsort(-scores[keep], kind='stable')]
-  boxes = np.asarray(head_dets['boxes'][index])[keep] * np.array([w, h, w, h], np.float32)
-  boxes = np.clip(boxes, 0, np.array([w, h, w, h], np.float32))
-  masks = np.asarray(head_dets['masks'][index], bool)[keep]          # [D, H_in, W_in]
-  if masks.shape[1:] != (h, w):
-    masks = augment.resize_binary_masks(masks, (h, w)).view(bool)
-  return {
-      'boxes': boxes.astype(np.float32),
-      'scores': scores[keep].astype(np.float32),
-      'classes': np.asarray(head_dets['classes'][index])[keep].astype(np.int32),
-      'coeffs': np.asarray(head_dets['coeffs'][index])[keep].astype(np.float32),
-      'masks': masks,
-  }
-
-
-class Predictor:
-  """Runs a model on single frames of any size: `predictor(frame_rgb, motion_input)`.
-
-  `motion_input` is the flow [H, W, 2] in the frame's pixels for RGB+OF models, the paired frame
-  (RGB uint8 [H, W, 3]) for RGB+RGB models and ignored for RGB-only ones. Frames are resized to
-  the model's input size and the detections mapped back to the frame's size.
-  """
-
-  def __init__(self, cfg, model, variables):
-    self.cfg = cfg
-    self.model = model
-    self.variables = variables
-    self.heads = tuple(cfg.model.heads)
-    self.input_hw = (int(cfg.data.height), int(cfg.data.width))
-    self.motion_mode = cfg.model.motion_mode
-    self.class_names = tuple(cfg.data.categories)
-    self.predict_fn = make_predict_fn(model, cfg)
-
-  def prepare(self, frame_rgb: np.ndarray, motion_input=None):
-    """Model inputs of one frame, resized as the evaluation pipeline resizes them.
-
-    Returns image [1, H, W, 3] and motion [1, H, W, c] (None for RGB-only models).
-    """
-    frame_rgb = _check_rgb(frame_rgb, 'frame')
-    raw = {'image': frame_rgb, 'boxes': np.zeros((0, 4), np.float32),
-           'masks': np.zeros((0,) + frame_rgb.shape[:2], np.uint8)}
-    if self.motion_mode == 'rgb_of':
-      flow = None if motion_input is None else np.asarray(motion_input, np.float32)
-      if flow is None or flow.shape != frame_rgb.shape[:2] + (2,):
-        got = 'nothing' if flow is None else f'shape {flow.shape}'
-        raise UserError(f'this RGB+OF model needs a flow field of the frame\'s size '
-                        f'{frame_rgb.shape[:2] + (2,)} as motion input, got {got}')
-      raw['flow'] = flow
-    elif self.motion_mode == 'rgb_rgb':
-      if motion_input is None:
-        raise UserError('this RGB+RGB model needs the paired (previous) frame as motion input')
-      raw['pair'] = _check_rgb(motion_input, 'paired frame')
-      if raw['pair'].shape != frame_rgb.shape:
-        raise UserError(f'paired frame {raw["pair"].shape} and frame {frame_rgb.shape} differ')
-    s = augment.resize_sample(raw, self.input_hw)
-    image = pipeline.normalize_image(s['image'])[None]
-    if self.motion_mode == 'rgb_of':
-      return image, (s['flow'] / np.float32(self.cfg.data.flow_scale))[None].astype(np.float32)
-    if self.motion_mode == 'rgb_rgb':
-      return image, pipeline.normalize_image(s['pair'])[None]
-    return image, None
-
-  def __call__(self, frame_rgb: np.ndarray, motion_input=None, min_score: float = 0.0) -> dict:
-    """Detections per head (see `to_original`) and the frame's `prototypes` [Hp, Wp, K]."""
-    image, motion = self.prepare(frame_rgb, motion_input)
-    out = jax.device_get(self.predict_fn(self.variables, image, motion))
-    original_hw = np.shape(frame_rgb)[:2]
-    dets = {head: to_original(out[head], 0, original_hw, min_score) for head in self.heads}
-    dets['prototypes'] = np.asarray(out['prototypes'][0])
-    return dets
-
-
-def _check_rgb(array, what: str) -> np.ndarray:
-  array = np.asarray(array)
-  if array.dtype != np.uint8 or array.ndim != 3 or array.shape[2] != 3:
-    raise UserError(f'{what} must be RGB uint8 [H, W, 3], got {array.dtype} {array.shape}')
-  return array
-
-
-# ----------------------------------------------------------------------------- COCO results
-
-
-def encode_masks(masks: np.ndarray) -> list[dict]:
-  """COCO compressed RLEs (counts as str) of binary masks [D, H, W]."""
-  return [format_lib.mask_to_rle(mask) for mask in masks]
-
-
-def coco_results(dets: dict, image_id: int, category_ids, rles: list[dict] | None = None
-                 ) -> list[dict]:
-  """One head's detections of one image as COCO results (bbox from the predicted box, RLE mask).
-
-  `category_ids[label - 1]` is the category id of label `label`.
-  """
-  rles = encode_masks(dets['masks']) if rles is None else rles
-  results = []
-  for box, score, label, rle in zip(dets['boxes'], dets['scores'], dets['classes'], rles):
-    x1, y1, x2, y2 = (float(v) for v in box)
-    results.append({'image_id': int(image_id), 'category_id': int(category_ids[label - 1]),
-                    'bbox': [x1, y1, x2 - x1, y2 - y1], 'score': float(score),
-                    'segmentation': rle})
-  return results
-
-
-def fused_results(dets: dict, image_id: int, class_names, fused: dict | None, first_id: int
-                  ) -> dict:
-  """COCO results of both heads of one frame with ids and the fusion's cross-references.
-
-  Semantic entries get `label` ("car (moving)"), `moving`, `motion_iou` and `motion_id`; motion
-  entries get `label` ("moving" or "unknown (moving)"), `unknown` and `semantic_id` (-1: none).
-  """
-  out = {}
-  next_id = first_id
-  for head in ('motion', 'semantic'):
-    if head in dets:
-      category_ids = [1] if head == 'motion' else range(1, len(class_names) + 1)
-      out[head] = coco_results(dets[head], image_id, category_ids)
-      for r in out[head]:
-        r['id'] = next_id
-        next_id += 1
-  for i, r in enumerate(out.get('semantic', [])):
-    r['label'] = class_names[r['category_id'] - 1]
-    if fused is not None:
-      j = int(fused['semantic_motion_index'][i])
-      r['moving'] = bool(fused['semantic_moving'][i])
-      r['motion_iou'] = float(fused['semantic_motion_iou'][i])
-      r['motion_id'] = out['motion'][j]['id'] if r['moving'] else -1
-      r['label'] += ' (moving)' if r['moving'] else ' (static)'
-  for j, r in enumerate(out.get('motion', [])):
-    r['label'] = 'moving'
-    if fused is not None:
-      i = int(fused['motion_semantic_index'][j])
-      r['unknown'] = bool(fused['motion_unknown'][j])
-      r['semantic_id'] = out['semantic'][i]['id'] if i >= 0 else -1
-      r['label'] = 'unknown (moving)' if r['unknown'] else class_names[
-          out['semantic'][i]['category_id'] - 1] + ' (moving)'
-  return out
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -251,8 +54,8 @@ def _stem(path: str) -> str:
 def _image_frames(items: list[tuple[str, str | None, bool]]):
   """Yields (name, frame, pair, pair_is_next) for (frame file, pair file, pair is next) items."""
   for frame_file, pair_file, is_next in items:
-    pair = format_lib.read_image(pair_file) if pair_file else None
-    yield _stem(frame_file), format_lib.read_image(frame_file), pair, is_next
+    pair = files.read_image(pair_file) if pair_file else None
+    yield _stem(frame_file), files.read_image(frame_file), pair, is_next
 
 
 def _video_frames(path: str):
@@ -359,7 +162,7 @@ class OverlayWriter:
   def write(self, name: str, rgb: np.ndarray) -> None:
     bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
     if not self.is_video:
-      format_lib.write_image(os.path.join(self.output, f'{name}.png'), rgb)
+      files.write_image(os.path.join(self.output, f'{name}.png'), rgb)
     else:
       if self.video is None:
         parent = os.path.dirname(os.path.abspath(self.output))
@@ -399,9 +202,8 @@ def run(predictor: Predictor, inputs: list[str], output: str, *, flow: str = 'di
   """Runs `predictor` over INPUT, writes the overlays and the detections JSON; returns a summary.
 
   Detections scoring below `score` are dropped; with both heads the frame's instances are fused
-  (`fusion.fuse` at `fuse_iou`). `show_flow` puts the colour-coded flow beside each overlay.
+  (`head_fusion.fuse` at `fuse_iou`). `show_flow` puts the colour-coded flow beside each overlay.
   """
-  import tqdm
   frames, count, fps = open_input(inputs)
   writer = OverlayWriter(output, fps)
   names = predictor.class_names
@@ -415,7 +217,7 @@ def run(predictor: Predictor, inputs: list[str], output: str, *, flow: str = 'di
         tqdm.tqdm(frames, total=count, desc='infer', disable=not progress, dynamic_ncols=True)):
       motion, used_flow = _motion_input(predictor, frame, pair, is_next, name, flow, flow_dir)
       dets = predictor(frame, motion, min_score=score)
-      fused = (fusion.fuse(dets['semantic'], dets['motion'], fuse_iou)
+      fused = (head_fusion.fuse(dets['semantic'], dets['motion'], fuse_iou)
                if 'semantic' in dets and 'motion' in dets else None)
       picture = viz.overlay(frame, dets, names, fused)
       if show_flow:
@@ -457,13 +259,13 @@ def prototypes(predictor: Predictor, inputs: list[str], output: str, *, instance
   mask = dets['motion']['masks'][instance]
   semantic_coeffs = None
   if 'semantic' in dets and len(dets['semantic']['scores']):
-    iou = fusion.mask_iou(mask[None], dets['semantic']['masks'])[0]
+    iou = head_fusion.mask_iou(mask[None], dets['semantic']['masks'])[0]
     if iou.max() > 0:
       semantic_coeffs = dets['semantic']['coeffs'][int(iou.argmax())]
   picture = viz.prototype_figure(
       frame, dets['prototypes'], dets['motion']['coeffs'][instance], semantic_coeffs, mask,
       dets['motion']['boxes'][instance], f'moving {dets["motion"]["scores"][instance]:.2f}')
-  format_lib.write_image(output, picture)
+  files.write_image(output, picture)
   return output
 
 
@@ -494,23 +296,19 @@ def parse_args(argv):
   return parser.parse_args(argv)
 
 
+@errors.command
 def main(argv=None) -> int:
-  from imseg_jax import trainer
   args = parse_args(sys.argv[1:] if argv is None else argv)
-  try:
-    cfg, model, variables = trainer.load_for_inference(args.workdir, args.checkpoint)
-    predictor = Predictor(cfg, model, variables)
-    if args.prototypes:
-      path = prototypes(predictor, args.input, args.output, instance=args.instance,
-                        flow=args.flow, flow_dir=args.flow_dir, score=args.score)
-      print(f'wrote {path}')
-      return 0
-    summary = run(predictor, args.input, args.output, flow=args.flow, flow_dir=args.flow_dir,
-                  score=args.score, show_flow=args.show_flow, fuse_iou=args.fuse_iou,
-                  progress=not args.no_progress)
-  except (UserError, FileNotFoundError, ValueError, format_lib.DataError) as e:
-    print(f'error: {e}', file=sys.stderr)
-    return 2
+  cfg, model, variables = checkpoints.load_for_inference(args.workdir, args.checkpoint)
+  predictor = Predictor(cfg, model, variables)
+  if args.prototypes:
+    path = prototypes(predictor, args.input, args.output, instance=args.instance,
+                      flow=args.flow, flow_dir=args.flow_dir, score=args.score)
+    print(f'wrote {path}')
+    return 0
+  summary = run(predictor, args.input, args.output, flow=args.flow, flow_dir=args.flow_dir,
+                score=args.score, show_flow=args.show_flow, fuse_iou=args.fuse_iou,
+                progress=not args.no_progress)
   print(f"wrote {summary['frames']} frames to {summary['output']} and {summary['json']} "
         f"({summary['motion_detections']} motion, {summary['semantic_detections']} semantic "
         'detections)')

@@ -8,7 +8,7 @@ Trains one short run per ablation of the paper (`RUNS`): RGB-only vs RGB+RGB(t-1
 EfficientNet-B0, ResNet50) at small widths, false-positive suppression on and off, and the
 single-task (motion only, semantic only) vs multi-task models, each in `DIR/<run>` with
 `trainer.train_and_evaluate` from the base config `configs/synthetic/default.py` (`--tiny`:
-`configs/synthetic/tiny.py`, for smoke tests). Then it writes `DIR/results.md` (one table per
+`configs/synthetic/tiny.py`, for smoke tests; both from `imseg_jax.presets`). Then it writes `DIR/results.md` (one table per
 ablation: mask/box AP, AP50, AP75 and moving IoU of the motion head, semantic AP, parameters,
 latency) and two plots drawn with OpenCV, `DIR/ap_vs_latency.png` and `DIR/training_curves.png`
 (each run's training losses from its `metrics.jsonl`).
@@ -28,25 +28,28 @@ import argparse
 import dataclasses
 import functools
 import json
-import math
 import os
 import sys
 import time
 
-import cv2
 import jax
 import numpy as np
 import tqdm
 
+from imseg_jax import charts
+from imseg_jax import checkpoints
 from imseg_jax import config as config_lib
-from imseg_jax import train as train_cli
+from imseg_jax import errors
+from imseg_jax import presets
 from imseg_jax import trainer
-from imseg_jax.data import format as format_lib
+from imseg_jax.data import datasets
+from imseg_jax.data import files
 from imseg_jax.models import yolact
+from imseg_jax.train_state import init_state
+from imseg_jax.train_state import make_setup
 
-CONFIG_DIR = os.path.dirname(train_cli.DEFAULT_CONFIG)
-BASE_CONFIGS = {False: os.path.join(CONFIG_DIR, 'default.py'),
-                True: os.path.join(CONFIG_DIR, 'tiny.py')}
+BASE_CONFIGS = {False: ('configs/synthetic/default.py', presets.synthetic_default),
+                True: ('configs/synthetic/tiny.py', presets.synthetic_tiny)}
 TINY_STEPS = 4                    # tiny.py's own num_steps: its schedule stays as it is
 MIN_STEPS = 20                    # fewer steps than this teach nothing; the budget is overrun
 PLAN_FILE = 'plan.json'
@@ -114,7 +117,7 @@ def run_config(name: str, steps: int, tiny: bool = False):
   if name not in RUNS:
     raise ValueError(f'unknown run {name!r}; valid: {", ".join(RUNS)}')
   run = RUNS[name]
-  cfg = config_lib.load_config(BASE_CONFIGS[tiny])
+  cfg = BASE_CONFIGS[tiny][1]()
   for override in run.overrides:
     config_lib.apply_override(cfg, override)
   cfg.model.width_multiplier = float(cfg.model.width_multiplier) * run.width_factor
@@ -143,11 +146,11 @@ def measure_step_seconds(cfg, repeats: int = 3, progress: bool = True) -> tuple[
   Runs one task cycle to compile every task's step, then times `repeats` steps (at least one
   cycle) with their data loading, as the training loop runs them.
   """
-  cfg = trainer.resolve_datasets(cfg, progress)
-  setup = trainer.make_setup(cfg)
+  cfg = datasets.resolve_datasets(cfg, progress)
+  setup = make_setup(cfg)
   runner = trainer.Runner(setup)
   iterators = trainer.make_train_iterators(cfg)
-  state = runner.replicate(trainer.init_state(setup, jax.random.key(cfg.seed)))
+  state = runner.replicate(init_state(setup, jax.random.key(cfg.seed)))
   cycle = len(runner.cycle)
 
   def run_steps(start: int, count: int) -> float:
@@ -207,7 +210,7 @@ def _check_resumable(workdir: str, cfg) -> None:
   """Refuses to continue an unfinished run that was started with another number of steps."""
   if not os.path.isfile(os.path.join(workdir, 'config.json')):
     return
-  before = int(trainer.read_config(workdir).train.num_steps)
+  before = int(checkpoints.read_config(workdir).train.num_steps)
   if before != int(cfg.train.num_steps):
     raise ValueError(f'{workdir} holds an unfinished run of {before} steps, this one has '
                      f'{cfg.train.num_steps}: rerun with --steps {before} or delete {workdir}')
@@ -233,7 +236,7 @@ def run_ablations(out_dir: str, runs, steps: int, *, tiny: bool = False,
     print(f'{name}: {RUNS[name].label}, {steps} steps in {workdir}')
     try:
       trainer.train_and_evaluate(cfg, workdir, progress=progress)
-    except trainer.TrainingError as e:
+    except errors.TrainingError as e:
       failures[name] = str(e)
       print(f'{name}: failed: {e}')
   rows = [collect_row(out_dir, name) for name in runs if is_finished(os.path.join(out_dir, name))]
@@ -252,7 +255,7 @@ def _read_jsonl(path: str) -> list[dict]:
 def collect_row(out_dir: str, name: str) -> dict:
   """One finished run's table row: its model, parameters, latency and metrics."""
   workdir = os.path.join(out_dir, name)
-  cfg = trainer.read_config(workdir)
+  cfg = checkpoints.read_config(workdir)
   with open(os.path.join(workdir, 'final_metrics.json')) as f:
     metrics = json.load(f)
   m = cfg.model
@@ -306,7 +309,7 @@ def markdown_table(rows: list[dict]) -> str:
 def write_report(out_dir: str, rows: list[dict], tiny: bool, failures: dict | None = None) -> str:
   """Writes results.md (one table per ablation group) and the two plots; returns its path."""
   by_name = {r['name']: r for r in rows}
-  base = '/'.join(['configs', os.path.basename(CONFIG_DIR), os.path.basename(BASE_CONFIGS[tiny])])
+  base = BASE_CONFIGS[tiny][0]
   batches = sorted({r['eval_batch'] for r in rows})
   device = jax.devices()[0]
   parts = [
@@ -331,116 +334,19 @@ def write_report(out_dir: str, rows: list[dict], tiny: bool, failures: dict | No
   path = os.path.join(out_dir, RESULTS_FILE)
   with open(path, 'w') as f:
     f.write('\n\n'.join(parts) + '\n')
-  format_lib.write_image(os.path.join(out_dir, 'ap_vs_latency.png'), ap_latency_chart(rows))
-  format_lib.write_image(os.path.join(out_dir, 'training_curves.png'), loss_chart(rows))
+  files.write_image(os.path.join(out_dir, 'ap_vs_latency.png'), ap_latency_chart(rows))
+  files.write_image(os.path.join(out_dir, 'training_curves.png'), loss_chart(rows))
   return path
 
 
-# ----------------------------------------------------------------------------- plots (OpenCV)
-
-# One colour per series: the ten of the report's runs and the multi-task run's second head.
-_PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
-            (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207),
-            (0, 0, 128), (128, 128, 0))
-_FONT = cv2.FONT_HERSHEY_SIMPLEX
-_INK = (30, 30, 30)
-_GRID = (225, 225, 225)
-
-
-def _ticks(lo: float, hi: float, count: int = 5) -> np.ndarray:
-  """About `count` round tick values covering [lo, hi]."""
-  raw = (hi - lo) / max(count - 1, 1)
-  magnitude = 10 ** math.floor(math.log10(raw))
-  step = min((m * magnitude for m in (1, 2, 2.5, 5, 10) if m * magnitude >= raw))
-  return np.arange(math.floor(lo / step) * step, hi + step * 0.5, step)
-
-
-def _log_ticks(lo: float, hi: float) -> np.ndarray:
-  """log10 of the round values 1, 2, 5 x 10^k within [10^lo, 10^hi] (of 1..9 x 10^k when those
-  are fewer than three, evenly spaced log values when still fewer than two)."""
-  for mantissas in ((1, 2, 5), range(1, 10)):
-    values = [math.log10(m) + k for k in range(math.floor(lo), math.ceil(hi) + 1)
-              for m in mantissas]
-    ticks = [v for v in values if lo - 1e-9 <= v <= hi + 1e-9]
-    if len(ticks) >= 3:
-      return np.array(ticks)
-  return np.array(ticks) if len(ticks) >= 2 else _ticks(lo, hi)
-
-
-def _limits(values: list[float]) -> tuple[float, float]:
-  """Axis limits around `values` with a margin; an axis of non-negative values starts at 0."""
-  lo, hi = (min(values), max(values)) if values else (0.0, 1.0)
-  if hi - lo < 1e-9:
-    lo, hi = lo - 1.0, hi + 1.0
-  pad = 0.06 * (hi - lo)
-  return (0.0 if 0 <= lo < pad else lo - pad), hi + pad
-
-
-def draw_chart(series: list[tuple[str, list, list]], title: str, xlabel: str, ylabel: str, *,
-               scatter: bool = False, log_y: bool = False,
-               size: tuple[int, int] = (1000, 600)) -> np.ndarray:
-  """A line (or labelled scatter) chart of `series` [(label, xs, ys)] as RGB uint8 [H, W, 3].
-
-  With `log_y` the y axis is logarithmic (non-positive values are dropped).
-  """
-  width, height = size
-  left, right, top, bottom = 80, 230, 50, 60
-  image = np.full((height, width, 3), 255, np.uint8)
-  kept = []
-  for label, xs, ys in series:
-    pts = [(float(x), float(y)) for x, y in zip(xs, ys)
-           if math.isfinite(x) and math.isfinite(y) and (y > 0 or not log_y)]
-    kept.append((label, [(x, math.log10(y) if log_y else y) for x, y in pts]))
-  x_lo, x_hi = _limits([x for _, pts in kept for x, _ in pts])
-  y_lo, y_hi = _limits([y for _, pts in kept for _, y in pts])
-  plot_w, plot_h = width - left - right, height - top - bottom
-
-  def to_px(x, y):
-    return (int(round(left + (x - x_lo) / (x_hi - x_lo) * plot_w)),
-            int(round(top + (y_hi - y) / (y_hi - y_lo) * plot_h)))
-
-  for x in _ticks(x_lo, x_hi):
-    if x_lo <= x <= x_hi:
-      px, _ = to_px(x, y_lo)
-      cv2.line(image, (px, top), (px, top + plot_h), _GRID, 1)
-      cv2.putText(image, f'{x:.4g}', (px - 15, top + plot_h + 20), _FONT, 0.45, _INK, 1,
-                  cv2.LINE_AA)
-  for y in _log_ticks(y_lo, y_hi) if log_y else _ticks(y_lo, y_hi):
-    if y_lo <= y <= y_hi:
-      _, py = to_px(x_lo, y)
-      cv2.line(image, (left, py), (left + plot_w, py), _GRID, 1)
-      text = f'{10 ** y:.3g}' if log_y else f'{y:.4g}'
-      cv2.putText(image, text, (5, py + 5), _FONT, 0.45, _INK, 1, cv2.LINE_AA)
-  cv2.rectangle(image, (left, top), (left + plot_w, top + plot_h), _INK, 1)
-  cv2.putText(image, title, (left, 30), _FONT, 0.7, _INK, 2, cv2.LINE_AA)
-  cv2.putText(image, xlabel, (left + plot_w // 2 - 60, height - 15), _FONT, 0.55, _INK, 1,
-              cv2.LINE_AA)
-  cv2.putText(image, ylabel + (' (log scale)' if log_y else ''), (left + 5, top + 18), _FONT,
-              0.5, _INK, 1, cv2.LINE_AA)
-  if not any(pts for _, pts in kept):
-    cv2.putText(image, 'no data', (left + plot_w // 2 - 40, top + plot_h // 2), _FONT, 0.8,
-                _INK, 2, cv2.LINE_AA)
-  for i, (label, pts) in enumerate(kept):
-    color = _PALETTE[i % len(_PALETTE)]
-    pixels = [to_px(x, y) for x, y in pts]
-    if scatter:
-      for p in pixels:
-        cv2.circle(image, p, 6, color, -1, cv2.LINE_AA)
-        cv2.putText(image, label, (p[0] + 8, p[1] - 8), _FONT, 0.45, color, 1, cv2.LINE_AA)
-    elif pixels:
-      cv2.polylines(image, [np.array(pixels, np.int32)], False, color, 2, cv2.LINE_AA)
-    legend_y = top + 10 + 22 * i
-    cv2.rectangle(image, (width - right + 15, legend_y - 10), (width - right + 35, legend_y + 2),
-                  color, -1)
-    cv2.putText(image, label, (width - right + 42, legend_y), _FONT, 0.45, _INK, 1, cv2.LINE_AA)
-  return image
+# ----------------------------------------------------------------------------- plots
 
 
 def ap_latency_chart(rows: list[dict]) -> np.ndarray:
   """Motion mask AP against ms per frame, one labelled point per run with a motion head."""
   series = [(r['name'], [r['ms_per_frame']], [r['metrics']['motion/mask_AP']]) for r in rows
             if r['metrics'].get('motion/mask_AP', -1) >= 0]
-  return draw_chart(series, 'Motion mask AP vs latency', 'ms per frame', 'mask AP',
+  return charts.draw_chart(series, 'Motion mask AP vs latency', 'ms per frame', 'mask AP',
                     scatter=True)
 
 
@@ -448,7 +354,7 @@ def loss_chart(rows: list[dict]) -> np.ndarray:
   """Training loss against step, one line per run and head."""
   series = [(f'{r["name"]} {head}' if len(r['curves']) > 1 else r['name'], steps, losses)
             for r in rows for head, (steps, losses) in r['curves'].items()]
-  return draw_chart(series, 'Training loss', 'step', 'loss', log_y=True)
+  return charts.draw_chart(series, 'Training loss', 'step', 'loss', log_y=True)
 
 
 # ----------------------------------------------------------------------------- command line
@@ -489,14 +395,14 @@ def parse_args(argv):
   return args
 
 
+@errors.command
 def main(argv=None) -> int:
   args = parse_args(sys.argv[1:] if argv is None else argv)
   progress = not args.no_progress
   plan = _read_plan(args.out)
   if plan is not None and plan['tiny'] != args.tiny:
-    print(f'error: {args.out} holds a {"--tiny" if plan["tiny"] else "full"} reproduction; '
-          'use another --out', file=sys.stderr)
-    return 2
+    raise errors.UserError(f'{args.out} holds a {"--tiny" if plan["tiny"] else "full"} '
+                           'reproduction; use another --out')
   todo = [n for n in args.runs if not is_finished(os.path.join(args.out, n))]
   if args.steps is not None:
     plan = {'tiny': args.tiny, 'steps': args.steps}
@@ -515,12 +421,9 @@ def main(argv=None) -> int:
       json.dump(plan, f, indent=2, sort_keys=True)
   if args.plan_only:
     return 0
-  try:                                  # without a plan every run is finished: only the report
-    run_ablations(args.out, args.runs, plan['steps'] if plan else MIN_STEPS, tiny=args.tiny,
-                  progress=progress)
-  except ValueError as e:
-    print(f'error: {e}', file=sys.stderr)
-    return 2
+  # Without a plan every run is finished: only the report is written.
+  run_ablations(args.out, args.runs, plan['steps'] if plan else MIN_STEPS, tiny=args.tiny,
+                progress=progress)
   print(f'wrote {os.path.join(args.out, RESULTS_FILE)}')
   return 0
 

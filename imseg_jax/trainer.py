@@ -1,184 +1,50 @@
-"""Functional training: TrainState, the pure train step, task alternation, checkpoints, logging.
+"""Functional training: the pure train step, data parallelism, task alternation and the loop.
 
-The train step is one pure function `train_step(setup, state, batch, rng, task)`. The default runner jits
-it with the batch sharded over a `data` mesh axis of every device (all hosts), so XLA averages the
-gradients; `jax.pmap(functools.partial(train_step, ..., axis_name='data'), axis_name='data')` runs
-the same function per device, its loss normalisers and gradients reduced over the named axis.
+The train step is one pure function `train_step(setup, state, batch, rng, task)` of the state in
+`train_state.py`. The default runner jits it with the batch sharded over a `data` mesh axis of
+every device (all hosts), so XLA averages the gradients;
+`jax.pmap(functools.partial(train_step, ..., axis_name='data'), axis_name='data')` runs the same
+function per device, its loss normalisers and gradients reduced over the named axis.
 
 Multi-task training (the paper's alternation): `model.heads` lists the tasks in order; task `h`
 runs `train.tasks.<h>.steps` consecutive steps on its dataset, then the next task. A step updates
 the shared trunk and its own head only: the parameters are split into `trunk` and one part per
 head, each with its own optimiser state, and the other head's part is not touched at all.
+
+`train_and_evaluate` is the loop: it resolves the data sets (`data/datasets.py`), resumes from the
+workdir's checkpoints (`checkpoints.py`), logs to `metrics.jsonl` and TensorBoard, validates every
+`train.eval_every` steps and at the end (`evaluate.validation_metrics`) and draws overlays.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import json
 import os
 import signal
 import time
-from typing import Any, Callable
 
-import flax
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
 import optax
-import orbax.checkpoint as ocp
-from orbax.checkpoint import checkpoint_managers
+import tensorboardX
+import tqdm
 
-from imseg_jax import anchors as anchors_lib
+from imseg_jax import checkpoints
+from imseg_jax import config as config_lib
+from imseg_jax import evaluate
 from imseg_jax import losses
-from imseg_jax.models import pretrained
-from imseg_jax.models import yolact
+from imseg_jax.data import datasets
+from imseg_jax.data import pipeline
+from imseg_jax.errors import TrainingError
+from imseg_jax.train_state import Setup
+from imseg_jax.train_state import TrainState
+from imseg_jax.train_state import init_state
+from imseg_jax.train_state import make_setup
+from imseg_jax.train_state import merge_params
+from imseg_jax.train_state import variables
 
-HEAD_PARTS = {'motion': 'motion_head', 'semantic': 'semantic_head'}
-
-
-class TrainingError(RuntimeError):
-  """A run that cannot go on (too many non-finite losses, bad config)."""
-
-
-@flax.struct.dataclass
-class TrainState:
-  step: jax.Array               # int32 scalar
-  params: Any                   # {'trunk': ..., 'motion_head': ..., 'semantic_head': ...}
-  batch_stats: Any
-  opt_state: Any                # one optax state per part of `params`
-  rng: jax.Array                # base key; step keys are fold_in(rng, step)
-  nonfinite_streak: jax.Array   # consecutive skipped (non-finite) steps
-
-
-# ----------------------------------------------------------------------------- parameters
-
-
-def split_params(params) -> dict:
-  """Splits the model's parameter tree into the shared trunk and one part per head."""
-  parts = {'trunk': {k: v for k, v in params.items() if k not in HEAD_PARTS.values()}}
-  for part in HEAD_PARTS.values():
-    if part in params:
-      parts[part] = params[part]
-  return parts
-
-
-def merge_params(parts) -> dict:
-  """Inverse of `split_params`: the tree `model.apply` takes."""
-  merged = dict(parts['trunk'])
-  merged.update({k: v for k, v in parts.items() if k != 'trunk'})
-  return merged
-
-
-def trainable_labels(trunk_params, model_cfg) -> Any:
-  """'train' / 'frozen' label per trunk leaf.
-
-  Frozen: the first `model.freeze_stages` backbone stages, and with `model.frozen_bn` every
-  BatchNorm scale and bias too (as YOLACT freezes BatchNorm entirely: statistics and affine).
-  """
-  prefixes = yolact.frozen_stage_prefixes(model_cfg)
-
-  def label(path, _):
-    name = '/'.join(str(getattr(k, 'key', k)) for k in path)
-    frozen = any(name.startswith(p) for p in prefixes) or (model_cfg.frozen_bn and '/bn/' in name)
-    return 'frozen' if frozen else 'train'
-
-  return jax.tree_util.tree_map_with_path(label, trunk_params)
-
-
-# ----------------------------------------------------------------------------- optimiser
-
-
-def lr_schedule(train_cfg) -> Callable[[jax.Array], jax.Array]:
-  """Linear warm-up from `warmup_init` to `lr`, then /`1/lr_decay` at each of `lr_steps`."""
-  boundaries = {int(s): float(train_cfg.lr_decay) for s in train_cfg.lr_steps}
-  decay = optax.piecewise_constant_schedule(float(train_cfg.lr), boundaries)
-  warmup = int(train_cfg.warmup_steps)
-  if warmup <= 0:
-    return decay
-  ramp = optax.linear_schedule(float(train_cfg.warmup_init), float(train_cfg.lr), warmup)
-  return lambda step: jnp.where(step < warmup, ramp(step), decay(step))
-
-
-def part_optimizer(train_cfg) -> optax.GradientTransformation:
-  """The per-part update direction (scaled by -lr outside, so lr follows the global step)."""
-  name = train_cfg.optimizer
-  if name == 'sgd':
-    # torch.optim.SGD semantics: buf = momentum * buf + (g + wd * p); p -= lr * buf.
-    return optax.chain(optax.add_decayed_weights(train_cfg.weight_decay),
-                       optax.trace(decay=train_cfg.momentum))
-  if name == 'adamw':
-    return optax.chain(optax.scale_by_adam(), optax.add_decayed_weights(train_cfg.weight_decay))
-  raise ValueError(f"train.optimizer must be 'sgd' or 'adamw', got {name!r}")
-
-
-def _part_transforms(cfg, parts):
-  """One optax transform per part; frozen trunk leaves get zero updates and no state."""
-  base = part_optimizer(cfg.train)
-  txs = {name: base for name in parts}
-  txs['trunk'] = optax.multi_transform(
-      {'train': base, 'frozen': optax.set_to_zero()},
-      trainable_labels(parts['trunk'], cfg.model))
-  return txs
-
-
-# ----------------------------------------------------------------------------- setup
-
-
-@dataclasses.dataclass(frozen=True)
-class Setup:
-  """Everything static a run needs: the config, the model, anchors and optimiser transforms."""
-  cfg: ml_collections.ConfigDict
-  model: Any
-  anchors: np.ndarray
-  txs: dict
-  schedule: Callable
-
-
-def num_semantic_classes(cfg) -> int:
-  return len(cfg.data.categories)
-
-
-def _init_variables(model, cfg, rng):
-  return yolact.init_variables(model, rng, cfg.data.height, cfg.data.width,
-                               yolact.motion_channels(cfg.model))
-
-
-def make_setup(cfg) -> Setup:
-  """Builds the model, anchors and optimiser transforms (from the parameter shapes alone)."""
-  for head in cfg.model.heads:
-    if head not in HEAD_PARTS:
-      raise ValueError(f'model.heads has unknown head {head!r}; valid: {tuple(HEAD_PARTS)}')
-  model = yolact.build_model(cfg.model, num_semantic_classes(cfg))
-  anchors = anchors_lib.make_anchors(cfg.model, cfg.data.height, cfg.data.width)
-  shapes = jax.eval_shape(functools.partial(_init_variables, model, cfg), jax.random.key(0))
-  txs = _part_transforms(cfg, split_params(flax.core.unfreeze(shapes['params'])))
-  return Setup(cfg=cfg, model=model, anchors=anchors, txs=txs, schedule=lr_schedule(cfg.train))
-
-
-def init_state(setup: Setup, rng: jax.Array, load_pretrained: bool = True) -> TrainState:
-  """Initialises parameters, batch statistics and the per-part optimiser states.
-
-  With `model.pretrained` set (and `load_pretrained`), every backbone starts from those
-  torchvision ImageNet weights (`models/pretrained.py`) instead of its random initialisation.
-  """
-  init_rng, state_rng = jax.random.split(rng)
-  variables = _init_variables(setup.model, setup.cfg, init_rng)
-  if load_pretrained and setup.cfg.model.pretrained:
-    variables = pretrained.load_pretrained(variables, setup.cfg.model, setup.cfg.model.pretrained)
-  parts = split_params(flax.core.unfreeze(variables['params']))
-  opt_state = {name: setup.txs[name].init(p) for name, p in parts.items()}
-  return TrainState(step=jnp.zeros((), jnp.int32), params=parts,
-                    batch_stats=flax.core.unfreeze(variables.get('batch_stats', {})),
-                    opt_state=opt_state, rng=state_rng,
-                    nonfinite_streak=jnp.zeros((), jnp.int32))
-
-
-def abstract_state(setup: Setup) -> TrainState:
-  """Shapes and dtypes of the state, for restoring a checkpoint without initialising twice."""
-  return jax.eval_shape(functools.partial(init_state, setup, load_pretrained=False),
-                        jax.random.key(0))
 
 
 # ----------------------------------------------------------------------------- train step
@@ -192,7 +58,7 @@ def train_step(setup: Setup, state: TrainState, batch: dict, rng: jax.Array, tas
   unchanged (the step counter still advances) and is counted in `nonfinite_streak`.
   """
   cfg = setup.cfg
-  head_part = HEAD_PARTS[task]
+  head_part = config_lib.head_params_key(task)
   trained = ('trunk', head_part)
   mutable = [] if cfg.model.frozen_bn else ['batch_stats']
 
@@ -304,112 +170,11 @@ def task_schedule(cfg) -> list[str]:
   return cycle
 
 
-# ----------------------------------------------------------------------------- checkpoints
-
-
-def _best_metric_key(cfg) -> str:
-  head = 'motion' if 'motion' in cfg.model.heads else cfg.model.heads[0]
-  return f'{head}/mask_AP50'
-
-
-def checkpoint_manager(workdir: str, cfg, read_only: bool = False) -> ocp.CheckpointManager:
-  """Keeps the last `keep_checkpoints` checkpoints plus the best one by validation mask AP50."""
-  key = _best_metric_key(cfg)
-  policy = checkpoint_managers.AnyPreservationPolicy([
-      checkpoint_managers.LatestN(n=int(cfg.train.keep_checkpoints)),
-      checkpoint_managers.BestN(get_metric_fn=lambda m: m[key], n=1,
-                                keep_checkpoints_without_metrics=False),
-  ])
-  options = ocp.CheckpointManagerOptions(preservation_policy=policy, read_only=read_only,
-                                         create=not read_only, cleanup_tmp_directories=True)
-  return ocp.CheckpointManager(os.path.join(os.path.abspath(workdir), 'checkpoints'),
-                               options=options, item_names=('state', 'data'))
-
-
-def save_checkpoint(manager, state: TrainState, data_state: dict, metrics: dict | None = None):
-  step = int(jax.device_get(state.step))
-  manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
-                                             data=ocp.args.JsonSave(data_state)),
-               metrics=metrics, force=True)
-
-
-def restore_checkpoint(manager, setup: Setup, step: int | None = None):
-  """Returns (state, data_state) of `step` (default: the latest)."""
-  step = manager.latest_step() if step is None else step
-  if step is None:
-    raise FileNotFoundError(f'no checkpoint in {manager.directory}')
-  target = abstract_state(setup)
-  restored = manager.restore(step, args=ocp.args.Composite(
-      state=ocp.args.StandardRestore(target), data=ocp.args.JsonRestore()))
-  return restored.state, restored.data
-
-
-def write_config(workdir: str, cfg) -> str:
-  path = os.path.join(workdir, 'config.json')
-  with open(path, 'w') as f:
-    f.write(cfg.to_json(indent=2, sort_keys=True))
-  return path
-
-
-def read_config(workdir: str) -> ml_collections.ConfigDict:
-  path = os.path.join(workdir, 'config.json')
-  if not os.path.isfile(path):
-    raise FileNotFoundError(f'{workdir} has no config.json: not a training workdir')
-  with open(path) as f:
-    return ml_collections.ConfigDict(json.load(f))
-
-
-def load_for_inference(workdir: str, step: int | None = None):
-  """Loads (cfg, model, variables) from a training workdir for evaluation and inference."""
-  cfg = read_config(workdir)
-  setup = make_setup(cfg)
-  manager = checkpoint_manager(workdir, cfg, read_only=True)
-  available = manager.all_steps()
-  if not available:
-    raise FileNotFoundError(f'no checkpoint in {workdir}/checkpoints')
-  if step is not None and step not in available:
-    raise FileNotFoundError(f'no checkpoint for step {step} in {workdir}; have {available}')
-  try:
-    state, _ = restore_checkpoint(manager, setup, step)
-  except (ValueError, KeyError, TypeError) as e:
-    raise ValueError(f'checkpoint in {workdir} does not match its config.json: {e}') from e
-  variables = {'params': merge_params(state.params), 'batch_stats': state.batch_stats}
-  return cfg, setup.model, variables
-
-
 # ----------------------------------------------------------------------------- the training loop
-
-
-def cache_dir() -> str:
-  """Where generated data sets are cached: $IMSEG_JAX_CACHE or ~/.cache/imseg_jax."""
-  return os.environ.get('IMSEG_JAX_CACHE', os.path.join(os.path.expanduser('~'), '.cache',
-                                                        'imseg_jax'))
-
-
-def resolve_datasets(cfg, progress: bool = True) -> ml_collections.ConfigDict:
-  """Returns a copy of `cfg` whose datasets all have a root; '' makes the synthetic set (cached)."""
-  from imseg_jax.data import synthetic
-  cfg = ml_collections.ConfigDict(cfg.to_dict())
-  for name in cfg.datasets:
-    ds = cfg.datasets[name]
-    if ds.root:
-      if not os.path.isdir(ds.root):
-        raise FileNotFoundError(f'datasets.{name}.root {ds.root!r} is not a directory')
-      continue
-    s = ds.synthetic
-    key = (f'{s.num_train}-{s.num_val}-{s.height}x{s.width}-seed{s.seed}-neg{s.negative_fraction}'
-           f'-sep{s.min_separation}')
-    root = os.path.join(cache_dir(), 'synthetic', key)
-    synthetic.ensure_synthetic(root, num_train=s.num_train, num_val=s.num_val, height=s.height,
-                               width=s.width, seed=s.seed, negative_fraction=s.negative_fraction,
-                               min_separation=s.min_separation, progress=progress)
-    ds.root = root
-  return cfg
 
 
 def make_train_iterators(cfg) -> dict:
   """One deterministic, checkpointable training iterator per task (this host's shard)."""
-  from imseg_jax.data import pipeline
   if cfg.train.batch_size % jax.process_count():
     raise ValueError(f'train.batch_size {cfg.train.batch_size} is not divisible by the '
                      f'{jax.process_count()} processes')
@@ -448,7 +213,6 @@ class MetricLogger:
   """Appends metrics to workdir/metrics.jsonl and writes TensorBoard events (no TensorFlow)."""
 
   def __init__(self, workdir: str):
-    import tensorboardX
     self.path = os.path.join(workdir, 'metrics.jsonl')
     self.tb = tensorboardX.SummaryWriter(os.path.join(workdir, 'tensorboard'))
 
@@ -464,68 +228,21 @@ class MetricLogger:
     self.tb.close()
 
 
-def validate(setup: Setup, state: TrainState, cfg, progress: bool) -> dict:
-  """Runs the evaluator on the motion (else first) task's validation split; flat metric dict."""
-  from imseg_jax import evaluate
-  head = 'motion' if 'motion' in cfg.model.heads else cfg.model.heads[0]
-  ds = cfg.datasets[cfg.train.tasks[head].dataset]
-  variables = {'params': merge_params(state.params), 'batch_stats': state.batch_stats}
-  results = evaluate.evaluate_model(setup.model, variables, cfg, ds.root, ds.val_split,
-                                    max_images=cfg.train.eval_max_images, progress=progress)
-  return evaluate.flatten_metrics(results)
-
-
-def write_overlays(setup: Setup, state: TrainState, cfg, out_dir: str, progress: bool) -> list:
-  """Draws the first `train.num_overlays` validation frames: overlay | GT moving mask | flow."""
-  import tqdm
-  from imseg_jax import fusion, infer, viz
-  from imseg_jax.data import flow as flow_lib
-  from imseg_jax.data import format as fmt
-  from imseg_jax.data import pipeline
-  head = 'motion' if 'motion' in cfg.model.heads else cfg.model.heads[0]
-  ds = cfg.datasets[cfg.train.tasks[head].dataset]
-  mode = cfg.model.motion_mode
-  source = pipeline.open_source(ds.root, ds.val_split, cfg.data.categories, mode == 'rgb_of',
-                                cfg.data.flow_source)
-  variables = {'params': merge_params(state.params), 'batch_stats': state.batch_stats}
-  predictor = infer.Predictor(cfg, setup.model, variables)
-  os.makedirs(out_dir, exist_ok=True)
-  paths = []
-  for i in tqdm.tqdm(range(min(int(cfg.train.num_overlays), len(source))), desc='overlays',
-                     disable=not progress):
-    raw = source[i]
-    motion = {'rgb_of': raw.get('flow'), 'rgb_rgb': raw['pair']}.get(mode)
-    dets = predictor(raw['image'], motion, min_score=cfg.eval.moving_score)
-    fused = (fusion.fuse(dets['semantic'], dets['motion'])
-             if 'semantic' in dets and 'motion' in dets else None)
-    moving = raw['masks'][(raw['moving'] == 1) & ~raw['crowd']].any(axis=0)
-    panels = [viz.overlay(raw['image'], dets, predictor.class_names, fused),
-              np.where(moving[..., None], np.array([255, 64, 64], np.uint8),
-                       (raw['image'] * 0.4).astype(np.uint8))]
-    if 'flow' in raw:
-      panels.append(flow_lib.flow_to_color(raw['flow']))
-    path = os.path.join(out_dir, f'{int(raw["image_id"]):06d}.png')
-    fmt.write_image(path, np.concatenate(panels, axis=1))
-    paths.append(path)
-  return paths
-
-
 def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
   """Trains `cfg` in `workdir` (resuming if it holds checkpoints), then evaluates it.
 
   SIGINT/SIGTERM stop the run after the current step with a checkpoint. Returns the final
   validation metrics, or {} when the run was stopped early.
   """
-  import tqdm
   os.makedirs(workdir, exist_ok=True)
-  cfg = resolve_datasets(cfg, progress)
-  write_config(workdir, cfg)
+  cfg = datasets.resolve_datasets(cfg, progress)
+  checkpoints.write_config(workdir, cfg)
   setup = make_setup(cfg)
   runner = Runner(setup)
   iterators = make_train_iterators(cfg)
-  manager = checkpoint_manager(workdir, cfg)
+  manager = checkpoints.checkpoint_manager(workdir, cfg)
   if manager.latest_step() is not None:
-    state, data_state = restore_checkpoint(manager, setup)
+    state, data_state = checkpoints.restore_checkpoint(manager, setup)
     for head, it in iterators.items():
       it.set_state(data_state[head])
     print(f'resumed from {workdir} at step {int(state.step)}')
@@ -538,7 +255,7 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
   history, pending = [], None
   last_time, last_step = time.time(), step
   data_state = lambda: {h: it.get_state() for h, it in iterators.items()}
-  best_key = _best_metric_key(cfg)
+  best_key = config_lib.best_metric_key(cfg)
 
   def finish_pending():
     nonlocal history, last_time, last_step
@@ -581,33 +298,35 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
         if cfg.train.eval_every and step % cfg.train.eval_every == 0 and step < num_steps:
           finish_pending()
           pending = None
-          results = validate(setup, state, cfg, progress=False)
+          results = evaluate.validation_metrics(setup.model, variables(state), cfg,
+                                                progress=False)
           logger.write(step, {f'val/{k}': v for k, v in results.items()})
-          save_checkpoint(manager, state, data_state(), {best_key: results.get(best_key, 0.0)})
+          checkpoints.save_checkpoint(manager, state, data_state(), {best_key: results.get(best_key, 0.0)})
         elif step % cfg.train.ckpt_every == 0:
-          save_checkpoint(manager, state, data_state())
+          checkpoints.save_checkpoint(manager, state, data_state())
       finish_pending()
   except TrainingError:
-    save_checkpoint(manager, state, data_state())   # non-finite steps never changed the state
+    checkpoints.save_checkpoint(manager, state, data_state())   # non-finite steps never changed the state
     raise
   finally:
     bar.close()
     manager.wait_until_finished()
   if step < num_steps:
-    save_checkpoint(manager, state, data_state())
+    checkpoints.save_checkpoint(manager, state, data_state())
     manager.wait_until_finished()
     return {}
 
-  results = validate(setup, state, cfg, progress=progress)
+  results = evaluate.validation_metrics(setup.model, variables(state), cfg, progress=progress)
   if step not in manager.all_steps():
-    save_checkpoint(manager, state, data_state(), {best_key: results.get(best_key, 0.0)})
+    checkpoints.save_checkpoint(manager, state, data_state(), {best_key: results.get(best_key, 0.0)})
     manager.wait_until_finished()
   logger.write(step, {f'val/{k}': v for k, v in results.items()})
   logger.close()
   with open(os.path.join(workdir, 'final_metrics.json'), 'w') as f:
     json.dump(results, f, indent=2, sort_keys=True)
   if cfg.train.num_overlays:
-    paths = write_overlays(setup, state, cfg, os.path.join(workdir, 'overlays'), progress)
+    paths = evaluate.write_overlays(setup.model, variables(state), cfg,
+                                   os.path.join(workdir, 'overlays'), progress)
     print(f'wrote {len(paths)} overlays (prediction | GT moving mask | flow) to '
           f'{os.path.join(workdir, "overlays")}')
   return results

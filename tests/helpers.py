@@ -5,9 +5,10 @@ import os
 import jax
 import numpy as np
 
+from imseg_jax import checkpoints
 from imseg_jax import config as config_lib
-from imseg_jax import trainer
 from imseg_jax.data import synthetic
+from imseg_jax import train_state
 
 ROOT_HW = (48, 64)          # differs from the model's 64x64 input: results are mapped back
 NUM_VAL = 3                 # with eval batch 2: the last batch is padded
@@ -41,10 +42,10 @@ def make_workdir(base, repo_root):
     cfg.datasets.main.root = root
   workdir = os.path.join(base, 'workdir')
   os.makedirs(workdir)
-  trainer.write_config(workdir, cfg)
-  setup = trainer.make_setup(cfg)
-  manager = trainer.checkpoint_manager(workdir, cfg)
-  trainer.save_checkpoint(manager, random_tree(trainer.abstract_state(setup)), {})
+  checkpoints.write_config(workdir, cfg)
+  setup = train_state.make_setup(cfg)
+  manager = checkpoints.checkpoint_manager(workdir, cfg)
+  checkpoints.save_checkpoint(manager, random_tree(train_state.abstract_state(setup)), {})
   manager.wait_until_finished()
   return workdir, root
 

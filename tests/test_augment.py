@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from imseg_jax import config
-from imseg_jax.data import augment as aug
-from imseg_jax.data import flow as flow_io
+from imseg_jax.data import augment as augment_lib
+from imseg_jax.data import flow as flow_lib
 
 H, W = 48, 64
 # The pair is the frame moved by the affine map p' = A p + t: flow (A - I) p + t varies in x and y.
@@ -62,7 +62,7 @@ def warp_error(s):
   ys, xs = np.mgrid[0:h, 0:w]
   tx, ty = xs + s['flow'][..., 0], ys + s['flow'][..., 1]
   inside = (tx >= 0) & (tx <= w - 1) & (ty >= 0) & (ty <= h - 1)
-  warped = flow_io.warp(s['pair'], s['flow']).astype(np.float32)
+  warped = flow_lib.warp(s['pair'], s['flow']).astype(np.float32)
   return np.abs(warped - s['image'].astype(np.float32))[inside].mean()
 
 
@@ -88,15 +88,15 @@ def test_test_sample_pair_and_flow_agree():
 def test_mirror_twice_is_identity():
   s = make_sample()
   cfg = aug_cfg(mirror_prob=1.0)
-  once = aug.augment(s, np.random.default_rng(0), cfg, (H, W))
+  once = augment_lib.augment(s, np.random.default_rng(0), cfg, (H, W))
   assert not np.array_equal(once['image'], s['image'])
-  twice = aug.augment(once, np.random.default_rng(1), cfg, (H, W))
+  twice = augment_lib.augment(once, np.random.default_rng(1), cfg, (H, W))
   assert_samples_equal(twice, s)
 
 
 def test_mirrored_flow_warps_mirrored_pair():
   s = make_sample()
-  m = aug.augment(s, np.random.default_rng(0), aug_cfg(mirror_prob=1.0), (H, W))
+  m = augment_lib.augment(s, np.random.default_rng(0), aug_cfg(mirror_prob=1.0), (H, W))
   np.testing.assert_array_equal(m['image'], s['image'][:, ::-1])
   np.testing.assert_array_equal(m['flow'][..., 0], -s['flow'][..., 0])
   assert warp_error(m) < 1.5
@@ -107,7 +107,7 @@ def test_mirrored_flow_warps_mirrored_pair():
 @pytest.mark.parametrize('out_hw', [(36, 48), (72, 80)])
 def test_resized_flow_warps_resized_pair(out_hw):
   s = make_sample()
-  r = aug.resize_sample(s, out_hw)
+  r = augment_lib.resize_sample(s, out_hw)
   sx, sy = out_hw[1] / W, out_hw[0] / H
   np.testing.assert_allclose(r['flow'].mean((0, 1)), s['flow'].mean((0, 1)) * [sx, sy], rtol=1e-3)
   assert r['image'].shape == (*out_hw, 3) and r['masks'].shape == (3, *out_hw)
@@ -120,7 +120,7 @@ def test_resized_flow_warps_resized_pair(out_hw):
 def test_photometric_same_on_pair_never_on_flow():
   s = make_sample()
   s['pair'] = s['image'].copy()
-  out = aug.augment(s, np.random.default_rng(3), aug_cfg(photometric_prob=1.0), (H, W))
+  out = augment_lib.augment(s, np.random.default_rng(3), aug_cfg(photometric_prob=1.0), (H, W))
   assert np.abs(out['image'].astype(int) - s['image']).mean() > 2
   np.testing.assert_array_equal(out['pair'], out['image'])
   np.testing.assert_array_equal(out['flow'], s['flow'])
@@ -132,11 +132,11 @@ def test_expand_and_crop_keep_boxes_on_masks_and_a_centre():
   cfg = aug_cfg(expand_prob=0.5, crop_prob=1.0, mirror_prob=0.5, photometric_prob=0.5)
   changed = 0
   for seed in range(40):
-    out = aug.augment(s, np.random.default_rng(seed), cfg, (H, W))
+    out = augment_lib.augment(s, np.random.default_rng(seed), cfg, (H, W))
     n = len(out['boxes'])
     assert n >= 1                                         # the crop keeps a box centre
     assert out['masks'].shape == (n, H, W) and out['flow'].shape == (H, W, 2)
-    assert all(len(out[k]) == n for k in aug.INSTANCE_KEYS)
+    assert all(len(out[k]) == n for k in augment_lib.INSTANCE_KEYS)
     assert out['masks'].any(axis=(1, 2)).all()
     np.testing.assert_allclose(mask_boxes(out['masks']), out['boxes'], atol=1.5)
     assert (out['boxes'] >= 0).all() and (out['boxes'][:, [0, 2]] <= W).all()
@@ -147,7 +147,7 @@ def test_expand_and_crop_keep_boxes_on_masks_and_a_centre():
 def test_crop_and_mirror_keep_flow_on_the_pair():
   s = make_sample()
   for seed in range(20):
-    out = aug.augment(s, np.random.default_rng(seed), aug_cfg(crop_prob=1.0, mirror_prob=0.5),
+    out = augment_lib.augment(s, np.random.default_rng(seed), aug_cfg(crop_prob=1.0, mirror_prob=0.5),
                       (H, W))
     assert warp_error(out) < 3
 
@@ -156,7 +156,7 @@ def test_crop_drops_instances_whose_centre_leaves():
   s = make_sample()
   seen = set()
   for seed in range(30):
-    out = aug.augment(s, np.random.default_rng(seed), aug_cfg(crop_prob=1.0), (H, W))
+    out = augment_lib.augment(s, np.random.default_rng(seed), aug_cfg(crop_prob=1.0), (H, W))
     seen.add(len(out['boxes']))
     assert set(out['classes']) <= {1, 2, 3}
   assert 1 in seen or 2 in seen                            # some crops lost an instance
@@ -164,7 +164,7 @@ def test_crop_drops_instances_whose_centre_leaves():
 
 def test_negative_frame_crops_to_zero_instances():
   s = make_sample(rects=())
-  outputs = [aug.augment(s, np.random.default_rng(seed), aug_cfg(crop_prob=1.0, expand_prob=0.5),
+  outputs = [augment_lib.augment(s, np.random.default_rng(seed), aug_cfg(crop_prob=1.0, expand_prob=0.5),
                          (H, W)) for seed in range(10)]
   for out in outputs:
     assert out['boxes'].shape == (0, 4) and out['masks'].shape == (0, H, W)
@@ -175,24 +175,24 @@ def test_negative_frame_crops_to_zero_instances():
 def test_crowd_only_centres_do_not_satisfy_the_crop():
   s = make_sample(crowd=[True, True, False])
   for seed in range(20):
-    out = aug.augment(s, np.random.default_rng(seed), aug_cfg(crop_prob=1.0), (H, W))
+    out = augment_lib.augment(s, np.random.default_rng(seed), aug_cfg(crop_prob=1.0), (H, W))
     assert (~out['crowd']).any()
 
 
 def test_small_and_empty_instances_are_dropped():
   s = make_sample(rects=((4, 6, 24, 30), (30, 10, 32, 40), (40, 30, 50, 44)))
   s['masks'][2] = 0
-  out = aug.augment(s, np.random.default_rng(0), aug_cfg(min_box_px=4.0), (H, W))
+  out = augment_lib.augment(s, np.random.default_rng(0), aug_cfg(min_box_px=4.0), (H, W))
   np.testing.assert_array_equal(out['classes'], [1])
-  kept = aug.augment(s, np.random.default_rng(0), aug_cfg(enabled=False, min_box_px=4.0), (H, W))
+  kept = augment_lib.augment(s, np.random.default_rng(0), aug_cfg(enabled=False, min_box_px=4.0), (H, W))
   np.testing.assert_array_equal(kept['classes'], [1, 2, 3])
 
 
 def test_disabled_is_resize_only_and_seeded_is_deterministic():
   s = make_sample()
-  off = aug.augment(s, np.random.default_rng(0), aug_cfg(enabled=False, mirror_prob=1.0), (24, 32))
-  assert_samples_equal(off, aug.resize_sample(s, (24, 32)))
+  off = augment_lib.augment(s, np.random.default_rng(0), aug_cfg(enabled=False, mirror_prob=1.0), (24, 32))
+  assert_samples_equal(off, augment_lib.resize_sample(s, (24, 32)))
   cfg = aug_cfg(photometric_prob=0.5, expand_prob=0.5, crop_prob=0.5, mirror_prob=0.5)
-  a = aug.augment(s, np.random.default_rng(5), cfg, (24, 32))
-  b = aug.augment(s, np.random.default_rng(5), cfg, (24, 32))
+  a = augment_lib.augment(s, np.random.default_rng(5), cfg, (24, 32))
+  b = augment_lib.augment(s, np.random.default_rng(5), cfg, (24, 32))
   assert_samples_equal(a, b)

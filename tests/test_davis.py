@@ -13,6 +13,8 @@ from imseg_jax.data import davis
 from imseg_jax.data import format as fmt
 from imseg_jax.data import tfds_datasets
 from imseg_jax.data import validate
+from imseg_jax.data import files
+from imseg_jax.errors import DataError
 
 H, W = 24, 32
 
@@ -39,7 +41,7 @@ def write_palette_png(path, ids: np.ndarray, palette: np.ndarray) -> None:
   data = (b'\x89PNG\r\n\x1a\n' + chunk(b'IHDR', struct.pack('>IIBBBBB', w, h, 8, 3, 0, 0, 0)) +
           chunk(b'PLTE', palette.astype(np.uint8).tobytes()) +
           chunk(b'IDAT', zlib.compress(rows)) + chunk(b'IEND', b''))
-  fmt.write_bytes(path, data)
+  files.write_bytes(path, data)
 
 
 def _ids(frame: int) -> np.ndarray:
@@ -60,11 +62,11 @@ def make_davis(root, sequences=None, lists=None):
   for seq, n in sequences.items():
     for frame in range(n):
       rgb = np.full((H, W, 3), (40 * frame, 100, len(seq)), np.uint8)
-      fmt.write_image(os.path.join(root, 'JPEGImages', '480p', seq, f'{frame:05d}.jpg'), rgb)
+      files.write_image(os.path.join(root, 'JPEGImages', '480p', seq, f'{frame:05d}.jpg'), rgb)
       write_palette_png(os.path.join(root, 'Annotations', '480p', seq, f'{frame:05d}.png'),
                         _ids(frame), _davis_palette())
   for split, names in lists.items():
-    fmt.write_bytes(os.path.join(root, 'ImageSets', '2017', f'{split}.txt'),
+    files.write_bytes(os.path.join(root, 'ImageSets', '2017', f'{split}.txt'),
                     ''.join(f'{n}\n' for n in names).encode())
 
 
@@ -78,7 +80,7 @@ def test_read_index_png_maps_colours_back_to_ids(tmp_path):
   palette = _davis_palette()
   palette[7] = palette[1]                         # id 1's colour listed twice
   write_palette_png(tmp_path / 'b.png', ids, palette)
-  with pytest.raises(fmt.DataError, match='palette indices'):
+  with pytest.raises(DataError, match='palette indices'):
     davis.read_index_png(tmp_path / 'b.png')
 
 
@@ -90,7 +92,7 @@ def converted(tmp_path_factory):
   assert davis.main([str(src), dst]) == 0
   with open(os.path.join(dst, 'conversion_report.json')) as f:
     report = json.load(f)
-  return dst, report, {s: fmt.load_split(dst, s) for s in davis.SPLITS}
+  return dst, report, {s: fmt.read_split(dst, s) for s in davis.SPLITS}
 
 
 def test_converted_root(converted):
@@ -124,7 +126,7 @@ def test_converted_root(converted):
 
 def test_duplicate_sequence_in_lists_is_an_error(tmp_path, capsys):
   make_davis(tmp_path, {'bear': 2}, {'train': ['bear'], 'val': ['bear']})
-  with pytest.raises(fmt.DataError, match='also in the train list'):
+  with pytest.raises(DataError, match='also in the train list'):
     davis.convert(tmp_path, tmp_path / 'out', progress=False)
   assert davis.main([str(tmp_path), str(tmp_path / 'out')]) == 2
   err = capsys.readouterr().err
@@ -133,7 +135,7 @@ def test_duplicate_sequence_in_lists_is_an_error(tmp_path, capsys):
 
 def test_tfds_builder_from_manual_dir(tmp_path):
   data_dir = tmp_path / 'tfds'
-  with pytest.raises(fmt.DataError, match='DAVIS-2017-trainval-480p.zip'):
+  with pytest.raises(DataError, match='DAVIS-2017-trainval-480p.zip'):
     tfds_datasets.build_davis2017_motion(data_dir)
   assert tfds_datasets.main(['davis2017_motion', '--data-dir', str(data_dir)]) == 2
   make_davis(data_dir / 'downloads' / 'manual' / 'DAVIS')

@@ -15,7 +15,7 @@ from helpers import NUM_VAL
 from helpers import ROOT_HW
 from helpers import make_workdir
 from imseg_jax import evaluate
-from imseg_jax.data import format as format_lib
+from imseg_jax.data import format as fmt
 from imseg_jax.data import tfds_builder
 
 
@@ -33,7 +33,7 @@ def evaluated(tmp_path_factory, repo_root):
 
 
 def _rle(mask):
-  return format_lib.mask_to_rle(mask)
+  return fmt.mask_to_rle(mask)
 
 
 def _coco_case(seed=0, h=40, w=50):
@@ -166,7 +166,7 @@ def test_evaluate_command_writes_every_metric(evaluated):
     for kind in ('mask', 'box'):
       assert set(results[head][kind]) == {'AP', 'AP50', 'AP75', 'APs', 'APm', 'APl'}
       assert all(-1.0 <= v <= 100.0 for v in results[head][kind].values())
-  split = format_lib.load_split(root, 'val')
+  split = fmt.read_split(root, 'val')
   anns = [a for im in split.images for a in split.anns_by_image[im['id']]]
   assert results['motion']['num_gt'] == sum(a['moving'] for a in anns)
   assert results['semantic']['num_gt'] == len(anns)
@@ -175,7 +175,7 @@ def test_evaluate_command_writes_every_metric(evaluated):
   assert np.sum(pixel['confusion']) == NUM_VAL * ROOT_HW[0] * ROOT_HW[1]
   assert 0 <= pixel['moving_iou'] <= 100 and 0 <= pixel['miou'] <= 100
   gt_moving_pixels = sum(
-      int(format_lib.annotation_masks([a for a in split.anns_by_image[im['id']] if a['moving']],
+      int(fmt.annotation_masks([a for a in split.anns_by_image[im['id']] if a['moving']],
                                       *ROOT_HW).any(0).sum()) for im in split.images)
   assert sum(pixel['confusion'][1]) == gt_moving_pixels > 0
   for name, counts in results['moving_static'].items():

@@ -9,6 +9,8 @@ from pycocotools import mask as mask_util
 
 from imseg_jax.data import flow
 from imseg_jax.data import format as fmt
+from imseg_jax.data import files
+from imseg_jax.errors import DataError
 
 CATEGORIES = [{'id': 1, 'name': 'car'}, {'id': 2, 'name': 'pedestrian'}]
 
@@ -19,9 +21,9 @@ def _rgb(h=12, w=16, seed=0):
 
 def test_png_round_trip_is_exact_and_deterministic(tmp_path):
   rgb = _rgb()
-  fmt.write_image(tmp_path / 'a' / 'x.png', rgb)
-  fmt.write_image(tmp_path / 'y.png', rgb)
-  np.testing.assert_array_equal(fmt.read_image(tmp_path / 'a' / 'x.png'), rgb)
+  files.write_image(tmp_path / 'a' / 'x.png', rgb)
+  files.write_image(tmp_path / 'y.png', rgb)
+  np.testing.assert_array_equal(files.read_image(tmp_path / 'a' / 'x.png'), rgb)
   assert (tmp_path / 'a' / 'x.png').read_bytes() == (tmp_path / 'y.png').read_bytes()
   # On disk the channels are BGR, as every other tool expects.
   np.testing.assert_array_equal(cv2.imread(str(tmp_path / 'y.png'))[..., ::-1], rgb)
@@ -29,15 +31,15 @@ def test_png_round_trip_is_exact_and_deterministic(tmp_path):
 
 def test_jpeg_round_trip_is_close(tmp_path):
   rgb = np.full((16, 16, 3), (200, 40, 90), np.uint8)
-  fmt.write_image(tmp_path / 'x.jpg', rgb)
-  assert np.abs(fmt.read_image(tmp_path / 'x.jpg').astype(int) - rgb).max() <= 4
+  files.write_image(tmp_path / 'x.jpg', rgb)
+  assert np.abs(files.read_image(tmp_path / 'x.jpg').astype(int) - rgb).max() <= 4
 
 
 def test_rgba_drops_alpha(tmp_path):
   rgb = _rgb()
   bgra = np.concatenate([rgb[..., ::-1], np.full(rgb.shape[:2] + (1,), 7, np.uint8)], -1)
   cv2.imwrite(str(tmp_path / 'a.png'), bgra)
-  np.testing.assert_array_equal(fmt.read_image(tmp_path / 'a.png'), rgb)
+  np.testing.assert_array_equal(files.read_image(tmp_path / 'a.png'), rgb)
 
 
 @pytest.mark.parametrize('kind, reason', [
@@ -48,22 +50,22 @@ def test_read_image_errors_name_the_file(tmp_path, kind, reason):
   if kind == 'garbage':
     path.write_bytes(b'not a png at all')
   elif kind == 'truncated':
-    fmt.write_image(path, _rgb())
+    files.write_image(path, _rgb())
     path.write_bytes(path.read_bytes()[:60])
   elif kind == 'grey':
     cv2.imwrite(str(path), _rgb()[..., 0])
   elif kind == '16bit':
     cv2.imwrite(str(path), _rgb().astype(np.uint16) * 256)
-  with pytest.raises(fmt.DataError, match=reason) as e:
-    fmt.read_image(path)
+  with pytest.raises(DataError, match=reason) as e:
+    files.read_image(path)
   assert str(path) in str(e.value)
 
 
 def test_write_image_rejects_bad_input(tmp_path):
   with pytest.raises(ValueError, match='uint8'):
-    fmt.write_image(tmp_path / 'x.png', np.zeros((4, 4), np.uint8))
+    files.write_image(tmp_path / 'x.png', np.zeros((4, 4), np.uint8))
   with pytest.raises(ValueError, match='extension'):
-    fmt.write_image(tmp_path / 'x.bmp', _rgb())
+    files.write_image(tmp_path / 'x.bmp', _rgb())
 
 
 @pytest.mark.filterwarnings('ignore::DeprecationWarning')  # pycocotools vs NumPy 2
@@ -103,9 +105,9 @@ def test_uncompressed_rle_and_polygons():
     ('counts', 'RLE dict or polygons'),
 ])
 def test_malformed_segmentations_raise(segmentation, reason):
-  with pytest.raises(fmt.DataError, match=reason):
+  with pytest.raises(DataError, match=reason):
     fmt.decode_segmentation(segmentation, 4, 6)
-  with pytest.raises(fmt.DataError, match=reason):
+  with pytest.raises(DataError, match=reason):
     fmt.check_segmentation(segmentation, 4, 6)
 
 
@@ -118,14 +120,14 @@ def test_annotation_masks():
   assert masks.shape == (2, 6, 8) and masks.dtype == np.uint8
   np.testing.assert_array_equal(masks[0], mask)
   assert fmt.annotation_masks([], 6, 8).shape == (0, 6, 8)
-  with pytest.raises(fmt.DataError, match='annotation 9'):
+  with pytest.raises(DataError, match='annotation 9'):
     fmt.annotation_masks([{'id': 9, 'segmentation': {'size': [1, 1], 'counts': [1]}}], 6, 8)
 
 
 def test_is_moving():
   assert fmt.is_moving({'moving': 1}) and not fmt.is_moving({'moving': 0})
   for bad in ({}, {'moving': 2}, {'moving': '1'}, {'moving': 1.0}):
-    with pytest.raises(fmt.DataError, match='moving'):
+    with pytest.raises(DataError, match='moving'):
       fmt.is_moving({'id': 3, **bad})
 
 
@@ -153,7 +155,7 @@ def test_split_round_trip_and_determinism(tmp_path):
   fmt.write_split(tmp_path, 'val', [], [], CATEGORIES)
   assert fmt.list_splits(tmp_path) == ['train', 'val']
 
-  split = fmt.load_split(tmp_path, 'train')
+  split = fmt.read_split(tmp_path, 'train')
   assert split.split == 'train' and split.categories == CATEGORIES
   assert [im['id'] for im in split.images] == [1, 2]
   assert [a['id'] for a in split.anns_by_image[1]] == [10, 11]
@@ -164,11 +166,11 @@ def test_split_round_trip_and_determinism(tmp_path):
 def test_write_split_requires_extension_keys(tmp_path):
   image = _image(1)
   del image['pair_file_name']
-  with pytest.raises(fmt.DataError, match='pair_file_name'):
+  with pytest.raises(DataError, match='pair_file_name'):
     fmt.write_split(tmp_path, 'train', [image], [], CATEGORIES)
   ann = _ann(1, 1)
   del ann['moving']
-  with pytest.raises(fmt.DataError, match='moving'):
+  with pytest.raises(DataError, match='moving'):
     fmt.write_split(tmp_path, 'train', [_image(1)], [ann], CATEGORIES)
 
 
@@ -190,15 +192,15 @@ def test_load_split_errors_name_the_json(tmp_path, content, reason):
   if content is not None:
     path.parent.mkdir()
     path.write_text(content)
-  with pytest.raises(fmt.DataError, match=reason) as e:
-    fmt.load_split(tmp_path, 'train')
+  with pytest.raises(DataError, match=reason) as e:
+    fmt.read_split(tmp_path, 'train')
   assert str(path) in str(e.value)
 
 
 def test_read_frame(tmp_path):
   frame, pair = _rgb(seed=1), _rgb(seed=2)
-  fmt.write_image(tmp_path / 'images' / 's' / '1.png', frame)
-  fmt.write_image(tmp_path / 'pairs' / 's' / '1.png', pair)
+  files.write_image(tmp_path / 'images' / 's' / '1.png', frame)
+  files.write_image(tmp_path / 'pairs' / 's' / '1.png', pair)
   flow.write_flo(tmp_path / 'flow' / 's' / '1.flo', np.ones((12, 16, 2), np.float32))
   image = _image(1, flow_file_name='s/1.flo')
   out = fmt.read_frame(tmp_path, image, need_flow=True)
@@ -207,14 +209,14 @@ def test_read_frame(tmp_path):
   assert out['flow'].shape == (12, 16, 2) and out['flow'].dtype == np.float32
   assert set(fmt.read_frame(tmp_path, image, need_flow=False)) == {'image', 'pair'}
 
-  with pytest.raises(fmt.DataError, match='image 1 .*no flow_file_name'):
+  with pytest.raises(DataError, match='image 1 .*no flow_file_name'):
     fmt.read_frame(tmp_path, _image(1), need_flow=True)
-  with pytest.raises(fmt.DataError, match='2.flo'):
+  with pytest.raises(DataError, match='2.flo'):
     fmt.read_frame(tmp_path, _image(1, flow_file_name='s/2.flo'), need_flow=True)
-  with pytest.raises(fmt.DataError, match='JSON width x height'):
+  with pytest.raises(DataError, match='JSON width x height'):
     fmt.read_frame(tmp_path, _image(1, w=17))
 
-  fmt.write_image(tmp_path / 'pairs' / 's' / '1.png', _rgb(h=10))
-  with pytest.raises(fmt.DataError, match='differ in size') as e:
+  files.write_image(tmp_path / 'pairs' / 's' / '1.png', _rgb(h=10))
+  with pytest.raises(DataError, match='differ in size') as e:
     fmt.read_frame(tmp_path, image)
   assert 'images/s/1.png' in str(e.value) and 'pairs/s/1.png' in str(e.value)

@@ -11,12 +11,16 @@ import pytest
 
 from helpers import ROOT_HW
 from helpers import make_workdir
-from imseg_jax import fusion
-from imseg_jax import infer
-from imseg_jax import trainer
+from imseg_jax import checkpoints
+from imseg_jax.data import files
 from imseg_jax.data import flow as flow_lib
-from imseg_jax.data import format as format_lib
+from imseg_jax.data import format as fmt
 from imseg_jax.data import pipeline
+from imseg_jax import errors
+from imseg_jax import head_fusion
+from imseg_jax import infer
+from imseg_jax import predict
+from imseg_jax import trainer
 
 NAMES = ('car', 'van', 'truck', 'pedestrian', 'cyclist')
 
@@ -25,8 +29,8 @@ NAMES = ('car', 'van', 'truck', 'pedestrian', 'cyclist')
 def tiny(tmp_path_factory, repo_root):
   """(workdir, root, (cfg, model, variables), predictor) of a random-weight checkpoint."""
   workdir, root = make_workdir(tmp_path_factory.mktemp('infer'), repo_root)
-  loaded = trainer.load_for_inference(workdir)
-  return workdir, root, loaded, infer.Predictor(*loaded)
+  loaded = checkpoints.load_for_inference(workdir)
+  return workdir, root, loaded, predict.Predictor(*loaded)
 
 
 @pytest.fixture(scope='module')
@@ -35,9 +39,9 @@ def frames(tiny):
   _, root, _, _ = tiny
   folder = os.path.join(os.path.dirname(root), 'frames')
   os.makedirs(folder)
-  for i, image in enumerate(format_lib.load_split(root, 'val').images):
-    shutil.copy(format_lib.image_path(root, image), os.path.join(folder, f'{i}.png'))
-    shutil.copy(format_lib.flow_path(root, image), os.path.join(folder, f'{i}.flo'))
+  for i, image in enumerate(fmt.read_split(root, 'val').images):
+    shutil.copy(fmt.image_path(root, image), os.path.join(folder, f'{i}.png'))
+    shutil.copy(fmt.flow_path(root, image), os.path.join(folder, f'{i}.flo'))
   return folder
 
 
@@ -62,24 +66,24 @@ def _hand_built():
 
 def test_fuse_marks_moving_static_and_unknown():
   semantic, motion = _hand_built()
-  f = fusion.fuse(semantic, motion, iou_threshold=0.5)
+  f = head_fusion.fuse(semantic, motion, iou_threshold=0.5)
   assert f['semantic_moving'].tolist() == [True, False, False]
   assert f['semantic_motion_index'].tolist() == [0, 1, -1]
   np.testing.assert_allclose(f['semantic_motion_iou'], [0.9, 0.3, 0.0], atol=1e-6)
   assert f['motion_semantic_index'].tolist() == [0, -1, -1]
   assert f['motion_unknown'].tolist() == [False, True, True]
-  assert fusion.fuse(semantic, motion, iou_threshold=0.25)['semantic_moving'].tolist() == [
+  assert head_fusion.fuse(semantic, motion, iou_threshold=0.25)['semantic_moving'].tolist() == [
       True, True, False]
-  no_motion = fusion.fuse(semantic, _dets([], [], []))
+  no_motion = head_fusion.fuse(semantic, _dets([], [], []))
   assert not no_motion['semantic_moving'].any() and no_motion['motion_unknown'].size == 0
-  no_semantic = fusion.fuse(_dets([], [], []), motion)
+  no_semantic = head_fusion.fuse(_dets([], [], []), motion)
   assert no_semantic['motion_unknown'].all() and no_semantic['semantic_moving'].size == 0
 
 
 def test_fused_results_labels_and_links():
   semantic, motion = _hand_built()
   dets = {'semantic': semantic, 'motion': motion}
-  out = infer.fused_results(dets, 7, NAMES, fusion.fuse(semantic, motion), first_id=1)
+  out = predict.fused_results(dets, 7, NAMES, head_fusion.fuse(semantic, motion), first_id=1)
   assert [r['label'] for r in out['semantic']] == ['car (moving)', 'pedestrian (static)',
                                                    'van (static)']
   assert [r['label'] for r in out['motion']] == ['car (moving)', 'unknown (moving)',
@@ -91,7 +95,7 @@ def test_fused_results_labels_and_links():
   assert out['semantic'][1]['motion_id'] == -1 and out['motion'][2]['semantic_id'] == -1
   car = out['semantic'][0]
   assert car['image_id'] == 7 and car['category_id'] == 1 and car['bbox'] == [0, 0, 10, 10]
-  decoded = format_lib.decode_segmentation(car['segmentation'], 40, 60)
+  decoded = fmt.decode_segmentation(car['segmentation'], 40, 60)
   assert np.array_equal(decoded.astype(bool), semantic['masks'][0])
 
 
@@ -102,19 +106,19 @@ def test_predictor_inputs_match_the_evaluation_pipeline(tiny):
   _, root, (cfg, _, _), predictor = tiny
   batch = next(iter(pipeline.make_loader(root, 'val', cfg.data, cfg.model.motion_mode, 2,
                                          train=False, seed=0)))
-  image = format_lib.load_split(root, 'val').images[0]
-  frame = format_lib.read_frame(root, image, need_flow=True)
+  image = fmt.read_split(root, 'val').images[0]
+  frame = fmt.read_frame(root, image, need_flow=True)
   x, motion = predictor.prepare(frame['image'], frame['flow'])
   assert x.shape == (1, 64, 64, 3) and motion.shape == (1, 64, 64, 2)
   np.testing.assert_allclose(x[0], batch['image'][0], atol=1e-5)
   np.testing.assert_allclose(motion[0], batch['motion'][0], atol=1e-5)
-  with pytest.raises(infer.UserError, match='flow'):
+  with pytest.raises(errors.UserError, match='flow'):
     predictor.prepare(frame['image'], None)
 
 
 def test_predictor_maps_detections_to_the_frame_size(tiny, frames):
   _, _, (cfg, _, _), predictor = tiny
-  frame = format_lib.read_image(os.path.join(frames, '0.png'))
+  frame = files.read_image(os.path.join(frames, '0.png'))
   flow = flow_lib.read_flow(os.path.join(frames, '0.flo'))
   dets = predictor(frame, flow, min_score=0.0)
   assert dets['prototypes'].shape == (16, 16, cfg.model.num_prototypes)
@@ -170,11 +174,11 @@ def test_directory_with_flow_files(tiny, frames, tmp_path):
                       progress=False)
   assert summary['frames'] == 3
   for i in range(3):
-    assert format_lib.read_image(out / f'{i}.png').shape == ROOT_HW + (3,)
+    assert files.read_image(out / f'{i}.png').shape == ROOT_HW + (3,)
   record = json.loads((out / 'detections.json').read_text())
   assert len(record['images']) == 3
   # The JSON holds what the predictor finds on the same frame and flow file.
-  frame = format_lib.read_image(os.path.join(frames, '1.png'))
+  frame = files.read_image(os.path.join(frames, '1.png'))
   dets = predictor(frame, flow_lib.read_flow(os.path.join(frames, '1.flo')), min_score=0.2)
   scores = [r['score'] for r in record['motion'] if r['image_id'] == 1]
   np.testing.assert_allclose(scores, dets['motion']['scores'], rtol=1e-6)
@@ -186,9 +190,9 @@ def test_first_frame_uses_negated_flow_to_the_next():
   b = np.roll(a, 2, axis=1)
   forward = infer.frame_flow(a, b, False, 'a', 'dis-fast', None)
   assert np.array_equal(infer.frame_flow(a, b, True, 'a', 'dis-fast', None), -forward)
-  with pytest.raises(infer.UserError, match='no paired frame'):
+  with pytest.raises(errors.UserError, match='no paired frame'):
     infer.frame_flow(a, None, False, 'a', 'dis-fast', None)
-  with pytest.raises(infer.UserError, match='--flow-dir'):
+  with pytest.raises(errors.UserError, match='--flow-dir'):
     infer.frame_flow(a, b, False, 'a', 'file', None)
 
 
@@ -199,7 +203,7 @@ def test_command_prototype_figure_and_errors(tiny, frames, tmp_path, monkeypatch
   figure = tmp_path / 'fig.png'
   assert infer.main(['--workdir', 'w', '--input', pair, '--output', str(figure), '--prototypes',
                      '--score', '0', '--instance', '1']) == 0
-  picture = format_lib.read_image(figure)
+  picture = files.read_image(figure)
   assert picture.shape[0] == 3 * 96 + 2 * 2 + 60                 # 8 prototypes of 16x16: 3x3 grid
   assert picture.shape[1] > 3 * picture.shape[0]                  # frame and three grids in a row
   capsys.readouterr()

@@ -11,6 +11,8 @@ from imseg_jax.data import format as fmt
 from imseg_jax.data import kitti_moseg
 from imseg_jax.data import tfds_datasets
 from imseg_jax.data import validate
+from imseg_jax.data import files
+from imseg_jax.errors import DataError
 
 H, W = 40, 124                       # release ("2x") frame size; output is 20x62
 CAR = (1, 1, 10, 20, 30, 60, 1)      # instance_id moving y0 x0 y1 x1 class (release pixels)
@@ -47,7 +49,7 @@ def _write_frame(folder, frame, drive_number, lines, instances, class_objects, r
   binary = (stack.any(-1) * 255).astype(np.uint8)
   cv2.imwrite(os.path.join(folder, 'binary_img_Output', f'{name}.png'), binary)
   if rgb:
-    fmt.write_image(os.path.join(folder, 'rgb_img_Output', f'{name}.jpg'),
+    files.write_image(os.path.join(folder, 'rgb_img_Output', f'{name}.jpg'),
                     _frame_rgb(drive_number, frame))
 
 
@@ -73,7 +75,7 @@ def make_release(src):
   d70 = _drive_folder(src, '2011_09_26_drive_0070_syn_output_Data')
   raw = os.path.join(src, 'raw', '2011_09_26', '2011_09_26_drive_0070_sync', 'image_02', 'data')
   for frame in range(4, 8):
-    fmt.write_image(os.path.join(raw, f'{frame:010d}.png'), _frame_rgb(70, frame, (H // 2, W // 2)))
+    files.write_image(os.path.join(raw, f'{frame:010d}.png'), _frame_rgb(70, frame, (H // 2, W // 2)))
   for frame in range(5, 8):
     _write_frame(d70, frame, 70, [CAR], [_rect(10, 20, 30, 60)], [CAR])
 
@@ -93,7 +95,7 @@ def converted(tmp_path_factory):
   assert kitti_moseg.main([str(src), dst, '--kitti-raw', raw, '--test-fraction', '0.3']) == 0
   with open(os.path.join(dst, 'conversion_report.json')) as f:
     report = json.load(f)
-  splits = {s: fmt.load_split(dst, s) for s in ('train', 'val')}
+  splits = {s: fmt.read_split(dst, s) for s in ('train', 'val')}
   images = {(im['sequence'], im['frame_index']): (s, im) for s in splits
             for im in splits[s].images}
   return dst, report, splits, images
@@ -198,7 +200,7 @@ def test_split_drives_is_deterministic_and_near_the_fraction():
 def test_parse_text_rejects_bad_lines(tmp_path, line, message):
   path = tmp_path / 'x.txt'
   path.write_text(f'2 0 0 0 5 5 2\n{line}\n')
-  with pytest.raises(fmt.DataError, match=message) as info:
+  with pytest.raises(DataError, match=message) as info:
     kitti_moseg.parse_text(path, H, W)
   assert 'x.txt:2' in str(info.value)
 

@@ -11,7 +11,7 @@ import nbclient
 import nbformat
 import pytest
 
-from imseg_jax.data import format as fmt
+from imseg_jax.data import files
 
 NOTEBOOKS = ('quickstart', 'train_kitti_instancemotseg', 'davis_multitask', 'your_video')
 
@@ -81,10 +81,10 @@ def test_quickstart_trains_evaluates_and_draws(quickstart):
   overlays = sorted((workdir / 'overlays').glob('*.png'))
   assert len(overlays) == 2                                     # tiny.py's train.num_overlays
   for path in overlays:
-    assert fmt.read_image(path).shape == (64, 3 * 64, 3)        # prediction | GT | flow
-  prototypes = fmt.read_image(workdir / 'figures' / 'prototypes.png')
+    assert files.read_image(path).shape == (64, 3 * 64, 3)        # prediction | GT | flow
+  prototypes = files.read_image(workdir / 'figures' / 'prototypes.png')
   assert prototypes.shape[0] > 64 and prototypes.shape[1] > 64
-  assert fmt.read_image(workdir / 'figures' / 'sample.png').shape == (64, 4 * 64, 3)
+  assert files.read_image(workdir / 'figures' / 'sample.png').shape == (64, 4 * 64, 3)
   assert _pngs_displayed(nb) == 4                               # sample, 2 overlays, prototypes
 
 
@@ -93,7 +93,7 @@ def test_your_video_runs_on_the_quickstart_checkpoint(repo_root, kernel_env, qui
   cwd = kernel_env / 'video'
   cwd.mkdir()
   root = next((kernel_env / 'cache' / 'synthetic').iterdir())
-  frames = [fmt.read_image(p) for p in sorted((root / 'images').rglob('*.png'))[:5]]
+  frames = [files.read_image(p) for p in sorted((root / 'images').rglob('*.png'))[:5]]
   video = str(cwd / 'clip.avi')
   writer = cv2.VideoWriter(video, cv2.VideoWriter_fourcc(*'MJPG'), 5, (64, 64))
   for frame in frames:
@@ -112,7 +112,7 @@ def test_your_video_runs_on_the_quickstart_checkpoint(repo_root, kernel_env, qui
     count += 1
   capture.release()
   assert count == len(frames)
-  assert fmt.read_image(cwd / 'first_overlay.png').shape == (64, 2 * 64, 3)  # overlay | flow
+  assert files.read_image(cwd / 'first_overlay.png').shape == (64, 2 * 64, 3)  # overlay | flow
   assert str(cwd / 'overlays.json') in _text(nb)
 
 

@@ -8,10 +8,14 @@ import numpy as np
 import pytest
 
 from imseg_jax import config
-from imseg_jax.data import flow as flow_io
+from imseg_jax.data import flow as flow_lib
+from imseg_jax.data import datasets
 from imseg_jax.data import format as fmt
+from imseg_jax.data import inputs
 from imseg_jax.data import pipeline
 from imseg_jax.data import tfds_builder
+from imseg_jax.data import files
+from imseg_jax.errors import DataError
 
 H, W = 48, 64
 OUT_H, OUT_W = 32, 40
@@ -27,12 +31,12 @@ def write_root(root, flow=True):
   images, annotations = [], []
   for i in range(NUM_FRAMES):
     frame = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
-    fmt.write_image(root / 'images' / f'{i:03d}.png', frame)
-    fmt.write_image(root / 'pairs' / f'{i:03d}.png', np.roll(frame, (1, 2), (0, 1)))
+    files.write_image(root / 'images' / f'{i:03d}.png', frame)
+    files.write_image(root / 'pairs' / f'{i:03d}.png', np.roll(frame, (1, 2), (0, 1)))
     image = {'id': 100 + i, 'file_name': f'{i:03d}.png', 'pair_file_name': f'{i:03d}.png',
              'width': W, 'height': H, 'sequence': 's', 'frame_index': i}
     if flow:
-      flow_io.write_flow(root / 'flow' / f'{i:03d}.flo',
+      flow_lib.write_flow(root / 'flow' / f'{i:03d}.flo',
                          np.broadcast_to(np.float32(FLOW), (H, W, 2)))
       image['flow_file_name'] = f'{i:03d}.flo'
     images.append(image)
@@ -142,7 +146,7 @@ def test_eval_keeps_order_pads_the_last_batch_and_does_not_augment(root):
     assert not valid[i].any()
   np.testing.assert_array_equal(valid.sum(1)[:NUM_FRAMES], [1, 0, 3, 1, 0, 3, 1])
   raw = pipeline.FrameSource(root, 'train', cfg.categories, need_flow=True)[2]
-  expected = pipeline.normalize_image(
+  expected = inputs.normalize_image(
       cv2.resize(raw['image'], (OUT_W, OUT_H), interpolation=cv2.INTER_LINEAR))
   np.testing.assert_allclose(out[0]['image'][2], expected, atol=1e-6)
   np.testing.assert_allclose(out[0]['boxes'][2, :3], raw['boxes'] / [W, H, W, H], atol=1e-6)
@@ -189,7 +193,7 @@ def test_tfds_round_trip_matches_the_canonical_source(root, tfds_dir):
 
 
 def test_tfds_split_matches_the_canonical_split(root, tfds_dir):
-  canonical, stored = pipeline.load_split(root, 'train'), pipeline.load_split(tfds_dir, 'train')
+  canonical, stored = datasets.load_split(root, 'train'), datasets.load_split(tfds_dir, 'train')
   assert isinstance(canonical, fmt.Split) and isinstance(stored, fmt.Split)
   assert stored.categories == canonical.categories
   image_keys = ('id', 'file_name', 'width', 'height')
@@ -198,15 +202,15 @@ def test_tfds_split_matches_the_canonical_split(root, tfds_dir):
   ann_keys = ('id', 'image_id', 'category_id', 'bbox', 'iscrowd', 'moving', 'segmentation')
   assert stored.anns_by_image == {i: [{k: a[k] for k in ann_keys} for a in anns]
                                   for i, anns in canonical.anns_by_image.items()}
-  with pytest.raises(fmt.DataError, match="no split 'val'"):
-    pipeline.load_split(tfds_dir, 'val')
+  with pytest.raises(DataError, match="no split 'val'"):
+    datasets.load_split(tfds_dir, 'val')
 
 
 def test_computed_flow_and_missing_flow_files(tmp_path):
   root = write_root(tmp_path)
   (root / 'flow' / '003.flo').unlink()
   message = r'003\.png.*flow/003\.flo.*python -m imseg_jax\.data\.flow'
-  with pytest.raises(fmt.DataError, match=message):
+  with pytest.raises(DataError, match=message):
     pipeline.make_loader(root, 'train', data_cfg(), 'rgb_of', 2, train=True, seed=0)
   source = pipeline.FrameSource(root, 'train', config.CATEGORIES, need_flow=True,
                                 flow_source='dis-ultrafast')
@@ -219,9 +223,9 @@ def test_computed_flow_and_missing_flow_files(tmp_path):
 
 def test_normalize_round_trip():
   rgb = np.random.default_rng(0).integers(0, 256, (4, 5, 3), dtype=np.uint8)
-  x = pipeline.normalize_image(rgb)
+  x = inputs.normalize_image(rgb)
   assert x.dtype == np.float32 and abs(float(x.mean())) < 1.0
-  np.testing.assert_array_equal(pipeline.denormalize_image(x), rgb)
+  np.testing.assert_array_equal(inputs.denormalize_image(x), rgb)
 
 
 def test_worker_processes_give_the_same_batches_and_a_json_state(root):

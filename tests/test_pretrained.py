@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 
 from imseg_jax import config as config_lib
-from imseg_jax import trainer
 from imseg_jax.models import backbones
 from imseg_jax.models import pretrained
 from imseg_jax.models import yolact
+from imseg_jax import train_state
 
 DATA = pathlib.Path(__file__).parent / 'data'
 # Set to a folder written with --full to check the published networks too (hundreds of MB).
@@ -218,7 +218,7 @@ def test_wrong_file_errors(tmp_path):
 def test_init_state_loads_model_pretrained():
   cfg = _tiny_cfg(motion_mode='rgb')
   cfg.model.pretrained = str(FIXTURES / 'mobilenet_v2.pth')
-  state = trainer.init_state(trainer.make_setup(cfg), jax.random.key(0))
+  state = train_state.init_state(train_state.make_setup(cfg), jax.random.key(0))
   expected = pretrained.read_state_dict(cfg.model.pretrained)
   np.testing.assert_array_equal(state.params['trunk']['backbone']['stage2_1']['expand']['conv']
                                 ['kernel'],

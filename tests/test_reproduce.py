@@ -6,10 +6,12 @@ import os
 import numpy as np
 import pytest
 
+from imseg_jax import charts
+from imseg_jax import checkpoints
 from imseg_jax import config as config_lib
 from imseg_jax import reproduce
 from imseg_jax import trainer
-from imseg_jax.data import format as fmt
+from imseg_jax.data import files
 
 RUNS = ['rgb', 'multitask']
 
@@ -108,14 +110,14 @@ def test_tables_have_the_runs_and_columns(ablation):
 
 def test_plots_are_drawn(ablation):
   out, rows = ablation
-  curves = fmt.read_image(out / 'training_curves.png')
-  points = fmt.read_image(out / 'ap_vs_latency.png')
+  curves = files.read_image(out / 'training_curves.png')
+  points = files.read_image(out / 'ap_vs_latency.png')
   assert curves.shape == points.shape == (600, 1000, 3)
   assert set(rows[1]['curves']) == {'motion', 'semantic'}
   steps, losses = rows[0]['curves']['motion']
   assert steps == [1, 2, 3, 4] and all(v > 0 for v in losses)
   for image, n in ((curves, 3), (points, 2)):                  # lines per run and head; points
-    for color in reproduce._PALETTE[:n]:
+    for color in charts.PALETTE[:n]:
       assert np.all(image[:, :770] == color, axis=-1).sum() > 50   # inside the axes
   empty = reproduce.loss_chart([])
   assert empty.shape == (600, 1000, 3)
@@ -123,12 +125,12 @@ def test_plots_are_drawn(ablation):
 
 def test_chart_ticks_and_colours():
   # Every series of a full report (ten runs, the multi-task run with two heads) has its colour.
-  assert len(set(reproduce._PALETTE)) >= len(reproduce.RUNS) + 1
-  np.testing.assert_allclose(10 ** reproduce._log_ticks(np.log10(6), np.log10(40)),
+  assert len(set(charts.PALETTE)) >= len(reproduce.RUNS) + 1
+  np.testing.assert_allclose(10 ** charts.log_ticks(np.log10(6), np.log10(40)),
                              [6, 7, 8, 9, 10, 20, 30, 40])
-  np.testing.assert_allclose(10 ** reproduce._log_ticks(np.log10(0.3), np.log10(60)),
+  np.testing.assert_allclose(10 ** charts.log_ticks(np.log10(0.3), np.log10(60)),
                              [0.5, 1, 2, 5, 10, 20, 50])
-  assert len(reproduce._log_ticks(np.log10(1.2), np.log10(1.3))) >= 2
+  assert len(charts.log_ticks(np.log10(1.2), np.log10(1.3))) >= 2
 
 
 def test_rerun_reuses_finished_runs(ablation, monkeypatch):
@@ -151,7 +153,7 @@ def test_rerun_reuses_finished_runs(ablation, monkeypatch):
 def test_unfinished_run_with_other_steps_is_refused(tmp_path):
   workdir = tmp_path / 'rgb'
   workdir.mkdir()
-  trainer.write_config(str(workdir), reproduce.run_config('rgb', 4, tiny=True))
+  checkpoints.write_config(str(workdir), reproduce.run_config('rgb', 4, tiny=True))
   with pytest.raises(ValueError, match='unfinished run of 4 steps'):
     reproduce.run_ablations(str(tmp_path), ['rgb'], 8, tiny=True, progress=False)
 

@@ -13,7 +13,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from imseg_jax import checkpoints
 from imseg_jax import config as config_lib
+from imseg_jax.data import datasets
+from imseg_jax import errors
+from imseg_jax import train_state
 from imseg_jax import trainer
 
 TINY = 'configs/synthetic/tiny.py'
@@ -41,9 +45,9 @@ def cache(tmp_path_factory):
 @pytest.fixture(scope='module')
 def multitask(repo_root, cache):
   """A resolved multi-task config, its setup, runner and a batch per task."""
-  cfg = trainer.resolve_datasets(tiny_config(repo_root, 'multitask', **{
+  cfg = datasets.resolve_datasets(tiny_config(repo_root, 'multitask', **{
       'train.lr': 0.05, 'train.warmup_steps': 0}))
-  setup = trainer.make_setup(cfg)
+  setup = train_state.make_setup(cfg)
   runner = trainer.Runner(setup)
   iterators = trainer.make_train_iterators(cfg)
   batches = {h: runner.shard_batch(trainer.model_batch(next(it))) for h, it in iterators.items()}
@@ -69,7 +73,7 @@ def test_task_schedule_alternates_k_steps(repo_root):
 def test_lr_schedule_warmup_and_decay():
   cfg = config_lib.base_config().train
   cfg.lr, cfg.warmup_init, cfg.warmup_steps, cfg.lr_steps = 1e-3, 1e-4, 10, (20, 30)
-  lr = trainer.lr_schedule(cfg)
+  lr = train_state.lr_schedule(cfg)
   assert np.isclose(lr(0), 1e-4) and np.isclose(lr(5), 5.5e-4)
   assert np.isclose(lr(15), 1e-3) and np.isclose(lr(25), 1e-4) and np.isclose(lr(35), 1e-5)
 
@@ -77,13 +81,13 @@ def test_lr_schedule_warmup_and_decay():
 def test_step_updates_trunk_and_own_head_only(multitask):
   cfg, setup, runner, batches = multitask
   for task, other in (('motion', 'semantic_head'), ('semantic', 'motion_head')):
-    state = trainer.init_state(setup, jax.random.key(0))
+    state = train_state.init_state(setup, jax.random.key(0))
     before = jax.device_get(state)
     new_state, metrics = runner.step(runner.replicate(state), batches[task], jax.random.key(1),
                                      task)
     after = jax.device_get(new_state)
     assert int(metrics['nonfinite']) == 0
-    own = trainer.HEAD_PARTS[task]
+    own = train_state.HEAD_PARTS[task]
     assert not _leaves_equal(after.params['trunk'], before.params['trunk'])
     assert not _leaves_equal(after.params[own], before.params[own])
     # The other head: parameters and optimiser state (momentum, weight decay) exactly unchanged.
@@ -100,7 +104,7 @@ def test_step_updates_trunk_and_own_head_only(multitask):
 
 def test_nonfinite_loss_skips_update(multitask):
   cfg, setup, runner, batches = multitask
-  state = runner.replicate(trainer.init_state(setup, jax.random.key(0)))
+  state = runner.replicate(train_state.init_state(setup, jax.random.key(0)))
   before = jax.device_get(state)
   bad = dict(batches['motion'])
   bad['image'] = bad['image'] * jnp.nan
@@ -114,7 +118,7 @@ def test_nonfinite_loss_skips_update(multitask):
 
 def test_loss_goes_down_on_repeated_batch(multitask):
   cfg, setup, runner, batches = multitask
-  state = runner.replicate(trainer.init_state(setup, jax.random.key(0)))
+  state = runner.replicate(train_state.init_state(setup, jax.random.key(0)))
   losses = []
   for i in range(12):
     state, metrics = runner.step(state, batches['motion'], jax.random.key(i), 'motion')
@@ -161,12 +165,12 @@ def test_sigint_checkpoints_and_resume_equals_uninterrupted(repo_root, cache, tm
     _hook_iterators(patch, interrupt)
     interrupted = tiny_config(repo_root, **overrides)
     assert trainer.train_and_evaluate(interrupted, str(tmp_path / 'resumed'), progress=False) == {}
-  manager = trainer.checkpoint_manager(str(tmp_path / 'resumed'), interrupted, read_only=True)
+  manager = checkpoints.checkpoint_manager(str(tmp_path / 'resumed'), interrupted, read_only=True)
   assert manager.all_steps() == [3]
   results = trainer.train_and_evaluate(interrupted, str(tmp_path / 'resumed'), progress=False)
   assert 'motion/mask_AP50' in results
-  _, _, full_vars = trainer.load_for_inference(str(tmp_path / 'full'))
-  _, _, resumed_vars = trainer.load_for_inference(str(tmp_path / 'resumed'))
+  _, _, full_vars = checkpoints.load_for_inference(str(tmp_path / 'full'))
+  _, _, resumed_vars = checkpoints.load_for_inference(str(tmp_path / 'resumed'))
   for a, b in zip(jax.tree_util.tree_leaves(full_vars), jax.tree_util.tree_leaves(resumed_vars)):
     np.testing.assert_allclose(a, b, atol=1e-6, rtol=0)
   lines = (tmp_path / 'resumed' / 'metrics.jsonl').read_text().splitlines()
@@ -179,10 +183,10 @@ def test_sigint_checkpoints_and_resume_equals_uninterrupted(repo_root, cache, tm
 def test_consecutive_nonfinite_losses_stop_the_run(repo_root, cache, tmp_path, monkeypatch):
   cfg = tiny_config(repo_root, **{'train.num_steps': 6, 'train.max_nonfinite': 2})
   _hook_iterators(monkeypatch, lambda n, b: dict(b, image=b['image'] * np.nan) if n > 1 else b)
-  with pytest.raises(trainer.TrainingError, match='2 consecutive steps had a non-finite loss'):
+  with pytest.raises(errors.TrainingError, match='2 consecutive steps had a non-finite loss'):
     trainer.train_and_evaluate(cfg, str(tmp_path / 'nan'), progress=False)
   # The checkpoint written on the way out holds the last finite parameters.
-  _, _, variables = trainer.load_for_inference(str(tmp_path / 'nan'))
+  _, _, variables = checkpoints.load_for_inference(str(tmp_path / 'nan'))
   assert all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(variables))
 
 
@@ -194,16 +198,16 @@ def test_interrupted_save_leaves_previous_checkpoint_loadable(repo_root, cache, 
   partial = workdir / 'checkpoints' / '7.orbax-checkpoint-tmp-1234'
   (partial / 'state').mkdir(parents=True)
   (partial / 'state' / 'garbage').write_bytes(b'\0' * 10)
-  _, _, variables = trainer.load_for_inference(str(workdir))
+  _, _, variables = checkpoints.load_for_inference(str(workdir))
   assert jax.tree_util.tree_leaves(variables)
-  manager = trainer.checkpoint_manager(str(workdir), trainer.read_config(str(workdir)),
+  manager = checkpoints.checkpoint_manager(str(workdir), checkpoints.read_config(str(workdir)),
                                        read_only=True)
   assert manager.latest_step() == 2
 
 
 def test_load_for_inference_errors(tmp_path):
   with pytest.raises(FileNotFoundError, match='config.json'):
-    trainer.load_for_inference(str(tmp_path))
+    checkpoints.load_for_inference(str(tmp_path))
 
 
 DATA_PARALLEL_SCRIPT = textwrap.dedent('''
@@ -215,10 +219,10 @@ DATA_PARALLEL_SCRIPT = textwrap.dedent('''
     from imseg_jax import config as config_lib, trainer
     cfg = config_lib.load_config(sys.argv[1])
     cfg.train.batch_size = 4
-    cfg = trainer.resolve_datasets(cfg)
-    setup = trainer.make_setup(cfg)
+    cfg = datasets.resolve_datasets(cfg)
+    setup = train_state.make_setup(cfg)
     local = trainer.model_batch(next(trainer.make_train_iterators(cfg)['motion']))
-    fresh = lambda: trainer.init_state(setup, jax.random.key(0))   # steps donate their state
+    fresh = lambda: train_state.init_state(setup, jax.random.key(0))   # steps donate their state
     rng = jax.random.key(3)
     results = {}
     for n in (1, 4):
@@ -240,7 +244,7 @@ DATA_PARALLEL_SCRIPT = textwrap.dedent('''
 
 
 def test_data_parallel_equals_single_device(repo_root, cache, tmp_path):
-  trainer.resolve_datasets(tiny_config(repo_root))   # generated here: the script has no main guard
+  datasets.resolve_datasets(tiny_config(repo_root))   # generated here: the script has no main guard
   script = tmp_path / 'dp.py'
   script.write_text(DATA_PARALLEL_SCRIPT)
   env = dict(os.environ, IMSEG_JAX_CACHE=str(cache), PYTHONPATH=str(repo_root))

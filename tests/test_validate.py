@@ -6,6 +6,7 @@ import pytest
 from imseg_jax.data import flow
 from imseg_jax.data import format as fmt
 from imseg_jax.data import validate
+from imseg_jax.data import files
 
 H, W = 24, 32
 CATEGORIES = [{'id': 1, 'name': 'car'}, {'id': 2, 'name': 'pedestrian'}]
@@ -19,8 +20,8 @@ def _make_root(root):
   images, anns = [], []
   for i in range(3):
     name = f'seq/{i:03d}.png'
-    fmt.write_image(root / 'images' / name, rng.integers(0, 256, (H, W, 3), dtype=np.uint8))
-    fmt.write_image(root / 'pairs' / name, rng.integers(0, 256, (H, W, 3), dtype=np.uint8))
+    files.write_image(root / 'images' / name, rng.integers(0, 256, (H, W, 3), dtype=np.uint8))
+    files.write_image(root / 'pairs' / name, rng.integers(0, 256, (H, W, 3), dtype=np.uint8))
     flow.write_flo(root / 'flow' / f'seq/{i:03d}.flo', np.zeros((H, W, 2), np.float32))
     images.append({'id': i + 1, 'file_name': name, 'pair_file_name': name,
                    'flow_file_name': f'seq/{i:03d}.flo', 'width': W, 'height': H,
@@ -71,7 +72,7 @@ def _drop(kind, index, key):
 
 
 def _write_png(path, h, w):
-  return lambda root: fmt.write_image(root / path, np.zeros((h, w, 3), np.uint8))
+  return lambda root: files.write_image(root / path, np.zeros((h, w, 3), np.uint8))
 
 
 def _truncate(path):

@@ -2,9 +2,9 @@
 
 import numpy as np
 
-from imseg_jax import fusion
+from imseg_jax import head_fusion
 from imseg_jax import viz
-from imseg_jax.data import format as format_lib
+from imseg_jax.data import files
 
 H, W = 120, 160
 
@@ -43,7 +43,7 @@ def test_overlay_fills_motion_and_outlines_semantic():
 
 def test_overlay_labels_follow_fusion():
   frame, dets = _scene()
-  fused = fusion.fuse(dets['semantic'], dets['motion'])
+  fused = head_fusion.fuse(dets['semantic'], dets['motion'])
   assert list(fused['motion_unknown']) == [False, True]
   out = viz.overlay(frame, dets, ('car',) * 5, fused)
   plain = viz.overlay(frame, dets, ('car',) * 5)
@@ -101,5 +101,5 @@ def test_prototype_figure_layout(tmp_path):
   assert both.shape[1] == frame_w + 3 * grid.shape[1] + 3 * 16
   assert motion_only.shape[1] == both.shape[1] - grid.shape[1] - 16
   path = tmp_path / 'fig.png'
-  format_lib.write_image(path, both)
-  assert np.array_equal(format_lib.read_image(path), both)
+  files.write_image(path, both)
+  assert np.array_equal(files.read_image(path), both)

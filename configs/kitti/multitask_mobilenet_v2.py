@@ -10,11 +10,7 @@ InstanceMotSeg (the paper's semantic + DAVIS alternation).
   python -m imseg_jax.benchmark --config configs/kitti/multitask_mobilenet_v2.py
 """
 
-import os
-import sys
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from kitti_common import multitask_config  # pylint: disable=wrong-import-position
+from imseg_jax.presets import multitask_config
 
 
 def get_config(arg=None):

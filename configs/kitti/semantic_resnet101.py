@@ -5,11 +5,7 @@
   python -m imseg_jax.benchmark --config configs/kitti/semantic_resnet101.py
 """
 
-import os
-import sys
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from kitti_common import kitti_config  # pylint: disable=wrong-import-position
+from imseg_jax.presets import kitti_config
 
 
 def get_config(arg=None):

@@ -14,7 +14,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-MEAN_RGB = (123.68, 116.78, 103.94)   # YOLACT's mean in RGB order: expand's fill, normalisation
+from imseg_jax.data import inputs
+
 INSTANCE_KEYS = ('boxes', 'masks', 'classes', 'moving', 'crowd')
 FRAME_KEYS = ('image', 'pair')
 
@@ -128,7 +129,7 @@ def _expand(s: dict, rng: np.random.Generator, max_ratio: float) -> dict:
   top = int(rng.uniform(0, h * ratio - h))
   out_h, out_w = int(h * ratio), int(w * ratio)
   s = dict(s)
-  fill = np.round(MEAN_RGB).astype(np.uint8)
+  fill = np.round(inputs.MEAN_RGB).astype(np.uint8)
   for key in FRAME_KEYS:
     if key in s:
       canvas = np.empty((out_h, out_w, 3), np.uint8)

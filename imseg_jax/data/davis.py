@@ -24,6 +24,8 @@ import numpy as np
 import tqdm
 
 from imseg_jax.data import format as fmt
+from imseg_jax.data import files
+from imseg_jax.errors import DataError
 
 CATEGORIES = [{'id': 1, 'name': 'object'}]
 SPLITS = ('train', 'val')
@@ -37,7 +39,7 @@ def find_root(src) -> pathlib.Path:
   for root in (pathlib.Path(src), pathlib.Path(src, 'DAVIS')):
     if (root / 'ImageSets' / '2017').is_dir():
       return root
-  raise fmt.DataError(f'{src}: no ImageSets/2017 folder here or in {src}/DAVIS (extract '
+  raise DataError(f'{src}: no ImageSets/2017 folder here or in {src}/DAVIS (extract '
                       f'DAVIS-2017-trainval-<res>.zip here)')
 
 
@@ -52,7 +54,7 @@ def _png_palette(data: bytes, path) -> np.ndarray:
     if kind in (b'IDAT', b'IEND'):
       break
     offset += length + 12
-  raise fmt.DataError(f'{path}: palette PNG without a PLTE chunk')
+  raise DataError(f'{path}: palette PNG without a PLTE chunk')
 
 
 def read_index_png(path) -> np.ndarray:
@@ -61,17 +63,17 @@ def read_index_png(path) -> np.ndarray:
   OpenCV expands palettes to colours, so each colour is mapped back to its palette index; a
   colour listed at two indices is ambiguous and a DataError.
   """
-  data = fmt.read_bytes(path)
+  data = files.read_bytes(path)
   if data[:8] != _PNG_SIGNATURE or len(data) < 26:
-    raise fmt.DataError(f'{path}: not a PNG file')
+    raise DataError(f'{path}: not a PNG file')
   bit_depth, color_type = data[24], data[25]
   image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
   if image is None:
-    raise fmt.DataError(f'{path}: corrupt PNG file')
+    raise DataError(f'{path}: corrupt PNG file')
   if color_type == 0 and bit_depth == 8:
     return image
   if color_type != 3:
-    raise fmt.DataError(f'{path}: expected a palette PNG of object ids, got PNG colour type '
+    raise DataError(f'{path}: expected a palette PNG of object ids, got PNG colour type '
                         f'{color_type}')
   palette = _png_palette(data, path).astype(np.int64)
   palette_codes = palette[:, 0] << 16 | palette[:, 1] << 8 | palette[:, 2]
@@ -82,7 +84,7 @@ def read_index_png(path) -> np.ndarray:
   for k, code in enumerate(codes):
     indices = np.flatnonzero(palette_codes == code)
     if len(indices) != 1:
-      raise fmt.DataError(f'{path}: colour #{code:06x} is at {len(indices)} palette indices '
+      raise DataError(f'{path}: colour #{code:06x} is at {len(indices)} palette indices '
                           f'{indices.tolist()}; cannot tell the object id')
     lut[k] = indices[0]
   return lut[inverse].reshape(image.shape[:2])
@@ -117,10 +119,10 @@ def _sequences(root: pathlib.Path) -> dict[str, list[str]]:
   splits, seen = {}, {}
   for split in SPLITS:
     path = root / 'ImageSets' / '2017' / f'{split}.txt'
-    names = fmt.read_bytes(path).decode('utf-8', 'replace').split()
+    names = files.read_bytes(path).decode('utf-8', 'replace').split()
     for name in names:
       if name in seen:
-        raise fmt.DataError(f'{path}: sequence {name!r} is also in the {seen[name]} list')
+        raise DataError(f'{path}: sequence {name!r} is also in the {seen[name]} list')
       seen[name] = split
     splits[split] = names
   return splits
@@ -168,17 +170,17 @@ def convert(src, dst, resolution: str = '480p', progress: bool = True) -> dict:
         label_path = label_dir / seq / f'{stem}.png'
         try:
           ids = read_index_png(label_path)
-          h, w = fmt.read_image(frame_path).shape[:2]
+          h, w = files.read_image(frame_path).shape[:2]
           if ids.shape != (h, w):
-            raise fmt.DataError(f'{label_path}: size {ids.shape[1]}x{ids.shape[0]} differs from '
+            raise DataError(f'{label_path}: size {ids.shape[1]}x{ids.shape[0]} differs from '
                                 f'its frame {frame_path} ({w}x{h})')
-        except fmt.DataError as e:
+        except DataError as e:
           skipped.append({'sequence': seq, 'frame': stem, 'reason': str(e)})
           continue
         for out in (os.path.join(dst, fmt.IMAGE_DIR, seq, name),
                     os.path.join(dst, fmt.PAIR_DIR, seq, pair)):
           if out not in written:
-            fmt.write_bytes(out, fmt.read_bytes(frame_dir / seq / os.path.basename(out)))
+            files.write_bytes(out, files.read_bytes(frame_dir / seq / os.path.basename(out)))
             written.add(out)
         image_id += 1
         images[split].append({
@@ -200,7 +202,7 @@ def convert(src, dst, resolution: str = '480p', progress: bool = True) -> dict:
         'void_regions': sum(1 for a in annotations[split] if a['iscrowd'])}
   report = {'source': str(root), 'resolution': resolution, 'counts': counts,
             'unannotated_frames': unannotated, 'skipped_frames': skipped}
-  fmt.write_json(os.path.join(dst, 'conversion_report.json'), report)
+  files.write_json(os.path.join(dst, 'conversion_report.json'), report)
   return report
 
 

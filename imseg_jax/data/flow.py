@@ -1,30 +1,20 @@
 """Optical flow: Middlebury .flo and KITTI 16-bit PNG I/O, OpenCV flow, warping, colour coding.
 
-Convention (DESIGN.md): `flow[y, x] = (dx, dy)` means pixel (x, y) of the annotated frame is found
+Convention (docs/datasets.md): `flow[y, x] = (dx, dy)` means pixel (x, y) of the annotated frame is found
 at (x + dx, y + dy) in the paired frame, so `warp(pair, flow)` reproduces the annotated frame.
 
-Command line: precompute flow for every frame of a canonical root (parallel, resumable) and record
-it in the split JSON files:
-
-  python -m imseg_jax.data.flow ROOT [--method dis-medium] [--workers N] [--splits train val]
-      [--format flo|png]
+`python -m imseg_jax.data.precompute_flow` computes flow files for a whole canonical root.
 """
 
 from __future__ import annotations
 
-import argparse
-import concurrent.futures
-import multiprocessing
-import os
 import pathlib
-import sys
-import time
 
 import cv2
 import numpy as np
-import tqdm
 
-from imseg_jax.data import format as fmt
+from imseg_jax.data import files
+from imseg_jax.errors import DataError
 
 FLOW_METHODS = ('dis-ultrafast', 'dis-fast', 'dis-medium', 'farneback')
 
@@ -54,15 +44,15 @@ def _check_flow(flow, what) -> np.ndarray:
 
 def read_flo(path) -> np.ndarray:
   """Reads a Middlebury .flo file: float32 [H, W, 2]."""
-  raw = fmt.read_bytes(path)
+  raw = files.read_bytes(path)
   if len(raw) < 12 or np.frombuffer(raw, '<f4', 1)[0] != _FLO_MAGIC:
-    raise fmt.DataError(f'{path}: not a .flo file (bad magic number)')
+    raise DataError(f'{path}: not a .flo file (bad magic number)')
   width, height = (int(v) for v in np.frombuffer(raw, '<i4', 2, offset=4))
   if width <= 0 or height <= 0:
-    raise fmt.DataError(f'{path}: bad .flo size {width}x{height}')
+    raise DataError(f'{path}: bad .flo size {width}x{height}')
   expected = 12 + width * height * 8
   if len(raw) != expected:
-    raise fmt.DataError(f'{path}: .flo of {width}x{height} needs {expected} bytes, file has '
+    raise DataError(f'{path}: .flo of {width}x{height} needs {expected} bytes, file has '
                         f'{len(raw)} (truncated or corrupt)')
   return np.frombuffer(raw, '<f4', offset=12).reshape(height, width, 2).copy()
 
@@ -72,7 +62,7 @@ def write_flo(path, flow) -> None:
   flow = _check_flow(flow, path)
   h, w = flow.shape[:2]
   header = np.array([_FLO_MAGIC], '<f4').tobytes() + np.array([w, h], '<i4').tobytes()
-  fmt.write_bytes(path, header + flow.astype('<f4').tobytes())
+  files.write_bytes(path, header + flow.astype('<f4').tobytes())
 
 
 # KITTI 16-bit PNG.
@@ -80,12 +70,12 @@ def write_flo(path, flow) -> None:
 
 def read_kitti_flow(path) -> tuple[np.ndarray, np.ndarray]:
   """Reads a KITTI flow PNG: (flow float32 [H, W, 2], valid bool [H, W]); invalid flow is 0."""
-  raw = fmt.read_bytes(path)
+  raw = files.read_bytes(path)
   image = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED)
   if image is None:
-    raise fmt.DataError(f'{path}: corrupt or unsupported PNG file')
+    raise DataError(f'{path}: corrupt or unsupported PNG file')
   if image.dtype != np.uint16 or image.ndim != 3 or image.shape[2] != 3:
-    raise fmt.DataError(f'{path}: KITTI flow must be a 16-bit 3-channel PNG, got {image.dtype} '
+    raise DataError(f'{path}: KITTI flow must be a 16-bit 3-channel PNG, got {image.dtype} '
                         f'{image.shape}')
   bgr = image.astype(np.float32)                # OpenCV order on disk: B = valid, G = v, R = u
   valid = image[..., 0] > 0
@@ -108,8 +98,8 @@ def write_kitti_flow(path, flow, valid=None) -> None:
   bgr = np.stack([valid.astype(np.uint16), coded[..., 1], coded[..., 0]], axis=-1)
   ok, data = cv2.imencode('.png', bgr)
   if not ok:
-    raise fmt.DataError(f'{path}: OpenCV could not encode the flow PNG')
-  fmt.write_bytes(path, data.tobytes())
+    raise DataError(f'{path}: OpenCV could not encode the flow PNG')
+  files.write_bytes(path, data.tobytes())
 
 
 def read_flow(path) -> np.ndarray:
@@ -119,7 +109,7 @@ def read_flow(path) -> np.ndarray:
     return read_flo(path)
   if ext == '.png':
     return read_kitti_flow(path)[0]
-  raise fmt.DataError(f'{path}: unknown flow file type (expected .flo or .png)')
+  raise DataError(f'{path}: unknown flow file type (expected .flo or .png)')
 
 
 def write_flow(path, flow) -> None:
@@ -136,7 +126,7 @@ def write_flow(path, flow) -> None:
 # Computing, warping and showing flow.
 
 
-def _check_method(method: str) -> None:
+def check_method(method: str) -> None:
   if method not in FLOW_METHODS:
     raise ValueError(f'unknown flow method {method!r}; choose one of {", ".join(FLOW_METHODS)}')
 
@@ -144,7 +134,7 @@ def _check_method(method: str) -> None:
 def compute_flow(frame_rgb: np.ndarray, pair_rgb: np.ndarray, method: str = 'dis-medium'
                  ) -> np.ndarray:
   """Dense flow from the annotated frame to its pair (float32 [H, W, 2], DESIGN.md convention)."""
-  _check_method(method)
+  check_method(method)
   for name, rgb in (('frame', frame_rgb), ('pair', pair_rgb)):
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
       raise ValueError(f'{name} must be uint8 [H, W, 3] RGB, got {rgb.dtype} {rgb.shape}')
@@ -205,102 +195,3 @@ def flow_to_color(flow: np.ndarray, max_magnitude: float | None = None) -> np.nd
   rgb = np.floor(255 * colour).astype(np.uint8)
   rgb[~finite] = 0
   return rgb
-
-
-# Command line: precompute flow for a canonical root.
-
-
-def _flow_job(job: tuple) -> tuple:
-  """Computes (or keeps) one frame's flow file; returns (keys, flow_file_name, status, seconds)."""
-  root, keys, image, method, flow_name = job
-  target = os.path.join(root, fmt.FLOW_DIR, flow_name)
-  start = time.perf_counter()
-  try:
-    if os.path.exists(target):
-      try:
-        if read_flow(target).shape[:2] == (image['height'], image['width']):
-          return keys, flow_name, 'skipped', 0.0
-      except fmt.DataError:
-        pass                                    # unreadable leftover: compute it again
-    frames = fmt.read_frame(root, image)
-    write_flow(target, compute_flow(frames['image'], frames['pair'], method))
-  except (fmt.DataError, ValueError) as e:
-    return keys, None, str(e), 0.0
-  return keys, flow_name, 'computed', time.perf_counter() - start
-
-
-def _init_worker() -> None:
-  cv2.setNumThreads(1)                          # parallelism comes from the processes
-
-
-def precompute_flow(root, method: str = 'dis-medium', workers: int = 1, splits=None,
-                    file_format: str = 'flo') -> dict:
-  """Computes flow for every frame of the splits and records `flow_file_name` in their JSON.
-
-  Frames whose flow file exists with the right size are kept (so an interrupted run resumes).
-  Returns counts of computed, skipped and failed frames, the errors and compute seconds per frame.
-  """
-  _check_method(method)
-  root = str(root)
-  splits = list(splits) if splits else fmt.list_splits(root)
-  if not splits:
-    raise fmt.DataError(f'{os.path.join(root, fmt.ANNOTATION_DIR)}: no split JSON files found')
-  for split in splits:
-    fmt.load_split(root, split)                 # fails early, naming the file, on a bad JSON
-  data = {split: fmt.read_split_json(root, split) for split in splits}  # rewritten with all keys
-  jobs = {}                                     # flow file -> job; a frame in two splits once
-  for split in splits:
-    for i, image in enumerate(data[split]['images']):
-      flow_name = str(pathlib.PurePosixPath(image['file_name']).with_suffix('.' + file_format))
-      jobs.setdefault(flow_name, (root, [], image, method, flow_name))[1].append((split, i))
-  jobs = list(jobs.values())
-  progress = dict(total=len(jobs), desc='flow', unit='frame')
-  if workers > 1:
-    # Spawned workers hold no copy of the caller's threads (e.g. JAX's); a dead worker raises.
-    with concurrent.futures.ProcessPoolExecutor(
-        workers, mp_context=multiprocessing.get_context('spawn'), initializer=_init_worker) as pool:
-      results = list(tqdm.tqdm(pool.map(_flow_job, jobs, chunksize=4), **progress))
-  else:
-    results = [_flow_job(job) for job in tqdm.tqdm(jobs, **progress)]
-  errors, seconds, counts = [], 0.0, {'computed': 0, 'skipped': 0}
-  for keys, flow_name, status, elapsed in results:
-    if flow_name is None:
-      errors.append(status)
-      continue
-    counts[status] += 1
-    seconds += elapsed
-    for split, i in keys:
-      data[split]['images'][i]['flow_file_name'] = flow_name
-  for split in splits:
-    fmt.write_split_json(root, split, data[split])
-  return {**counts, 'failed': len(errors), 'errors': errors,
-          'seconds_per_frame': seconds / max(counts['computed'], 1)}
-
-
-def main(argv=None) -> int:
-  parser = argparse.ArgumentParser(
-      prog='python -m imseg_jax.data.flow',
-      description='Precompute optical flow for a canonical root and record it in the split JSON.')
-  parser.add_argument('root')
-  parser.add_argument('--method', default='dis-medium', choices=FLOW_METHODS)
-  parser.add_argument('--workers', type=int, default=os.cpu_count() or 1)
-  parser.add_argument('--splits', nargs='+', help='default: every split of the root')
-  parser.add_argument('--format', default='flo', choices=('flo', 'png'),
-                      help='flo: exact float32; png: KITTI 16-bit (1/64 px, smaller)')
-  args = parser.parse_args(argv)
-  start = time.perf_counter()
-  try:
-    result = precompute_flow(args.root, args.method, args.workers, args.splits, args.format)
-  except fmt.DataError as e:
-    print(f'error: {e}', file=sys.stderr)
-    return 1
-  for error in result['errors']:
-    print(f'error: {error}', file=sys.stderr)
-  print(f'computed {result["computed"]}, skipped {result["skipped"]}, failed {result["failed"]} '
-        f'frames in {time.perf_counter() - start:.1f} s; '
-        f'{1000 * result["seconds_per_frame"]:.1f} ms per computed frame ({args.method})')
-  return 1 if result['failed'] else 0
-
-
-if __name__ == '__main__':
-  sys.exit(main())

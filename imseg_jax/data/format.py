@@ -19,11 +19,13 @@ import json
 import os
 import pathlib
 import sys
-import threading
 
-import cv2
 import numpy as np
 from pycocotools import mask as mask_util
+
+from imseg_jax.data import files
+from imseg_jax.data import flow as flow_lib
+from imseg_jax.errors import DataError
 
 IMAGE_DIR = 'images'
 PAIR_DIR = 'pairs'
@@ -33,77 +35,6 @@ ANNOTATION_DIR = 'annotations'
 IMAGE_KEYS = ('id', 'file_name', 'width', 'height', 'pair_file_name')
 ANNOTATION_KEYS = ('id', 'image_id', 'category_id', 'bbox', 'segmentation', 'moving')
 CATEGORY_KEYS = ('id', 'name')
-
-_JPEG_QUALITY = 95
-
-
-class DataError(ValueError):
-  """A dataset file is missing, unreadable or does not follow the canonical format."""
-
-
-# Images.
-
-
-def write_image(path, rgb: np.ndarray) -> None:
-  """Writes an 8-bit RGB image as PNG or JPEG (by extension); PNG bytes depend only on pixels."""
-  rgb = np.asarray(rgb)
-  if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
-    raise ValueError(f'{path}: expected uint8 [H, W, 3] RGB, got {rgb.dtype} {rgb.shape}')
-  ext = pathlib.Path(path).suffix.lower()
-  if ext == '.png':
-    params = [cv2.IMWRITE_PNG_COMPRESSION, 3]
-  elif ext in ('.jpg', '.jpeg'):
-    params = [cv2.IMWRITE_JPEG_QUALITY, _JPEG_QUALITY]
-  else:
-    raise ValueError(f'{path}: image extension must be .png, .jpg or .jpeg')
-  ok, data = cv2.imencode(ext, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params)
-  if not ok:
-    raise DataError(f'{path}: OpenCV could not encode the image')
-  write_bytes(path, data.tobytes())
-
-
-def decode_image(data: bytes, what) -> np.ndarray:
-  """Decodes PNG/JPEG bytes of an 8-bit 3-channel image (alpha dropped) to RGB uint8 [H, W, 3].
-
-  `what` (the file, or the record the bytes come from) names the source in errors.
-  """
-  image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-  if image is None:
-    raise DataError(f'{what}: corrupt or unsupported image file')
-  if image.dtype != np.uint8:
-    raise DataError(f'{what}: image must be 8-bit, got {image.dtype}')
-  if image.ndim != 3 or image.shape[2] not in (3, 4):
-    channels = 1 if image.ndim == 2 else image.shape[2]
-    raise DataError(f'{what}: image must have 3 channels (RGB), got {channels}')
-  return cv2.cvtColor(image, cv2.COLOR_BGR2RGB if image.shape[2] == 3 else cv2.COLOR_BGRA2RGB)
-
-
-def read_image(path) -> np.ndarray:
-  """Reads an 8-bit 3-channel image (alpha dropped) as RGB uint8 [H, W, 3]."""
-  return decode_image(read_bytes(path), path)
-
-
-def read_bytes(path) -> bytes:
-  """Reads a whole file; a missing or unreadable file is a DataError naming it."""
-  try:
-    with open(path, 'rb') as f:
-      return f.read()
-  except OSError as e:
-    raise DataError(f'{path}: cannot read file ({e.strerror or e})') from e
-
-
-def write_bytes(path, data: bytes) -> None:
-  """Writes a file atomically (temporary file in the same folder, then rename), making parents."""
-  path = pathlib.Path(path)
-  path.parent.mkdir(parents=True, exist_ok=True)
-  tmp = path.with_name(f'.{path.name}.{os.getpid()}.{threading.get_ident()}.tmp')
-  try:
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-  except BaseException:
-    tmp.unlink(missing_ok=True)
-    raise
-
 
 # Masks.
 
@@ -260,23 +191,10 @@ def list_splits(root) -> list[str]:
   return sorted(p.stem for p in folder.glob('*.json')) if folder.is_dir() else []
 
 
-def _to_json(value):
-  if isinstance(value, np.integer):
-    return int(value)
-  if isinstance(value, np.floating):
-    return float(value)
-  if isinstance(value, np.ndarray):
-    return value.tolist()
-  raise TypeError(f'{type(value).__name__} is not JSON serialisable')
-
-
 def read_split_json(root, split: str) -> dict:
   """The raw JSON object of a split; DataError naming the file if missing or unparsable."""
   path = split_path(root, split)
-  try:
-    data = json.loads(read_bytes(path))
-  except (json.JSONDecodeError, UnicodeDecodeError) as e:
-    raise DataError(f'{path}: not valid JSON ({e})') from e
+  data = files.read_json(path)
   if not isinstance(data, dict):
     raise DataError(f'{path}: top level must be a JSON object')
   return data
@@ -285,8 +203,8 @@ def read_split_json(root, split: str) -> dict:
 def write_split_json(root, split: str, data: dict) -> str:
   """Writes a split's JSON object deterministically (sorted keys, compact) and atomically."""
   path = split_path(root, split)
-  text = json.dumps(data, sort_keys=True, separators=(',', ':'), default=_to_json)
-  write_bytes(path, text.encode('utf-8'))
+  text = json.dumps(data, sort_keys=True, separators=(',', ':'), default=files.to_json)
+  files.write_bytes(path, text.encode('utf-8'))
   return path
 
 
@@ -311,7 +229,7 @@ def write_split(root, split: str, images: list[dict], annotations: list[dict],
       'images': list(images), 'annotations': list(annotations), 'categories': list(categories)})
 
 
-def load_split(root, split: str) -> Split:
+def read_split(root, split: str) -> Split:
   """Reads one split; DataError with the JSON path on missing keys, duplicate or dangling ids
   (an annotation's image or category that the split does not list)."""
   path = split_path(root, split)
@@ -347,9 +265,8 @@ def read_frame(root, image: dict, need_flow: bool = False) -> dict:
 
   Flow is float32 [H, W, 2]; a DataError names the file of any size mismatch.
   """
-  from imseg_jax.data import flow as flow_io  # flow.py imports this module
   frame_file, pair_file = image_path(root, image), pair_path(root, image)
-  frame, pair = read_image(frame_file), read_image(pair_file)
+  frame, pair = files.read_image(frame_file), files.read_image(pair_file)
   expected = (image['height'], image['width'])
   if frame.shape[:2] != expected:
     raise DataError(f'{frame_file}: size {frame.shape[1]}x{frame.shape[0]} differs from the JSON '
@@ -360,7 +277,7 @@ def read_frame(root, image: dict, need_flow: bool = False) -> dict:
   out = {'image': frame, 'pair': pair}
   if need_flow:
     flow_file = flow_path(root, image)
-    flow = flow_io.read_flow(flow_file)
+    flow = flow_lib.read_flow(flow_file)
     if flow.shape[:2] != frame.shape[:2]:
       raise DataError(f'{frame_file} ({frame.shape[1]}x{frame.shape[0]}) and its flow {flow_file} '
                       f'({flow.shape[1]}x{flow.shape[0]}) differ in size')
@@ -369,11 +286,6 @@ def read_frame(root, image: dict, need_flow: bool = False) -> dict:
 
 
 # Conversion reports (written by the dataset converters).
-
-
-def write_json(path, data) -> None:
-  """Writes an indented JSON report file atomically."""
-  write_bytes(path, json.dumps(data, indent=1, default=_to_json).encode('utf-8'))
 
 
 def format_conversion_report(report: dict, max_lines: int = 10) -> str:

@@ -31,6 +31,8 @@ from scipy import optimize
 import tqdm
 
 from imseg_jax.data import format as fmt
+from imseg_jax.data import files
+from imseg_jax.errors import DataError
 
 # Class ids of the release's text files. Ids 1-4 and 6 are the paper's five classes; sitter, tram
 # and misc are kept as categories of their own (semantic training uses `data.categories`).
@@ -61,20 +63,20 @@ def find_drives(src) -> dict[str, pathlib.Path]:
   """Maps drive names (`2011_09_26_drive_0001`) to their folders: those holding Text_data_Output."""
   src = pathlib.Path(src)
   if not src.is_dir():
-    raise fmt.DataError(f'{src}: not a directory')
+    raise DataError(f'{src}: not a directory')
   drives = {}
   for text_dir in sorted(src.glob(f'**/{SUBDIRS["text"]}')):
     folder = text_dir.parent
     matches = _DRIVE_RE.findall(str(folder.resolve()))
     if not matches:
-      raise fmt.DataError(f'{folder}: cannot tell the drive from the folder name (expected '
+      raise DataError(f'{folder}: cannot tell the drive from the folder name (expected '
                           f'2011_09_26_drive_NNNN_sync_output_Data)')
     name = f'{matches[-1][0]}_drive_{matches[-1][1]}'
     if name in drives:
-      raise fmt.DataError(f'drive {name} found twice: {drives[name]} and {folder}')
+      raise DataError(f'drive {name} found twice: {drives[name]} and {folder}')
     drives[name] = folder
   if not drives:
-    raise fmt.DataError(f'{src}: no drive folders (folders with {SUBDIRS["text"]}/) found')
+    raise DataError(f'{src}: no drive folders (folders with {SUBDIRS["text"]}/) found')
   return drives
 
 
@@ -90,7 +92,7 @@ def frame_files(folder, suffixes) -> dict[int, str]:
       continue
     index = int(match.group(1))
     if index in files:
-      raise fmt.DataError(f'{folder}: two files for frame {index}: {files[index]} and {path}')
+      raise DataError(f'{folder}: two files for frame {index}: {files[index]} and {path}')
     files[index] = str(path)
   return files
 
@@ -102,7 +104,7 @@ def raw_frame_dir(raw, drive: str) -> pathlib.Path:
 
 def _integer(value: float, what: str, where: str) -> int:
   if not value.is_integer():
-    raise fmt.DataError(f'{where}: {what} must be an integer, got {value}')
+    raise DataError(f'{where}: {what} must be an integer, got {value}')
   return int(value)
 
 
@@ -112,7 +114,7 @@ def parse_text(path, height: int, width: int) -> list[dict]:
   Returns dicts with `instance_id`, `moving`, `class_id` and `box` (x0, y0, x1, y1) clipped to
   the frame. A malformed line is a DataError naming the file and line.
   """
-  text = fmt.read_bytes(path).decode('utf-8', 'replace')
+  text = files.read_bytes(path).decode('utf-8', 'replace')
   objects = []
   for number, line in enumerate(text.splitlines(), 1):
     fields = line.replace(',', ' ').split()
@@ -120,28 +122,28 @@ def parse_text(path, height: int, width: int) -> list[dict]:
       continue
     where = f'{path}:{number}'
     if len(fields) != 7:
-      raise fmt.DataError(f'{where}: {len(fields)} fields, expected 7 ({_TEXT_FIELDS})')
+      raise DataError(f'{where}: {len(fields)} fields, expected 7 ({_TEXT_FIELDS})')
     try:
       values = [float(v) for v in fields]
     except ValueError:
-      raise fmt.DataError(f'{where}: non-numeric field in {line.strip()!r}') from None
+      raise DataError(f'{where}: non-numeric field in {line.strip()!r}') from None
     if not all(map(math.isfinite, values)):
-      raise fmt.DataError(f'{where}: non-finite field in {line.strip()!r}')
+      raise DataError(f'{where}: non-finite field in {line.strip()!r}')
     instance_id = _integer(values[0], 'instance_id', where)
     moving = _integer(values[1], 'the moving flag', where)
     class_id = _integer(values[6], 'the class', where)
     y0, x0, y1, x1 = values[2:6]
     if moving not in (0, 1):
-      raise fmt.DataError(f'{where}: moving flag must be 0 or 1, got {moving}')
+      raise DataError(f'{where}: moving flag must be 0 or 1, got {moving}')
     if class_id not in RELEASE_CLASSES:
-      raise fmt.DataError(f'{where}: unknown class id {class_id} (known: 1-8)')
+      raise DataError(f'{where}: unknown class id {class_id} (known: 1-8)')
     tol = _BOX_TOLERANCE
     if min(x0, y0) < -tol or x1 > width + tol or y1 > height + tol:
-      raise fmt.DataError(f'{where}: box y0 x0 y1 x1 = {y0:g} {x0:g} {y1:g} {x1:g} lies outside '
+      raise DataError(f'{where}: box y0 x0 y1 x1 = {y0:g} {x0:g} {y1:g} {x1:g} lies outside '
                           f'the {width}x{height} frame (fields must be {_TEXT_FIELDS})')
     box = (max(x0, 0.0), max(y0, 0.0), min(x1, float(width)), min(y1, float(height)))
     if box[2] <= box[0] or box[3] <= box[1]:
-      raise fmt.DataError(f'{where}: empty box y0 x0 y1 x1 = {y0:g} {x0:g} {y1:g} {x1:g}')
+      raise DataError(f'{where}: empty box y0 x0 y1 x1 = {y0:g} {x0:g} {y1:g} {x1:g}')
     objects.append({'instance_id': instance_id, 'moving': moving, 'class_id': class_id,
                     'box': box, 'line': number})
   return objects
@@ -153,24 +155,24 @@ def _load_npz(path, hw: tuple[int, int], channels: int | None) -> np.ndarray:
     with np.load(path, allow_pickle=False) as data:
       arrays = {key: data[key] for key in data.keys()}
   except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
-    raise fmt.DataError(f'{path}: cannot read npz ({e})') from e
+    raise DataError(f'{path}: cannot read npz ({e})') from e
   if len(arrays) != 1:
-    raise fmt.DataError(f'{path}: expected one array, found {sorted(arrays)}')
+    raise DataError(f'{path}: expected one array, found {sorted(arrays)}')
   array = next(iter(arrays.values()))
   if array.ndim == 2:
     array = array[..., None]
   if array.ndim != 3 or array.shape[:2] != hw or (channels and array.shape[2] != channels):
     want = f'{hw[0]} x {hw[1]} x {channels or "k"}'
-    raise fmt.DataError(f'{path}: array of shape {array.shape}, expected {want} (the frame size)')
+    raise DataError(f'{path}: array of shape {array.shape}, expected {want} (the frame size)')
   return array > 0.5
 
 
 def _read_binary(path, hw: tuple[int, int]) -> np.ndarray:
-  image = cv2.imdecode(np.frombuffer(fmt.read_bytes(path), np.uint8), cv2.IMREAD_GRAYSCALE)
+  image = cv2.imdecode(np.frombuffer(files.read_bytes(path), np.uint8), cv2.IMREAD_GRAYSCALE)
   if image is None:
-    raise fmt.DataError(f'{path}: corrupt or unsupported image file')
+    raise DataError(f'{path}: corrupt or unsupported image file')
   if image.shape != hw:
-    raise fmt.DataError(f'{path}: size {image.shape[1]}x{image.shape[0]} differs from the frame '
+    raise DataError(f'{path}: size {image.shape[1]}x{image.shape[0]} differs from the frame '
                         f'{hw[1]}x{hw[0]}')
   return image > 127
 
@@ -215,7 +217,7 @@ def match_instance_masks(mask_boxes: list, objects: list[dict]) -> dict[int, int
   for k, box in enumerate(mask_boxes):
     if k not in assigned:
       best = float(iou[k].max()) if objects else 0.0
-      raise fmt.DataError(f'instance mask {k} (box x0 y0 x1 y1 = {[round(v) for v in box]}) '
+      raise DataError(f'instance mask {k} (box x0 y0 x1 y1 = {[round(v) for v in box]}) '
                           f'matches no text line (best box IoU {best:.2f} < {MIN_MATCH_IOU})')
   return {c: r for r, c in assigned.items()}
 
@@ -298,9 +300,9 @@ def _read_frame(entry: dict) -> tuple[np.ndarray, str, tuple[int, int]]:
   """RGB frame from KITTI raw (preferred: the original) or the release, its source, and the size
   of the release's label grid for it (twice a raw frame's size)."""
   if entry['raw']:
-    image = fmt.read_image(entry['raw'])
+    image = files.read_image(entry['raw'])
     return image, 'kitti_raw', (image.shape[0] * RELEASE_FACTOR, image.shape[1] * RELEASE_FACTOR)
-  image = fmt.read_image(entry['rgb'])
+  image = files.read_image(entry['rgb'])
   return image, 'release', image.shape[:2]
 
 
@@ -318,7 +320,7 @@ def _write_copy(src: str, dst: str) -> None:
   try:
     os.link(src, dst)
   except OSError:
-    fmt.write_bytes(dst, fmt.read_bytes(src))
+    files.write_bytes(dst, files.read_bytes(src))
 
 
 def convert_frame(job: dict) -> dict:
@@ -331,7 +333,7 @@ def convert_frame(job: dict) -> dict:
             'skip': None, 'notes': [], 'stats': collections.Counter(), 'confusion': None}
   try:
     _convert_frame(job, result)
-  except fmt.DataError as e:
+  except DataError as e:
     result['skip'] = str(e)
   return result
 
@@ -351,8 +353,8 @@ def _frame_labels(job: dict, src_hw, out_hw, result: dict) -> None:
   try:
     masks, sources, result['confusion'] = object_masks(objects, src_hw, instance, class_map,
                                                        binary, channels)
-  except fmt.DataError as e:
-    raise fmt.DataError(f'{job["moving_npz"]}: {e} of {job["text"]}') from None
+  except DataError as e:
+    raise DataError(f'{job["moving_npz"]}: {e} of {job["text"]}') from None
   if binary is not None and binary.any():
     covered = np.zeros(src_hw, bool)
     for obj, mask in zip(objects, masks):
@@ -380,17 +382,17 @@ def _convert_frame(job: dict, result: dict) -> None:
   out_hw = (round(src_hw[0] * job['scale']), round(src_hw[1] * job['scale']))
   image = _resize_image(image, out_hw)
   for pair in job['extra_pairs']:                # unannotated frames that only this job pairs with
-    fmt.write_image(os.path.join(job['dst'], fmt.PAIR_DIR, pair['file_name']),
+    files.write_image(os.path.join(job['dst'], fmt.PAIR_DIR, pair['file_name']),
                     _resize_image(_read_frame(pair)[0], out_hw))
   pair_path = os.path.join(job['dst'], fmt.PAIR_DIR, job['file_name'])
   try:
     _frame_labels(job, src_hw, out_hw, result)
-  except fmt.DataError:
+  except DataError:
     if job['pair_self']:                         # a neighbouring frame still pairs with this one
-      fmt.write_image(pair_path, image)
+      files.write_image(pair_path, image)
     raise
   image_path = os.path.join(job['dst'], fmt.IMAGE_DIR, job['file_name'])
-  fmt.write_image(image_path, image)
+  files.write_image(image_path, image)
   if job['pair_self']:
     _write_copy(image_path, pair_path)
   pair = job['pair']
@@ -554,9 +556,9 @@ def convert(src, dst, kitti_raw=None, test_fraction: float = 0.2, seed: int = 0,
       'moving_objects_without_instance_mask': stats['moving_objects_without_instance_mask'],
       'pairs': dict(sorted(pairs.items())), 'class_map_check': channel_table,
       'warnings': warnings + channel_warnings, 'notes': notes}
-  fmt.write_json(os.path.join(dst, 'splits.json'),
+  files.write_json(os.path.join(dst, 'splits.json'),
                  {'seed': seed, 'test_fraction': test_fraction, **splits})
-  fmt.write_json(os.path.join(dst, 'conversion_report.json'), report)
+  files.write_json(os.path.join(dst, 'conversion_report.json'), report)
   return report
 
 

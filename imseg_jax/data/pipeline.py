@@ -23,35 +23,23 @@ import warnings
 import grain
 import jax
 import numpy as np
-import tensorflow_datasets as tfds
 
 from imseg_jax.data import augment as augment_lib
-from imseg_jax.data import flow as flow_io
+from imseg_jax.data import flow as flow_lib
 from imseg_jax.data import format as fmt
+from imseg_jax.data import inputs
 from imseg_jax.data import tfds_builder
+from imseg_jax.data import files
+from imseg_jax.errors import DataError
 
-MEAN_RGB = np.array(augment_lib.MEAN_RGB, np.float32)
-STD_RGB = np.array((58.40, 57.12, 57.38), np.float32)
-MOTION_MODES = ('rgb', 'rgb_rgb', 'rgb_of')
 
 _READ_THREADS = 2        # threads preparing batches in each process
 _PREFETCH_BATCHES = 2    # prepared batches buffered ahead
 
 
-def normalize_image(rgb: np.ndarray) -> np.ndarray:
-  """RGB uint8 [..., 3] -> float32 with YOLACT's mean and std (RGB order)."""
-  return (np.asarray(rgb, np.float32) - MEAN_RGB) / STD_RGB
-
-
-def denormalize_image(image: np.ndarray) -> np.ndarray:
-  """Inverse of `normalize_image`, rounded and clipped to RGB uint8."""
-  rgb = np.asarray(image, np.float32) * STD_RGB + MEAN_RGB
-  return np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
-
-
 def _check_flow_source(flow_source: str) -> None:
-  if flow_source != 'file' and flow_source not in flow_io.FLOW_METHODS:
-    raise ValueError(f'data.flow_source must be "file" or one of {flow_io.FLOW_METHODS}, got '
+  if flow_source != 'file' and flow_source not in flow_lib.FLOW_METHODS:
+    raise ValueError(f'data.flow_source must be "file" or one of {flow_lib.FLOW_METHODS}, got '
                      f'{flow_source!r}')
 
 
@@ -95,7 +83,7 @@ class FrameSource:
   def __init__(self, root, split: str, categories, need_flow: bool, flow_source: str = 'file'):
     _check_flow_source(flow_source)
     self.root, self.split = str(root), split
-    self._data = fmt.load_split(self.root, split)
+    self._data = fmt.read_split(self.root, split)
     self._need_flow, self._flow_source = need_flow, flow_source
     self._label_of = {name: i + 1 for i, name in enumerate(categories)}
     self._json_path = json_path = fmt.split_path(self.root, split)
@@ -113,9 +101,9 @@ class FrameSource:
     path = os.path.join(self.root, fmt.FLOW_DIR, name) if name else None
     if path is None or not os.path.isfile(path):
       missing = path if path else 'no flow_file_name in the JSON'
-      raise fmt.DataError(
+      raise DataError(
           f'{json_path}: image {image["id"]} ({image["file_name"]}) has no flow file ({missing}); '
-          f'compute flow with `python -m imseg_jax.data.flow {self.root}` or set '
+          f'compute flow with `python -m imseg_jax.data.precompute_flow {self.root}` or set '
           f'data.flow_source to a method such as dis-medium')
 
   def __len__(self) -> int:
@@ -126,15 +114,15 @@ class FrameSource:
     h, w = image['height'], image['width']
     sample = fmt.read_frame(self.root, image, self._need_flow and self._flow_source == 'file')
     if self._need_flow and self._flow_source != 'file':
-      sample['flow'] = flow_io.compute_flow(sample['image'], sample['pair'], self._flow_source)
+      sample['flow'] = flow_lib.compute_flow(sample['image'], sample['pair'], self._flow_source)
     anns = self._data.anns_by_image[image['id']]
     sample.update(_instance_fields(
         [ann['bbox'] for ann in anns], self._classes[image['id']],
         [int(fmt.is_moving(ann)) for ann in anns], [bool(ann.get('iscrowd', 0)) for ann in anns]))
     try:
       sample['masks'] = fmt.annotation_masks(anns, h, w)
-    except fmt.DataError as e:
-      raise fmt.DataError(f'{self._json_path}: image {image["id"]}: {e}') from e
+    except DataError as e:
+      raise DataError(f'{self._json_path}: image {image["id"]}: {e}') from e
     sample['image_id'] = int(image['id'])
     return sample
 
@@ -150,9 +138,9 @@ class TfdsFrameSource:
     builder, self._records = tfds_builder.open_split(dataset, split)
     self._where = f'{builder.data_dir} split {split}'
     if need_flow and flow_source == 'file' and 'flow' not in builder.info.features:
-      raise fmt.DataError(
+      raise DataError(
           f'{builder.data_dir}: built without flow (some frames had no flow file); compute flow '
-          f'with `python -m imseg_jax.data.flow ROOT`, rebuild, or set data.flow_source to a '
+          f'with `python -m imseg_jax.data.precompute_flow ROOT`, rebuild, or set data.flow_source to a '
           f'method such as dis-medium')
     self._need_flow, self._flow_source = need_flow, flow_source
     self._label_of = {name: i + 1 for i, name in enumerate(categories)}
@@ -163,11 +151,11 @@ class TfdsFrameSource:
   def __getitem__(self, index: int) -> dict:
     record = self._records[index]
     where = f'{self._where} image {int(record["image_id"])}'
-    image = fmt.decode_image(record['image'], where)
-    sample = {'image': image, 'pair': fmt.decode_image(record['pair'], where)}
+    image = files.decode_image(record['image'], where)
+    sample = {'image': image, 'pair': files.decode_image(record['pair'], where)}
     if self._need_flow:
       sample['flow'] = (record['flow'] if self._flow_source == 'file' else
-                        flow_io.compute_flow(sample['image'], sample['pair'], self._flow_source))
+                        flow_lib.compute_flow(sample['image'], sample['pair'], self._flow_source))
     objects = record['objects']
     classes = _labels([name.decode() for name in objects['category']], self._label_of, where)
     sample.update(_instance_fields(objects['bbox'], classes, objects['moving'], objects['crowd']))
@@ -179,23 +167,10 @@ class TfdsFrameSource:
     return sample
 
 
-def is_tfds(root_or_tfds) -> bool:
-  """True for a TFDS builder or a built dataset's directory, False for a canonical root."""
-  return (isinstance(root_or_tfds, tfds.core.DatasetBuilder)
-          or os.path.isfile(os.path.join(root_or_tfds, 'dataset_info.json')))
-
-
 def open_source(root_or_tfds, split: str, categories, need_flow: bool, flow_source: str):
   """A `TfdsFrameSource` for a TFDS builder or dataset directory, else a `FrameSource`."""
-  cls = TfdsFrameSource if is_tfds(root_or_tfds) else FrameSource
+  cls = TfdsFrameSource if tfds_builder.is_tfds(root_or_tfds) else FrameSource
   return cls(root_or_tfds, split, categories, need_flow, flow_source)
-
-
-def load_split(root_or_tfds, split: str) -> fmt.Split:
-  """The image entries and annotations of a split of a canonical root or a TFDS dataset."""
-  if is_tfds(root_or_tfds):
-    return tfds_builder.load_split(root_or_tfds, split)
-  return fmt.load_split(root_or_tfds, split)
 
 
 def _blank_sample(out_hw: tuple[int, int]) -> dict:
@@ -214,11 +189,7 @@ def _fixed_sample(s: dict, data_cfg, motion_mode: str) -> dict:
   h, w = s['image'].shape[:2]
   m = data_cfg.max_instances
   n = min(len(s['boxes']), m)
-  out = {'image': normalize_image(s['image'])}                          # [H, W, 3]
-  if motion_mode == 'rgb_of':
-    out['motion'] = (s['flow'] / np.float32(data_cfg.flow_scale)).astype(np.float32)  # [H, W, 2]
-  elif motion_mode == 'rgb_rgb':
-    out['motion'] = normalize_image(s['pair'])                          # [H, W, 3]
+  out = inputs.model_inputs(s, data_cfg, motion_mode)
   scale = np.array([w, h, w, h], np.float32)
   out['boxes'] = np.zeros((m, 4), np.float32)
   out['boxes'][:n] = np.clip(s['boxes'][:n] / scale, 0, 1)
@@ -273,8 +244,8 @@ def make_loader(root_or_tfds, split: str, data_cfg, motion_mode: str, batch_size
       the split (up to shard_count - 1 frames twice per epoch), evaluation pads with blanks.
     num_epochs: training passes over the shard (None: forever); evaluation makes one pass.
   """
-  if motion_mode not in MOTION_MODES:
-    raise ValueError(f'motion_mode must be one of {MOTION_MODES}, got {motion_mode!r}')
+  if motion_mode not in inputs.MOTION_MODES:
+    raise ValueError(f'motion_mode must be one of {inputs.MOTION_MODES}, got {motion_mode!r}')
   shard_index = jax.process_index() if shard_index is None else shard_index
   shard_count = jax.process_count() if shard_count is None else shard_count
   if not 0 <= shard_index < shard_count:
@@ -283,7 +254,7 @@ def make_loader(root_or_tfds, split: str, data_cfg, motion_mode: str, batch_size
                        data_cfg.flow_source)
   if train:
     if not len(source):
-      raise fmt.DataError(f'{root_or_tfds} split {split}: no frames to train on')
+      raise DataError(f'{root_or_tfds} split {split}: no frames to train on')
     per_shard = -(-len(source) // shard_count)
     ds = grain.MapDataset.range(per_shard * shard_count)[shard_index::shard_count]
     ds = ds.shuffle(seed=seed).repeat(num_epochs)

@@ -5,8 +5,8 @@ PNG/JPEG file bytes, flow (when every frame has a flow file) a zlib-compressed f
 and per instance the COCO fields with the mask as a compressed RLE string; the metadata keeps each
 split's category list. Records keep the JSON order. Read back with `builder.as_data_source(split)`
 or `tfds.builder_from_directory(dir)`; the input pipeline's `TfdsFrameSource` decodes a record into
-the same raw sample as its canonical `FrameSource`, and `load_split` gives the split's entries as
-`format.load_split` does (for evaluation).
+the same raw sample as its canonical `FrameSource`, and `read_tfds_split` gives the split's
+entries as `format.read_split` does (for evaluation).
 
   builder = build_tfds('/data/kitti_canonical', '/data/tfds', name='kitti_instancemotseg')
   source = builder.as_data_source('train')
@@ -23,13 +23,21 @@ import numpy as np
 import tensorflow_datasets as tfds
 
 from imseg_jax.data import format as fmt
+from imseg_jax.data import files
+from imseg_jax.errors import DataError
+
+
+def is_tfds(root_or_tfds) -> bool:
+  """True for a TFDS builder or a built dataset's directory, False for a canonical root."""
+  return (isinstance(root_or_tfds, tfds.core.DatasetBuilder)
+          or os.path.isfile(os.path.join(root_or_tfds, 'dataset_info.json')))
 
 
 def _image_bytes(path: str) -> bytes:
-  """The file's bytes, once checked to decode as `fmt.read_image` (and so `TfdsFrameSource`)
+  """The file's bytes, once checked to decode as `files.read_image` (and so `TfdsFrameSource`)
   decodes them."""
-  raw = fmt.read_bytes(path)
-  fmt.decode_image(raw, path)
+  raw = files.read_bytes(path)
+  files.decode_image(raw, path)
   return raw
 
 
@@ -48,8 +56,8 @@ class CanonicalBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     self._root = str(root)
     names = list(splits) if splits else fmt.list_splits(self._root)
     if not names:
-      raise fmt.DataError(f'{self._root}: no annotations/<split>.json files')
-    self._splits = {name: fmt.load_split(self._root, name) for name in names}
+      raise DataError(f'{self._root}: no annotations/<split>.json files')
+    self._splits = {name: fmt.read_split(self._root, name) for name in names}
     self._with_flow = all(image.get('flow_file_name')
                           for split in self._splits.values() for image in split.images)
     kwargs.setdefault('file_format', 'array_record')
@@ -86,7 +94,7 @@ class CanonicalBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     return {name: self._generate_examples(split) for name, split in self._splits.items()}
 
   def _generate_examples(self, split: fmt.Split):
-    from imseg_jax.data import flow as flow_io
+    from imseg_jax.data import flow as flow_lib
     categories = {c['id']: c['name'] for c in split.categories}
     for key, image in enumerate(split.images):
       h, w = image['height'], image['width']
@@ -109,7 +117,7 @@ class CanonicalBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
           },
       }
       if self._with_flow:
-        example['flow'] = flow_io.read_flow(fmt.flow_path(split.root, image))
+        example['flow'] = flow_lib.read_flow(fmt.flow_path(split.root, image))
       yield key, example
 
 
@@ -119,12 +127,12 @@ def open_split(dataset, split: str):
   builder = (tfds.builder_from_directory(os.fspath(dataset))
              if isinstance(dataset, (str, os.PathLike)) else dataset)
   if split not in builder.info.splits:
-    raise fmt.DataError(f'{builder.data_dir}: no split {split!r}; it has '
+    raise DataError(f'{builder.data_dir}: no split {split!r}; it has '
                         f'{sorted(builder.info.splits)}')
   return builder, builder.as_data_source(split)
 
 
-def load_split(dataset, split: str) -> fmt.Split:
+def read_tfds_split(dataset, split: str) -> fmt.Split:
   """A built split as a `fmt.Split`, so code written for canonical roots (the evaluator) reads
   built datasets too: image entries hold `id`, `file_name`, `width` and `height`, annotations the
   COCO fields with RLE segmentations, categories those of the root's JSON (kept in the dataset's
@@ -133,7 +141,7 @@ def load_split(dataset, split: str) -> fmt.Split:
   builder, records = open_split(dataset, split)
   categories = (builder.info.metadata or {}).get('categories', {}).get(split)
   if categories is None:
-    raise fmt.DataError(f'{builder.data_dir}: built without the category list (metadata.json); '
+    raise DataError(f'{builder.data_dir}: built without the category list (metadata.json); '
                         'delete the folder and build it again')
   category_id = {c['name']: c['id'] for c in categories}
   images, anns_by_image = [], {}

@@ -25,6 +25,7 @@ from imseg_jax.data import davis
 from imseg_jax.data import format as fmt
 from imseg_jax.data import kitti_moseg
 from imseg_jax.data import tfds_builder
+from imseg_jax.errors import DataError
 
 
 class KittiInstanceMotSeg(tfds_builder.CanonicalBuilder, skip_registration=True):
@@ -65,7 +66,7 @@ def _prepare(cls, convert, data_dir, manual_dir, work_dir):
                                             f'{cls.name}_canonical'))
   if not fmt.list_splits(root):
     if not os.path.isdir(manual_dir):
-      raise fmt.DataError(f'{manual_dir}: manual directory missing.'
+      raise DataError(f'{manual_dir}: manual directory missing.'
                           f'{cls.MANUAL_DOWNLOAD_INSTRUCTIONS}')
     convert(manual_dir, root)
   builder = cls(root=root, data_dir=data_dir)
@@ -110,7 +111,7 @@ def main(argv=None) -> int:
   args = parser.parse_args(argv)
   try:
     builder = BUILDERS[args.name](args.data_dir, args.manual_dir, args.work_dir)
-  except fmt.DataError as e:
+  except DataError as e:
     print(f'error: {e}', file=sys.stderr)
     return 2
   print(f'{args.name}: {builder.data_dir}')

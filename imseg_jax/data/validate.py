@@ -16,8 +16,10 @@ import math
 import os
 import sys
 
-from imseg_jax.data import flow as flow_io
+from imseg_jax.data import flow as flow_lib
 from imseg_jax.data import format as fmt
+from imseg_jax.data import files
+from imseg_jax.errors import DataError
 
 _BBOX_TOLERANCE = 1e-3  # px: boxes may touch the border up to float rounding
 
@@ -45,28 +47,28 @@ def _size(array) -> str:
 def _check_files(root: str, image: dict, check_images: bool) -> list[str]:
   """Problems with one frame's image, pair and flow files (each decoded once if checked)."""
   where = f'(image {image["id"]})'
-  files = {'image': fmt.image_path(root, image), 'pair': fmt.pair_path(root, image)}
+  paths = {'image': fmt.image_path(root, image), 'pair': fmt.pair_path(root, image)}
   if image.get('flow_file_name'):
-    files['flow'] = fmt.flow_path(root, image)
-  present = {kind: path for kind, path in files.items() if os.path.isfile(path)}
-  errors = [f'{path}: missing {kind} file {where}' for kind, path in files.items()
+    paths['flow'] = fmt.flow_path(root, image)
+  present = {kind: path for kind, path in paths.items() if os.path.isfile(path)}
+  errors = [f'{path}: missing {kind} file {where}' for kind, path in paths.items()
             if kind not in present]
   if not check_images:
     return errors
   arrays = {}
   for kind, path in present.items():
     try:
-      arrays[kind] = flow_io.read_flow(path) if kind == 'flow' else fmt.read_image(path)
-    except fmt.DataError as e:
+      arrays[kind] = flow_lib.read_flow(path) if kind == 'flow' else files.read_image(path)
+    except DataError as e:
       errors.append(f'{e} {where}')
   frame = arrays.get('image')
   if frame is not None and frame.shape[:2] != (image['height'], image['width']):
-    errors.append(f'{files["image"]}: size {_size(frame)} differs from the JSON width x height '
+    errors.append(f'{paths["image"]}: size {_size(frame)} differs from the JSON width x height '
                   f'{image["width"]}x{image["height"]} {where}')
   for kind in ('pair', 'flow'):
     other = arrays.get(kind)
     if frame is not None and other is not None and other.shape[:2] != frame.shape[:2]:
-      errors.append(f'{files["image"]} ({_size(frame)}) and its {kind} {files[kind]} '
+      errors.append(f'{paths["image"]} ({_size(frame)}) and its {kind} {paths[kind]} '
                     f'({_size(other)}) differ in size {where}')
   return errors
 
@@ -166,7 +168,7 @@ def _check_annotation(ann: dict, images: dict, categories: dict) -> list[str]:
     if 'segmentation' in ann:
       try:
         fmt.check_segmentation(ann['segmentation'], h, w)
-      except fmt.DataError as e:
+      except DataError as e:
         problems.append(f'{where}: malformed segmentation: {e}')
   return problems
 
@@ -177,7 +179,7 @@ def _validate_split(root: str, split: str, check_images: bool, pool, checked: se
   json_file = fmt.split_path(root, split)
   try:
     data = fmt.read_split_json(root, split)
-  except fmt.DataError as e:
+  except DataError as e:
     report.errors.append(str(e))
     return
   errors = report.errors

@@ -1,0 +1,90 @@
+"""A training workdir on disk: orbax checkpoints, its config.json, and loading it for inference.
+
+A workdir holds `config.json` (the resolved config of the run) and `checkpoints/<step>/` with two
+items: `state` (the `TrainState`) and `data` (the input pipelines' JSON states, so a resumed run
+continues the same data stream). The manager keeps the last `train.keep_checkpoints` steps and the
+best one by the validated head's mask AP50. Evaluation and inference load a workdir through
+`load_for_inference` and never import the training loop.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import jax
+import ml_collections
+import orbax.checkpoint as ocp
+from orbax.checkpoint import checkpoint_managers
+
+from imseg_jax import config as config_lib
+from imseg_jax import train_state
+
+
+def checkpoint_manager(workdir: str, cfg, read_only: bool = False) -> ocp.CheckpointManager:
+  """Keeps the last `keep_checkpoints` checkpoints plus the best one by validation mask AP50."""
+  key = config_lib.best_metric_key(cfg)
+  policy = checkpoint_managers.AnyPreservationPolicy([
+      checkpoint_managers.LatestN(n=int(cfg.train.keep_checkpoints)),
+      checkpoint_managers.BestN(get_metric_fn=lambda m: m[key], n=1,
+                                keep_checkpoints_without_metrics=False),
+  ])
+  options = ocp.CheckpointManagerOptions(preservation_policy=policy, read_only=read_only,
+                                         create=not read_only, cleanup_tmp_directories=True)
+  return ocp.CheckpointManager(os.path.join(os.path.abspath(workdir), 'checkpoints'),
+                               options=options, item_names=('state', 'data'))
+
+
+def save_checkpoint(manager, state: train_state.TrainState, data_state: dict,
+                    metrics: dict | None = None) -> None:
+  """Saves `state` and the pipelines' `data_state` at the state's step (with `metrics` for the
+  best-checkpoint policy); returns once the save has started (`manager.wait_until_finished`)."""
+  step = int(jax.device_get(state.step))
+  manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                             data=ocp.args.JsonSave(data_state)),
+               metrics=metrics, force=True)
+
+
+def restore_checkpoint(manager, setup: train_state.Setup, step: int | None = None):
+  """Returns (state, data_state) of `step` (default: the latest)."""
+  step = manager.latest_step() if step is None else step
+  if step is None:
+    raise FileNotFoundError(f'no checkpoint in {manager.directory}')
+  target = train_state.abstract_state(setup)
+  restored = manager.restore(step, args=ocp.args.Composite(
+      state=ocp.args.StandardRestore(target), data=ocp.args.JsonRestore()))
+  return restored.state, restored.data
+
+
+def write_config(workdir: str, cfg) -> str:
+  """Writes the run's resolved config as `workdir/config.json`; returns its path."""
+  path = os.path.join(workdir, 'config.json')
+  with open(path, 'w') as f:
+    f.write(cfg.to_json(indent=2, sort_keys=True))
+  return path
+
+
+def read_config(workdir: str) -> ml_collections.ConfigDict:
+  """The config a workdir was trained with; FileNotFoundError if it is not a training workdir."""
+  path = os.path.join(workdir, 'config.json')
+  if not os.path.isfile(path):
+    raise FileNotFoundError(f'{workdir} has no config.json: not a training workdir')
+  with open(path) as f:
+    return ml_collections.ConfigDict(json.load(f))
+
+
+def load_for_inference(workdir: str, step: int | None = None):
+  """Loads (cfg, model, variables) from a training workdir for evaluation and inference."""
+  cfg = read_config(workdir)
+  setup = train_state.make_setup(cfg)
+  manager = checkpoint_manager(workdir, cfg, read_only=True)
+  available = manager.all_steps()
+  if not available:
+    raise FileNotFoundError(f'no checkpoint in {workdir}/checkpoints')
+  if step is not None and step not in available:
+    raise FileNotFoundError(f'no checkpoint for step {step} in {workdir}; have {available}')
+  try:
+    state, _ = restore_checkpoint(manager, setup, step)
+  except (ValueError, KeyError, TypeError) as e:
+    raise ValueError(f'checkpoint in {workdir} does not match its config.json: {e}') from e
+  return cfg, setup.model, train_state.variables(state)

@@ -1,0 +1,64 @@
+"""The errors every command reports in one line, and the exit-code convention of the CLIs.
+
+- Bad input the user can fix (a data file, an option, a config key): exit code 2.
+  `DataError` names a dataset file that is missing, unreadable or breaks the canonical format;
+  `UserError` names a bad option or input of a command. Both are `InputError`s (and
+  `ValueError`s, so library callers can catch either).
+- A run that could not go on (`RunError`, e.g. `TrainingError` after too many non-finite losses):
+  exit code 1.
+
+`command(main)` wraps a command's `main(argv) -> int` so that these end as one `error: ...` line
+on stderr with their exit code instead of a traceback.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+
+EXIT_RUN_FAILED = 1
+EXIT_BAD_INPUT = 2
+
+
+class InputError(ValueError):
+  """Bad input the user can fix; commands exit with code 2."""
+
+
+class DataError(InputError):
+  """A dataset file is missing, unreadable or does not follow the canonical format."""
+
+
+class UserError(InputError):
+  """A bad option or input of a command (files, frames, sizes)."""
+
+
+class RunError(RuntimeError):
+  """A run that cannot go on; commands exit with code 1."""
+
+
+class TrainingError(RunError):
+  """Training stopped: too many non-finite losses, or a state it cannot continue from."""
+
+
+def exit_code(error: BaseException) -> int:
+  """The exit code of an error a command reports (run failures 1, everything else bad input)."""
+  return EXIT_RUN_FAILED if isinstance(error, RunError) else EXIT_BAD_INPUT
+
+
+def command(main):
+  """Wraps `main(argv) -> int`: bad input and failed runs print one line and return their code.
+
+  Bad input is an `InputError`, or a `ValueError`, `KeyError` or `FileNotFoundError` from the
+  libraries a command calls (a missing path, an unknown config key).
+  """
+
+  @functools.wraps(main)
+  def wrapped(argv=None) -> int:
+    try:
+      return main(argv)
+    except (RunError, ValueError, KeyError, FileNotFoundError) as e:
+      message = e.args[0] if isinstance(e, KeyError) and e.args else e
+      print(f'error: {message}', file=sys.stderr)
+      return exit_code(e)
+
+  return wrapped

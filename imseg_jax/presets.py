@@ -1,0 +1,174 @@
+"""The project's preset experiments, importable from the installed package.
+
+`configs/` holds one small file per experiment (the paper's table rows and the synthetic runs);
+each calls a function here with what its experiment changes, so the embedded default that
+`python -m imseg_jax.train` runs without `--config` is found the same way from a source checkout
+and from an installed wheel.
+
+- `synthetic_default`: the embedded default (`configs/synthetic/default.py`).
+- `synthetic_tiny`: the tiny config of the tests and smoke runs (`configs/synthetic/tiny.py`).
+- `kitti_config`, `multitask_config`: the paper's KITTI InstanceMotSeg training setup, shared by
+  every `configs/kitti/<row>.py`: input 550x550, batch 4, SGD (momentum 0.9, weight decay 5e-4),
+  lr 1e-4 divided by 10 at 280k and 600k steps, frozen BatchNorm (batch below 6), precomputed
+  flow, ImageNet-pretrained backbones. The dataset root is the converted release
+  (`python -m imseg_jax.data.kitti_moseg`); the backbone weights are torchvision's ImageNet files,
+  downloaded into `weights/` by `python -m imseg_jax.models.pretrained <backbone>`
+  (`--config.model.pretrained=''` trains from scratch instead).
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+from imseg_jax import config as config_lib
+from imseg_jax.data import inputs
+from imseg_jax.models import pretrained
+
+KITTI_ROOT = 'data/kitti_instancemotseg'
+DAVIS_ROOT = 'data/davis2017_motion'
+TINY_VARIANTS = {
+    'rgb_of': dict(motion_mode='rgb_of'),
+    'rgb': dict(motion_mode='rgb'),
+    'rgb_rgb': dict(motion_mode='rgb_rgb'),
+    'rgb_of_ws': dict(motion_mode='rgb_of', shared_streams=True),
+    'multitask': dict(motion_mode='rgb_of', heads=('motion', 'semantic')),
+    'semantic': dict(motion_mode='rgb', heads=('semantic',)),
+}
+
+
+def synthetic_default(motion_mode: str | None = None) -> ml_collections.ConfigDict:
+  """The embedded default: a small two-stream RGB+OF MobileNetV2 on the synthetic road scenes.
+
+  Input 128x160, MobileNetV2 x0.5, 64-channel FPN/protonet/heads, 16 prototypes, batch 8, 2,400
+  AdamW steps. Trained from scratch (no ImageNet weights), so unlike the KITTI configs it uses
+  trainable BatchNorm. `motion_mode` 'rgb' or 'rgb_rgb' gives the baselines with the same budget.
+  """
+  mode = motion_mode or 'rgb_of'
+  if mode not in inputs.MOTION_MODES:
+    raise ValueError(f'synthetic default: motion mode must be one of {inputs.MOTION_MODES}, '
+                     f'got {mode!r}')
+  c = config_lib.base_config()
+  c.data.height = 128
+  c.data.width = 160
+  c.data.max_instances = 16
+  c.data.flow_scale = 2.0
+  c.data.augment.expand_prob = 0.0          # objects are already small at 128x160
+  c.datasets.main.synthetic.num_train = 1000
+  c.datasets.main.synthetic.num_val = 200
+  c.datasets.main.synthetic.height = 128
+  c.datasets.main.synthetic.width = 160
+  c.datasets.main.synthetic.min_separation = 3.0
+
+  c.model.backbone = 'mobilenet_v2'
+  c.model.width_multiplier = 0.5
+  c.model.motion_mode = mode
+  c.model.fpn_channels = 64
+  c.model.protonet_channels = 64
+  c.model.head_channels = 64
+  c.model.num_prototypes = 16
+  c.model.frozen_bn = False
+  c.model.anchors.scales = (12, 24, 48, 96, 192)
+  c.model.anchors.reference_size = 128
+
+  c.train.batch_size = 8
+  c.train.num_steps = 2400
+  c.train.optimizer = 'adamw'
+  c.train.lr = 2e-3
+  c.train.weight_decay = 1e-4
+  c.train.warmup_steps = 100
+  c.train.warmup_init = 1e-4
+  c.train.lr_steps = (1900, 2250)
+  c.train.grad_clip = 0.0
+  c.train.log_every = 25
+  c.train.ckpt_every = 500
+  c.eval.batch_size = 8
+  return c
+
+
+def synthetic_tiny(variant: str | None = None) -> ml_collections.ConfigDict:
+  """A tiny model on a tiny synthetic set for tests and smoke runs (seconds on a CPU).
+
+  Variants: 'rgb_of' (default), 'rgb', 'rgb_rgb', 'rgb_of_ws' (shared streams), 'multitask'
+  (RGB+OF, motion and semantic heads), 'semantic' (RGB-only, semantic head).
+  """
+  variant = variant or 'rgb_of'
+  if variant not in TINY_VARIANTS:
+    raise ValueError(f'tiny synthetic config: unknown variant {variant!r}; '
+                     f'valid: {", ".join(TINY_VARIANTS)}')
+  c = config_lib.base_config()
+  c.data.height = 64
+  c.data.width = 64
+  c.data.max_instances = 8
+  c.datasets.main.synthetic.num_train = 16
+  c.datasets.main.synthetic.num_val = 8
+  c.datasets.main.synthetic.height = 64
+  c.datasets.main.synthetic.width = 64
+
+  c.model.backbone = 'mobilenet_v2'
+  c.model.width_multiplier = 0.25
+  c.model.fpn_channels = 16
+  c.model.protonet_channels = 16
+  c.model.head_channels = 16
+  c.model.num_prototypes = 8
+  c.model.anchors.scales = (8, 16, 32, 64, 128)
+  c.model.anchors.reference_size = 64
+  for key, value in TINY_VARIANTS[variant].items():
+    c.model[key] = value
+
+  c.train.batch_size = 2
+  c.train.num_steps = 4
+  c.train.lr = 1e-3
+  c.train.warmup_steps = 2
+  c.train.warmup_init = 1e-4
+  c.train.lr_steps = (3,)
+  c.train.log_every = 1
+  c.train.ckpt_every = 2
+  c.train.num_overlays = 2
+  c.eval.batch_size = 2
+  c.eval.max_detections = 20
+  return c
+
+
+def kitti_config(backbone: str, motion_mode: str = 'rgb_of', *, shared_streams: bool = False,
+                 heads: tuple[str, ...] = ('motion',)):
+  """The base config with the paper's KITTI settings and the given model variant."""
+  c = config_lib.base_config()
+  c.data.height = 550
+  c.data.width = 550
+  c.data.flow_source = 'file'
+  c.datasets.main.root = KITTI_ROOT
+
+  c.model.backbone = backbone
+  c.model.motion_mode = motion_mode
+  c.model.shared_streams = shared_streams
+  c.model.fusion = 'sum_fpn'
+  c.model.heads = heads
+  c.model.frozen_bn = True
+  c.model.pretrained = pretrained.default_weights_path(backbone)
+
+  c.train.batch_size = 4
+  c.train.optimizer = 'sgd'
+  c.train.lr = 1e-4
+  c.train.momentum = 0.9
+  c.train.weight_decay = 5e-4
+  c.train.lr_steps = (280_000, 600_000)
+  c.train.lr_decay = 0.1
+  c.train.num_steps = 800_000
+  return c
+
+
+def multitask_config(backbone: str, arg=None):
+  """Motion + semantic heads; arg 'davis' trains the motion head on DAVIS'17 instead.
+
+  The paper alternates k steps on semantic labels and k steps on motion labels, the latter from
+  InstanceMotSeg itself (default) or DAVIS'17 (converted with `python -m imseg_jax.data.davis`,
+  flow precomputed with `python -m imseg_jax.data.flow`).
+  """
+  if arg not in (None, 'davis'):
+    raise ValueError(f"multi-task configs take no arg or 'davis', got {arg!r}")
+  c = kitti_config(backbone, 'rgb_of', heads=('semantic', 'motion'))
+  if arg == 'davis':
+    c.datasets.davis = ml_collections.ConfigDict(c.datasets.main.to_dict())
+    c.datasets.davis.root = DAVIS_ROOT
+    c.train.tasks.motion.dataset = 'davis'
+  return c
