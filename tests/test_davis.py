@@ -67,7 +67,7 @@ def make_davis(root, sequences=None, lists=None):
                         _ids(frame), _davis_palette())
   for split, names in lists.items():
     files.write_bytes(os.path.join(root, 'ImageSets', '2017', f'{split}.txt'),
-                    ''.join(f'{n}\n' for n in names).encode())
+                      ''.join(f'{n}\n' for n in names).encode())
 
 
 def test_read_index_png_maps_colours_back_to_ids(tmp_path):

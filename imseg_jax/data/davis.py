@@ -40,7 +40,7 @@ def find_root(src) -> pathlib.Path:
     if (root / 'ImageSets' / '2017').is_dir():
       return root
   raise DataError(f'{src}: no ImageSets/2017 folder here or in {src}/DAVIS (extract '
-                      f'DAVIS-2017-trainval-<res>.zip here)')
+                  f'DAVIS-2017-trainval-<res>.zip here)')
 
 
 def _png_palette(data: bytes, path) -> np.ndarray:
@@ -74,7 +74,7 @@ def read_index_png(path) -> np.ndarray:
     return image
   if color_type != 3:
     raise DataError(f'{path}: expected a palette PNG of object ids, got PNG colour type '
-                        f'{color_type}')
+                    f'{color_type}')
   palette = _png_palette(data, path).astype(np.int64)
   palette_codes = palette[:, 0] << 16 | palette[:, 1] << 8 | palette[:, 2]
   bgr = image[..., :3].astype(np.int64)
@@ -85,7 +85,7 @@ def read_index_png(path) -> np.ndarray:
     indices = np.flatnonzero(palette_codes == code)
     if len(indices) != 1:
       raise DataError(f'{path}: colour #{code:06x} is at {len(indices)} palette indices '
-                          f'{indices.tolist()}; cannot tell the object id')
+                      f'{indices.tolist()}; cannot tell the object id')
     lut[k] = indices[0]
   return lut[inverse].reshape(image.shape[:2])
 
@@ -173,7 +173,7 @@ def convert(src, dst, resolution: str = '480p', progress: bool = True) -> dict:
           h, w = files.read_image(frame_path).shape[:2]
           if ids.shape != (h, w):
             raise DataError(f'{label_path}: size {ids.shape[1]}x{ids.shape[0]} differs from '
-                                f'its frame {frame_path} ({w}x{h})')
+                            f'its frame {frame_path} ({w}x{h})')
         except DataError as e:
           skipped.append({'sequence': seq, 'frame': stem, 'reason': str(e)})
           continue

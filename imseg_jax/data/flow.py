@@ -53,7 +53,7 @@ def read_flo(path) -> np.ndarray:
   expected = 12 + width * height * 8
   if len(raw) != expected:
     raise DataError(f'{path}: .flo of {width}x{height} needs {expected} bytes, file has '
-                        f'{len(raw)} (truncated or corrupt)')
+                    f'{len(raw)} (truncated or corrupt)')
   return np.frombuffer(raw, '<f4', offset=12).reshape(height, width, 2).copy()
 
 
@@ -76,7 +76,7 @@ def read_kitti_flow(path) -> tuple[np.ndarray, np.ndarray]:
     raise DataError(f'{path}: corrupt or unsupported PNG file')
   if image.dtype != np.uint16 or image.ndim != 3 or image.shape[2] != 3:
     raise DataError(f'{path}: KITTI flow must be a 16-bit 3-channel PNG, got {image.dtype} '
-                        f'{image.shape}')
+                    f'{image.shape}')
   bgr = image.astype(np.float32)                # OpenCV order on disk: B = valid, G = v, R = u
   valid = image[..., 0] > 0
   flow = (bgr[..., [2, 1]] - _KITTI_OFFSET) / _KITTI_SCALE  # [H, W, 2]
@@ -133,7 +133,8 @@ def check_method(method: str) -> None:
 
 def compute_flow(frame_rgb: np.ndarray, pair_rgb: np.ndarray, method: str = 'dis-medium'
                  ) -> np.ndarray:
-  """Dense flow from the annotated frame to its pair (float32 [H, W, 2], DESIGN.md convention)."""
+  """Dense flow from the annotated frame to its pair: float32 [H, W, 2] in the convention of
+  docs/datasets.md."""
   check_method(method)
   for name, rgb in (('frame', frame_rgb), ('pair', pair_rgb)):
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:

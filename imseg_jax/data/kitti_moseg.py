@@ -1,4 +1,4 @@
-"""KITTI InstanceMotSeg / KITTI MoSeg Extended release -> canonical root (DESIGN.md).
+"""KITTI InstanceMotSeg / KITTI MoSeg Extended release -> canonical root (docs/datasets.md).
 
   python -m imseg_jax.data.kitti_moseg SRC DST [--kitti-raw RAW] [--test-fraction 0.2]
       [--seed 0] [--scale 0.5] [--image-format png] [--class-channels 1,2,3,4,5,6,7] [--workers 1]
@@ -70,7 +70,7 @@ def find_drives(src) -> dict[str, pathlib.Path]:
     matches = _DRIVE_RE.findall(str(folder.resolve()))
     if not matches:
       raise DataError(f'{folder}: cannot tell the drive from the folder name (expected '
-                          f'2011_09_26_drive_NNNN_sync_output_Data)')
+                      f'2011_09_26_drive_NNNN_sync_output_Data)')
     name = f'{matches[-1][0]}_drive_{matches[-1][1]}'
     if name in drives:
       raise DataError(f'drive {name} found twice: {drives[name]} and {folder}')
@@ -140,7 +140,7 @@ def parse_text(path, height: int, width: int) -> list[dict]:
     tol = _BOX_TOLERANCE
     if min(x0, y0) < -tol or x1 > width + tol or y1 > height + tol:
       raise DataError(f'{where}: box y0 x0 y1 x1 = {y0:g} {x0:g} {y1:g} {x1:g} lies outside '
-                          f'the {width}x{height} frame (fields must be {_TEXT_FIELDS})')
+                      f'the {width}x{height} frame (fields must be {_TEXT_FIELDS})')
     box = (max(x0, 0.0), max(y0, 0.0), min(x1, float(width)), min(y1, float(height)))
     if box[2] <= box[0] or box[3] <= box[1]:
       raise DataError(f'{where}: empty box y0 x0 y1 x1 = {y0:g} {x0:g} {y1:g} {x1:g}')
@@ -173,7 +173,7 @@ def _read_binary(path, hw: tuple[int, int]) -> np.ndarray:
     raise DataError(f'{path}: corrupt or unsupported image file')
   if image.shape != hw:
     raise DataError(f'{path}: size {image.shape[1]}x{image.shape[0]} differs from the frame '
-                        f'{hw[1]}x{hw[0]}')
+                    f'{hw[1]}x{hw[0]}')
   return image > 127
 
 
@@ -218,7 +218,7 @@ def match_instance_masks(mask_boxes: list, objects: list[dict]) -> dict[int, int
     if k not in assigned:
       best = float(iou[k].max()) if objects else 0.0
       raise DataError(f'instance mask {k} (box x0 y0 x1 y1 = {[round(v) for v in box]}) '
-                          f'matches no text line (best box IoU {best:.2f} < {MIN_MATCH_IOU})')
+                      f'matches no text line (best box IoU {best:.2f} < {MIN_MATCH_IOU})')
   return {c: r for r, c in assigned.items()}
 
 

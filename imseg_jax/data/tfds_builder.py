@@ -128,7 +128,7 @@ def open_split(dataset, split: str):
              if isinstance(dataset, (str, os.PathLike)) else dataset)
   if split not in builder.info.splits:
     raise DataError(f'{builder.data_dir}: no split {split!r}; it has '
-                        f'{sorted(builder.info.splits)}')
+                    f'{sorted(builder.info.splits)}')
   return builder, builder.as_data_source(split)
 
 
@@ -142,7 +142,7 @@ def read_tfds_split(dataset, split: str) -> fmt.Split:
   categories = (builder.info.metadata or {}).get('categories', {}).get(split)
   if categories is None:
     raise DataError(f'{builder.data_dir}: built without the category list (metadata.json); '
-                        'delete the folder and build it again')
+                    'delete the folder and build it again')
   category_id = {c['name']: c['id'] for c in categories}
   images, anns_by_image = [], {}
   for record in records:

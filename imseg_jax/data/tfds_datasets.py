@@ -67,7 +67,7 @@ def _prepare(cls, convert, data_dir, manual_dir, work_dir):
   if not fmt.list_splits(root):
     if not os.path.isdir(manual_dir):
       raise DataError(f'{manual_dir}: manual directory missing.'
-                          f'{cls.MANUAL_DOWNLOAD_INSTRUCTIONS}')
+                      f'{cls.MANUAL_DOWNLOAD_INSTRUCTIONS}')
     convert(manual_dir, root)
   builder = cls(root=root, data_dir=data_dir)
   builder.download_and_prepare()

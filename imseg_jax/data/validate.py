@@ -1,4 +1,4 @@
-"""Checks a canonical root (DESIGN.md) and summarises it: every problem with its file and reason.
+"""Checks a canonical root (docs/datasets.md) and summarises it: every problem, with its file.
 
   python -m imseg_jax.data.validate ROOT [--splits train val] [--no-check-images]
 
