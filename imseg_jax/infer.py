@@ -32,8 +32,8 @@ from imseg_jax import viz
 from imseg_jax.data import files
 from imseg_jax.data import flow as flow_lib
 from imseg_jax.errors import UserError
-from imseg_jax.predict import Predictor
 from imseg_jax.predict import fused_results
+from imseg_jax.predict import Predictor
 
 VIDEO_EXTENSIONS = ('.mp4', '.avi', '.mov', '.mkv', '.webm', '.m4v')
 IMAGE_EXTENSIONS = ('.png', '.jpg', '.jpeg', '.bmp')

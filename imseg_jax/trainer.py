@@ -38,11 +38,11 @@ from imseg_jax import losses
 from imseg_jax.data import datasets
 from imseg_jax.data import pipeline
 from imseg_jax.errors import TrainingError
-from imseg_jax.train_state import Setup
-from imseg_jax.train_state import TrainState
 from imseg_jax.train_state import init_state
 from imseg_jax.train_state import make_setup
 from imseg_jax.train_state import merge_params
+from imseg_jax.train_state import Setup
+from imseg_jax.train_state import TrainState
 from imseg_jax.train_state import variables
 
 

@@ -7,8 +7,8 @@ import numpy as np
 
 from imseg_jax import checkpoints
 from imseg_jax import config as config_lib
-from imseg_jax.data import synthetic
 from imseg_jax import train_state
+from imseg_jax.data import synthetic
 
 ROOT_HW = (48, 64)          # differs from the model's 64x64 input: results are mapped back
 NUM_VAL = 3                 # with eval batch 2: the last batch is padded

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from imseg_jax.data import davis
+from imseg_jax.data import files
 from imseg_jax.data import format as fmt
 from imseg_jax.data import tfds_datasets
 from imseg_jax.data import validate
-from imseg_jax.data import files
 from imseg_jax.errors import DataError
 
 H, W = 24, 32

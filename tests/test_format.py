@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from pycocotools import mask as mask_util
 
+from imseg_jax.data import files
 from imseg_jax.data import flow
 from imseg_jax.data import format as fmt
-from imseg_jax.data import files
 from imseg_jax.errors import DataError
 
 CATEGORIES = [{'id': 1, 'name': 'car'}, {'id': 2, 'name': 'pedestrian'}]

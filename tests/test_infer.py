@@ -12,15 +12,15 @@ import pytest
 from helpers import ROOT_HW
 from helpers import make_workdir
 from imseg_jax import checkpoints
-from imseg_jax.data import files
-from imseg_jax.data import flow as flow_lib
-from imseg_jax.data import format as fmt
-from imseg_jax.data import pipeline
 from imseg_jax import errors
 from imseg_jax import head_fusion
 from imseg_jax import infer
 from imseg_jax import predict
 from imseg_jax import trainer
+from imseg_jax.data import files
+from imseg_jax.data import flow as flow_lib
+from imseg_jax.data import format as fmt
+from imseg_jax.data import pipeline
 
 NAMES = ('car', 'van', 'truck', 'pedestrian', 'cyclist')
 

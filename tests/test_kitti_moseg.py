@@ -7,11 +7,11 @@ import cv2
 import numpy as np
 import pytest
 
+from imseg_jax.data import files
 from imseg_jax.data import format as fmt
 from imseg_jax.data import kitti_moseg
 from imseg_jax.data import tfds_datasets
 from imseg_jax.data import validate
-from imseg_jax.data import files
 from imseg_jax.errors import DataError
 
 H, W = 40, 124                       # release ("2x") frame size; output is 20x62

@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 
 from imseg_jax import config
-from imseg_jax.data import flow as flow_lib
 from imseg_jax.data import datasets
+from imseg_jax.data import files
+from imseg_jax.data import flow as flow_lib
 from imseg_jax.data import format as fmt
 from imseg_jax.data import inputs
 from imseg_jax.data import pipeline
 from imseg_jax.data import tfds_builder
-from imseg_jax.data import files
 from imseg_jax.errors import DataError
 
 H, W = 48, 64

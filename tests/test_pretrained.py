@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 
 from imseg_jax import config as config_lib
+from imseg_jax import train_state
 from imseg_jax.models import backbones
 from imseg_jax.models import pretrained
 from imseg_jax.models import yolact
-from imseg_jax import train_state
 
 DATA = pathlib.Path(__file__).parent / 'data'
 # Set to a folder written with --full to check the published networks too (hundreds of MB).

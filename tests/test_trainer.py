@@ -15,10 +15,10 @@ import pytest
 
 from imseg_jax import checkpoints
 from imseg_jax import config as config_lib
-from imseg_jax.data import datasets
 from imseg_jax import errors
 from imseg_jax import train_state
 from imseg_jax import trainer
+from imseg_jax.data import datasets
 
 TINY = 'configs/synthetic/tiny.py'
 

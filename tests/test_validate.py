@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
+from imseg_jax.data import files
 from imseg_jax.data import flow
 from imseg_jax.data import format as fmt
 from imseg_jax.data import validate
-from imseg_jax.data import files
 
 H, W = 24, 32
 CATEGORIES = [{'id': 1, 'name': 'car'}, {'id': 2, 'name': 'pedestrian'}]

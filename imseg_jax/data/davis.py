@@ -23,8 +23,9 @@ import cv2
 import numpy as np
 import tqdm
 
-from imseg_jax.data import format as fmt
+from imseg_jax import errors
 from imseg_jax.data import files
+from imseg_jax.data import format as fmt
 from imseg_jax.errors import DataError
 
 CATEGORIES = [{'id': 1, 'name': 'object'}]
@@ -206,6 +207,7 @@ def convert(src, dst, resolution: str = '480p', progress: bool = True) -> dict:
   return report
 
 
+@errors.command
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(prog='python -m imseg_jax.data.davis',
                                    description=__doc__.split('\n\n')[0])
@@ -213,7 +215,8 @@ def main(argv=None) -> int:
   parser.add_argument('dst', help='canonical root to write')
   parser.add_argument('--resolution', default='480p', help='480p or Full-Resolution')
   args = parser.parse_args(argv)
-  return fmt.conversion_command(lambda: convert(args.src, args.dst, args.resolution))
+  print(fmt.format_conversion_report(convert(args.src, args.dst, args.resolution)))
+  return 0
 
 
 if __name__ == '__main__':

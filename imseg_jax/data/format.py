@@ -18,7 +18,6 @@ import dataclasses
 import json
 import os
 import pathlib
-import sys
 
 import numpy as np
 from pycocotools import mask as mask_util
@@ -305,15 +304,3 @@ def format_conversion_report(report: dict, max_lines: int = 10) -> str:
       lines.append(f'{len(items)} {key.replace("_", " ")} (all in conversion_report.json):')
       lines += [f'  {item}' for item in items[:max_lines]]
   return '\n'.join(lines)
-
-
-def conversion_command(convert) -> int:
-  """Runs `convert()` (a converter returning its report) for a command line: prints the summary
-  and returns 0, or prints the error (naming the bad file or option) and returns 2."""
-  try:
-    report = convert()
-  except ValueError as e:                       # DataError included
-    print(f'error: {e}', file=sys.stderr)
-    return 2
-  print(format_conversion_report(report))
-  return 0

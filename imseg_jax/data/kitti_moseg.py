@@ -30,8 +30,9 @@ import numpy as np
 from scipy import optimize
 import tqdm
 
-from imseg_jax.data import format as fmt
+from imseg_jax import errors
 from imseg_jax.data import files
+from imseg_jax.data import format as fmt
 from imseg_jax.errors import DataError
 
 # Class ids of the release's text files. Ids 1-4 and 6 are the paper's five classes; sitter, tram
@@ -562,6 +563,7 @@ def convert(src, dst, kitti_raw=None, test_fraction: float = 0.2, seed: int = 0,
   return report
 
 
+@errors.command
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(prog='python -m imseg_jax.data.kitti_moseg',
                                    description=__doc__.split('\n\n')[0])
@@ -578,9 +580,11 @@ def main(argv=None) -> int:
                       help='class id held by each channel of the class maps (0: background)')
   parser.add_argument('--workers', type=int, default=1, help='processes converting frames')
   args = parser.parse_args(argv)
-  return fmt.conversion_command(lambda: convert(
-      args.src, args.dst, args.kitti_raw, args.test_fraction, args.seed, args.scale,
-      args.image_format, [int(c) for c in args.class_channels.split(',')], args.workers))
+  report = convert(args.src, args.dst, args.kitti_raw, args.test_fraction, args.seed, args.scale,
+                   args.image_format, [int(c) for c in args.class_channels.split(',')],
+                   args.workers)
+  print(fmt.format_conversion_report(report))
+  return 0
 
 
 if __name__ == '__main__':

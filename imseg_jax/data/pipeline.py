@@ -25,11 +25,11 @@ import jax
 import numpy as np
 
 from imseg_jax.data import augment as augment_lib
+from imseg_jax.data import files
 from imseg_jax.data import flow as flow_lib
 from imseg_jax.data import format as fmt
 from imseg_jax.data import inputs
 from imseg_jax.data import tfds_builder
-from imseg_jax.data import files
 from imseg_jax.errors import DataError
 
 

@@ -22,8 +22,8 @@ import os
 import numpy as np
 import tensorflow_datasets as tfds
 
-from imseg_jax.data import format as fmt
 from imseg_jax.data import files
+from imseg_jax.data import format as fmt
 from imseg_jax.errors import DataError
 
 

@@ -21,6 +21,7 @@ import sys
 
 import tensorflow_datasets as tfds
 
+from imseg_jax import errors
 from imseg_jax.data import davis
 from imseg_jax.data import format as fmt
 from imseg_jax.data import kitti_moseg
@@ -99,6 +100,7 @@ BUILDERS = {KittiInstanceMotSeg.name: build_kitti_instancemotseg,
             Davis2017Motion.name: build_davis2017_motion}
 
 
+@errors.command
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(prog='python -m imseg_jax.data.tfds_datasets',
                                    description=__doc__.split('\n\n')[0])
@@ -109,11 +111,7 @@ def main(argv=None) -> int:
   parser.add_argument('--work-dir', help='canonical root to convert into (default '
                       '<data_dir>/downloads/extracted/<name>_canonical)')
   args = parser.parse_args(argv)
-  try:
-    builder = BUILDERS[args.name](args.data_dir, args.manual_dir, args.work_dir)
-  except DataError as e:
-    print(f'error: {e}', file=sys.stderr)
-    return 2
+  builder = BUILDERS[args.name](args.data_dir, args.manual_dir, args.work_dir)
   print(f'{args.name}: {builder.data_dir}')
   for split, info in builder.info.splits.items():
     print(f'  {split}: {info.num_examples} examples')

@@ -16,9 +16,9 @@ import math
 import os
 import sys
 
+from imseg_jax.data import files
 from imseg_jax.data import flow as flow_lib
 from imseg_jax.data import format as fmt
-from imseg_jax.data import files
 from imseg_jax.errors import DataError
 
 _BBOX_TOLERANCE = 1e-3  # px: boxes may touch the border up to float rounding

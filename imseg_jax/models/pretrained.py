@@ -42,6 +42,7 @@ import zipfile
 import numpy as np
 from flax import traverse_util
 
+from imseg_jax import errors
 from imseg_jax.models import backbones
 from imseg_jax.models import yolact
 
@@ -457,6 +458,7 @@ def fetch_torchvision_weights(backbone: str, folder: str = WEIGHTS_DIR,
   return path
 
 
+@errors.command
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(
       prog='python -m imseg_jax.models.pretrained',
