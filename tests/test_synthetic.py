@@ -3,6 +3,7 @@ generator writes deterministic canonical roots."""
 
 import collections
 import filecmp
+import hashlib
 import json
 import math
 import os
@@ -14,6 +15,8 @@ from imseg_jax.data import flow as flow_io
 from imseg_jax.data import format as fmt
 from imseg_jax.data import synthetic
 from imseg_jax.data import validate
+from imseg_jax.data.synthetic import dataset
+from imseg_jax.data.synthetic.scene import _separation
 
 H, W = 96, 128
 PX = W / synthetic.REFERENCE_WIDTH  # separation thresholds are px at 256 px wide
@@ -188,6 +191,19 @@ def test_class_and_moving_frequencies_follow_the_paper():
   assert abs(car_moving - 8788 / (29656 + 8788)) < 0.05
 
 
+def test_frames_are_byte_identical_to_the_reference_digest():
+  """sha256 of the image, pair, flow and annotations of five frames (the last one negative), as
+  the single-module generator of commit b99a2f9 made them: a change to the output must bump
+  VERSION and this digest."""
+  digest = hashlib.sha256()
+  for i in range(5):
+    _, views, anns = synthetic.make_frame(0, 'train', i, 48, 64)
+    for key in ('image', 'pair', 'flow'):
+      digest.update(np.ascontiguousarray(views[key]).tobytes())
+    digest.update(json.dumps(anns, sort_keys=True).encode())
+  assert digest.hexdigest() == '38d109f4c54f21ada824dc4ac97bd4f74c2d4e86cc4261ee993569e64b731a37'
+
+
 def test_negative_schedule_is_exact():
   assert sum(synthetic.is_negative(i, 0.2) for i in range(1000)) == 200
   assert sum(synthetic.is_negative(i, 0.35) for i in range(200)) == 70
@@ -257,7 +273,7 @@ def test_ensure_synthetic_reuses_or_regenerates(generated, tmp_path):
 def test_interrupted_generation_leaves_no_root(tmp_path, monkeypatch):
   def broken(task):
     raise KeyboardInterrupt
-  monkeypatch.setattr(synthetic, '_frame_task', broken)
+  monkeypatch.setattr(dataset, '_frame_task', broken)
   with pytest.raises(KeyboardInterrupt):
     synthetic.generate(tmp_path / 'root', 2, 1, 32, 40, 0, workers=1, progress=False)
   assert os.listdir(tmp_path) == []
@@ -279,7 +295,7 @@ def test_min_separation_sets_how_visibly_movers_move():
     separations = []
     for i in range(60):
       scene = synthetic.sample_scene(np.random.default_rng([7, i]), False, 0.2, threshold)
-      separations += [synthetic._separation(scene, obj)[0] for obj in scene['objects']
+      separations += [_separation(scene, obj)[0] for obj in scene['objects']
                       if obj['moving'] and obj['motion'] != 'with_ego']
     assert separations and min(separations) >= threshold
   with pytest.raises(ValueError, match='min_separation'):

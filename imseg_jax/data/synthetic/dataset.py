@@ -1,0 +1,205 @@
+"""Frames and roots: `make_frame` draws, renders and annotates one frame from its own RNG stream
+(COCO annotations of the visible objects), and `generate` writes a canonical root of such frames
+(optionally in worker processes, renamed into place when complete) that `ensure_synthetic`
+reuses while its recorded arguments and VERSION match.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import pathlib
+import shutil
+import tempfile
+import time
+
+import numpy as np
+import tqdm
+
+from imseg_jax.config import CATEGORIES
+from imseg_jax.data import flow as flow_io
+from imseg_jax.data import format as fmt
+from imseg_jax.data.synthetic.raycast import OBJECT_BASE, render
+from imseg_jax.data.synthetic.scene import MIN_SEPARATION, is_negative, sample_scene
+
+VERSION = 1  # bump whenever the output changes, so cached roots are regenerated
+
+SPLITS = ('train', 'val')
+MIN_AREA = 20                  # px: less visible objects are not annotated (they still occlude)
+_MAX_ATTEMPTS = 8              # scenes drawn for a frame before a positive frame gives up a mover
+
+
+def annotations(scene: dict, labels: np.ndarray) -> list[dict]:
+  """COCO annotations (without ids) of the objects with at least MIN_AREA visible pixels."""
+  out = []
+  for k, obj in enumerate(scene['objects']):
+    mask = labels == OBJECT_BASE + k
+    area = int(mask.sum())
+    if area < MIN_AREA:
+      continue
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    out.append({'category_id': CATEGORIES.index(obj['category']) + 1,
+                'bbox': [int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1),
+                         int(rows[-1] - rows[0] + 1)],
+                'area': area, 'iscrowd': 0, 'segmentation': fmt.mask_to_rle(mask),
+                'moving': int(obj['moving']), 'object_index': k})
+  return out
+
+
+def make_frame(seed: int, split: str, index: int, height: int, width: int,
+               negative_fraction: float = 0.2,
+               min_separation: float = MIN_SEPARATION) -> tuple[dict, dict, list[dict]]:
+  """(scene, render(...), annotations) of frame `index` of `split`, from its own RNG stream.
+
+  A positive frame whose movers all end up hidden (or under MIN_AREA) is drawn again, up to
+  _MAX_ATTEMPTS scenes; the last one is kept whatever it holds.
+  """
+  if split not in SPLITS:
+    raise ValueError(f'synthetic data: split must be one of {SPLITS}, got {split!r}')
+  rng = np.random.default_rng([seed, SPLITS.index(split), index])
+  negative = is_negative(index, negative_fraction)
+  for _ in range(_MAX_ATTEMPTS):
+    scene = sample_scene(rng, negative, negative_fraction, min_separation)
+    views = render(scene, height, width)
+    anns = annotations(scene, views['labels'])
+    if negative or any(a['moving'] for a in anns):
+      break
+  return scene, views, anns
+
+
+# ----------------------------------------------------------------------------- writing a root
+
+
+def _frame_task(task: tuple) -> tuple:
+  """Renders and writes one frame (worker side); returns (split, index, image entry, anns)."""
+  root, split, index, seed, height, width, negative_fraction, min_separation = task
+  _, views, anns = make_frame(seed, split, index, height, width, negative_fraction, min_separation)
+  sequence = f'{split}_{index:06d}'
+  image = {'id': index + 1, 'file_name': f'{sequence}/000001.png',
+           'pair_file_name': f'{sequence}/000000.png', 'flow_file_name': f'{sequence}/000001.flo',
+           'width': width, 'height': height, 'sequence': sequence, 'frame_index': 1}
+  fmt.write_image(os.path.join(root, fmt.IMAGE_DIR, image['file_name']), views['image'])
+  fmt.write_image(os.path.join(root, fmt.PAIR_DIR, image['pair_file_name']), views['pair'])
+  flow_io.write_flow(os.path.join(root, fmt.FLOW_DIR, image['flow_file_name']), views['flow'])
+  for ann in anns:
+    del ann['object_index']
+  return split, index, image, anns
+
+
+def _arguments(num_train, num_val, height, width, seed, negative_fraction, min_separation) -> dict:
+  for name, value, low in (('num_train', num_train, 0), ('num_val', num_val, 0),
+                           ('height', height, 16), ('width', width, 16), ('seed', seed, 0)):
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+      raise ValueError(f'synthetic data: {name} must be an integer >= {low}, got {value!r}')
+  if num_train + num_val == 0:
+    raise ValueError('synthetic data: num_train + num_val must be positive')
+  if not 0.0 <= float(negative_fraction) <= 1.0:
+    raise ValueError(f'synthetic data: negative_fraction must be in [0, 1], '
+                     f'got {negative_fraction}')
+  if not float(min_separation) > 0.0:
+    raise ValueError(f'synthetic data: min_separation must be > 0, got {min_separation}')
+  return {'num_train': int(num_train), 'num_val': int(num_val), 'height': int(height),
+          'width': int(width), 'seed': int(seed), 'negative_fraction': float(negative_fraction),
+          'min_separation': float(min_separation)}
+
+
+def _counts(images: list[dict], anns: list[dict]) -> dict:
+  classes = {name: {'static': 0, 'moving': 0} for name in CATEGORIES}
+  for ann in anns:
+    classes[CATEGORIES[ann['category_id'] - 1]]['moving' if ann['moving'] else 'static'] += 1
+  with_moving = {ann['image_id'] for ann in anns if ann['moving']}
+  return {'frames': len(images), 'annotations': len(anns),
+          'moving': sum(c['moving'] for c in classes.values()),
+          'negative_frames': len(images) - len(with_moving), 'classes': classes}
+
+
+def _check_replaceable(root: pathlib.Path) -> None:
+  if root.exists() and not (root / 'synthetic.json').is_file() and any(root.iterdir()):
+    raise FileExistsError(f'{root}: exists and is not a synthetic root (no synthetic.json); '
+                          'refusing to replace it')
+
+
+def _default_workers() -> int:
+  return max(1, min(2, os.cpu_count() or 1))
+
+
+def generate(root, num_train: int, num_val: int, height: int, width: int, seed: int,
+             negative_fraction: float = 0.2, workers: int | None = None,
+             progress: bool = True, min_separation: float = MIN_SEPARATION) -> dict:
+  """Writes a canonical synthetic root (replacing an older synthetic root there) and returns its
+  summary: `arguments`, per-split `splits` counts, `seconds`, `frames_per_second`.
+
+  Frames are rendered into a temporary folder beside `root` that is renamed into place at the end,
+  so an interrupted run never leaves a half-written root. With `workers` > 1 frames render in
+  spawned processes (safe beside JAX's threads), so a calling script needs the usual
+  `if __name__ == '__main__':` guard.
+  """
+  args = _arguments(num_train, num_val, height, width, seed, negative_fraction, min_separation)
+  workers = _default_workers() if workers is None else int(workers)
+  if workers < 1:
+    raise ValueError(f'synthetic data: workers must be >= 1, got {workers}')
+  root = pathlib.Path(root)
+  _check_replaceable(root)
+  root.parent.mkdir(parents=True, exist_ok=True)
+  tmp = pathlib.Path(tempfile.mkdtemp(prefix=f'.{root.name}.tmp-', dir=root.parent))
+  start = time.perf_counter()
+  try:
+    sizes = {'train': args['num_train'], 'val': args['num_val']}
+    tasks = [(str(tmp), split, i, args['seed'], args['height'], args['width'],
+              args['negative_fraction'], args['min_separation'])
+             for split in SPLITS for i in range(sizes[split])]
+    results = {split: [] for split in SPLITS}
+    bar = tqdm.tqdm(total=len(tasks), desc='synthetic frames', unit='frame', disable=not progress)
+    if workers == 1:
+      for task in tasks:
+        split, _, image, anns = _frame_task(task)
+        results[split].append((image, anns))
+        bar.update()
+    else:
+      with multiprocessing.get_context('spawn').Pool(workers) as pool:
+        for split, _, image, anns in pool.imap(_frame_task, tasks, chunksize=4):
+          results[split].append((image, anns))
+          bar.update()
+    bar.close()
+    categories = [{'id': i + 1, 'name': name} for i, name in enumerate(CATEGORIES)]
+    splits = {}
+    for split, frames in results.items():
+      images, anns = [], []
+      for image, frame_anns in frames:
+        images.append(image)
+        for ann in frame_anns:
+          anns.append({'id': len(anns) + 1, 'image_id': image['id'], **ann})
+      fmt.write_split(tmp, split, images, anns, categories)
+      splits[split] = _counts(images, anns)
+    info = {'version': VERSION, 'arguments': args, 'splits': splits}
+    fmt.write_bytes(tmp / 'synthetic.json', json.dumps(info, indent=1, sort_keys=True).encode())
+    if root.exists():
+      old = pathlib.Path(tempfile.mkdtemp(prefix=f'.{root.name}.old-', dir=root.parent))
+      os.replace(root, old / 'root')
+      os.replace(tmp, root)
+      shutil.rmtree(old)
+    else:
+      os.replace(tmp, root)
+  except BaseException:
+    shutil.rmtree(tmp, ignore_errors=True)
+    raise
+  seconds = time.perf_counter() - start
+  return {'root': str(root), **info, 'generated': True, 'seconds': seconds,
+          'frames_per_second': len(tasks) / seconds}
+
+
+def ensure_synthetic(root, num_train: int, num_val: int, height: int, width: int, seed: int,
+                     negative_fraction: float = 0.2, workers: int | None = None,
+                     progress: bool = True, min_separation: float = MIN_SEPARATION) -> dict:
+  """Generates the root unless `root/synthetic.json` records these arguments and this VERSION;
+  returns the summary (`generated` False when the root was already there)."""
+  args = _arguments(num_train, num_val, height, width, seed, negative_fraction, min_separation)
+  try:
+    info = json.loads(pathlib.Path(root, 'synthetic.json').read_text())
+  except (OSError, ValueError):
+    info = None
+  if (isinstance(info, dict) and info.get('version') == VERSION and info.get('arguments') == args
+      and all(os.path.isfile(fmt.split_path(root, s)) for s in ('train', 'val'))):
+    return {'root': str(root), **info, 'generated': False}
+  return generate(root, **args, workers=workers, progress=progress)
