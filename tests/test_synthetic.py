@@ -11,7 +11,7 @@ import os
 import numpy as np
 import pytest
 
-from imseg_jax.data import flow as flow_io
+from imseg_jax.data import flow as flow_lib
 from imseg_jax.data import format as fmt
 from imseg_jax.data import synthetic
 from imseg_jax.data import validate
@@ -71,7 +71,7 @@ def test_warping_the_pair_by_the_flow_reproduces_the_frame(frames):
         mover_pixels += mask.sum()
         mover_valid += (mask & valid).sum()
     image = views['image'].astype(np.float64)
-    error = np.abs(flow_io.warp(views['pair'], views['flow']) - image).mean(-1)[valid]
+    error = np.abs(flow_lib.warp(views['pair'], views['flow']) - image).mean(-1)[valid]
     assert error.mean() < 3.0 and np.percentile(error, 95) < 12.0
     still = np.abs(views['pair'].astype(np.float64) - image).mean(-1)[valid]
     if np.abs(views['flow'][valid]).max() > 2.0:
@@ -238,7 +238,7 @@ def test_root_is_canonical_and_holds_the_rendered_frames(generated):
   base, _ = generated
   root = base / 'cli'
   assert not validate.validate_root(root).errors
-  split = fmt.load_split(root, 'train')
+  split = fmt.read_split(root, 'train')
   assert [c['name'] for c in split.categories] == ['car', 'van', 'truck', 'pedestrian', 'cyclist']
   assert [c['id'] for c in split.categories] == [1, 2, 3, 4, 5]
   image = split.images[1]
@@ -250,7 +250,7 @@ def test_root_is_canonical_and_holds_the_rendered_frames(generated):
   np.testing.assert_array_equal(frame['pair'], views['pair'])
   np.testing.assert_array_equal(frame['flow'], views['flow'])
   assert len(split.anns_by_image[image['id']]) == len(anns)
-  assert len(fmt.load_split(root, 'val').images) == 3
+  assert len(fmt.read_split(root, 'val').images) == 3
   info = json.loads((root / 'synthetic.json').read_text())
   assert info['arguments'] == {'num_train': 6, 'num_val': 3, 'height': 48, 'width': 64, 'seed': 5,
                                'negative_fraction': 0.2, 'min_separation': 1.0}
@@ -266,7 +266,7 @@ def test_ensure_synthetic_reuses_or_regenerates(generated, tmp_path):
   made = synthetic.ensure_synthetic(fresh, 2, 1, 32, 40, 0, workers=1, progress=False)
   assert made['generated']
   remade = synthetic.ensure_synthetic(fresh, 3, 1, 32, 40, 0, workers=1, progress=False)
-  assert remade['generated'] and len(fmt.load_split(fresh, 'train').images) == 3
+  assert remade['generated'] and len(fmt.read_split(fresh, 'train').images) == 3
   assert sorted(os.listdir(tmp_path)) == ['root']  # no temporary folders left behind
 
 

@@ -18,7 +18,8 @@ import numpy as np
 import tqdm
 
 from imseg_jax.config import CATEGORIES
-from imseg_jax.data import flow as flow_io
+from imseg_jax.data import files
+from imseg_jax.data import flow as flow_lib
 from imseg_jax.data import format as fmt
 from imseg_jax.data.synthetic.raycast import OBJECT_BASE, render
 from imseg_jax.data.synthetic.scene import MIN_SEPARATION, is_negative, sample_scene
@@ -79,9 +80,9 @@ def _frame_task(task: tuple) -> tuple:
   image = {'id': index + 1, 'file_name': f'{sequence}/000001.png',
            'pair_file_name': f'{sequence}/000000.png', 'flow_file_name': f'{sequence}/000001.flo',
            'width': width, 'height': height, 'sequence': sequence, 'frame_index': 1}
-  fmt.write_image(os.path.join(root, fmt.IMAGE_DIR, image['file_name']), views['image'])
-  fmt.write_image(os.path.join(root, fmt.PAIR_DIR, image['pair_file_name']), views['pair'])
-  flow_io.write_flow(os.path.join(root, fmt.FLOW_DIR, image['flow_file_name']), views['flow'])
+  files.write_image(os.path.join(root, fmt.IMAGE_DIR, image['file_name']), views['image'])
+  files.write_image(os.path.join(root, fmt.PAIR_DIR, image['pair_file_name']), views['pair'])
+  flow_lib.write_flow(os.path.join(root, fmt.FLOW_DIR, image['flow_file_name']), views['flow'])
   for ann in anns:
     del ann['object_index']
   return split, index, image, anns
@@ -173,7 +174,7 @@ def generate(root, num_train: int, num_val: int, height: int, width: int, seed: 
       fmt.write_split(tmp, split, images, anns, categories)
       splits[split] = _counts(images, anns)
     info = {'version': VERSION, 'arguments': args, 'splits': splits}
-    fmt.write_bytes(tmp / 'synthetic.json', json.dumps(info, indent=1, sort_keys=True).encode())
+    files.write_bytes(tmp / 'synthetic.json', json.dumps(info, indent=1, sort_keys=True).encode())
     if root.exists():
       old = pathlib.Path(tempfile.mkdtemp(prefix=f'.{root.name}.old-', dir=root.parent))
       os.replace(root, old / 'root')
