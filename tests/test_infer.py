@@ -16,7 +16,6 @@ from imseg_jax import errors
 from imseg_jax import head_fusion
 from imseg_jax import infer
 from imseg_jax import predict
-from imseg_jax import trainer
 from imseg_jax.data import files
 from imseg_jax.data import flow as flow_lib
 from imseg_jax.data import format as fmt
@@ -198,7 +197,7 @@ def test_first_frame_uses_negated_flow_to_the_next():
 
 def test_command_prototype_figure_and_errors(tiny, frames, tmp_path, monkeypatch, capsys):
   _, _, loaded, _ = tiny
-  monkeypatch.setattr(trainer, 'load_for_inference', lambda workdir, step=None: loaded)
+  monkeypatch.setattr(checkpoints, 'load_for_inference', lambda workdir, step=None: loaded)
   pair = f"{os.path.join(frames, '1.png')},{os.path.join(frames, '0.png')}"
   figure = tmp_path / 'fig.png'
   assert infer.main(['--workdir', 'w', '--input', pair, '--output', str(figure), '--prototypes',
