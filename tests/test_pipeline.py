@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from imseg_jax import config
+from imseg_jax import config as config_lib
 from imseg_jax.data import datasets
 from imseg_jax.data import files
 from imseg_jax.data import flow as flow_lib
@@ -63,7 +63,7 @@ def tfds_dir(root, tmp_path_factory):
 
 
 def data_cfg(**overrides):
-  cfg = config.base_config().data
+  cfg = config_lib.base_config().data
   cfg.update(dict(height=OUT_H, width=OUT_W, max_instances=2))
   cfg.update(overrides)
   return cfg
@@ -174,7 +174,7 @@ def test_shards_split_the_data_evenly(root):
 
 def test_tfds_round_trip_matches_the_canonical_source(root, tfds_dir):
   assert 'tensorflow' not in sys.modules
-  categories = config.CATEGORIES
+  categories = config_lib.CATEGORIES
   canonical = pipeline.FrameSource(root, 'train', categories, need_flow=True)
   stored = pipeline.TfdsFrameSource(tfds_dir, 'train', categories, need_flow=True)
   assert len(stored) == len(canonical) == NUM_FRAMES
@@ -209,10 +209,10 @@ def test_tfds_split_matches_the_canonical_split(root, tfds_dir):
 def test_computed_flow_and_missing_flow_files(tmp_path):
   root = write_root(tmp_path)
   (root / 'flow' / '003.flo').unlink()
-  message = r'003\.png.*flow/003\.flo.*python -m imseg_jax\.data\.flow'
+  message = r'003\.png.*flow/003\.flo.*python -m imseg_jax\.data\.precompute_flow'
   with pytest.raises(DataError, match=message):
     pipeline.make_loader(root, 'train', data_cfg(), 'rgb_of', 2, train=True, seed=0)
-  source = pipeline.FrameSource(root, 'train', config.CATEGORIES, need_flow=True,
+  source = pipeline.FrameSource(root, 'train', config_lib.CATEGORIES, need_flow=True,
                                 flow_source='dis-ultrafast')
   assert source[0]['flow'].shape == (H, W, 2) and source[0]['flow'].dtype == np.float32
   with pytest.warns(UserWarning, match=r'train\.json.*pedestrian'):

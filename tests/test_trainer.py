@@ -87,7 +87,7 @@ def test_step_updates_trunk_and_own_head_only(multitask):
                                      task)
     after = jax.device_get(new_state)
     assert int(metrics['nonfinite']) == 0
-    own = train_state.HEAD_PARTS[task]
+    own = config_lib.head_params_key(task)
     assert not _leaves_equal(after.params['trunk'], before.params['trunk'])
     assert not _leaves_equal(after.params[own], before.params[own])
     # The other head: parameters and optimiser state (momentum, weight decay) exactly unchanged.
