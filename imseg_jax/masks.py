@@ -23,17 +23,19 @@ def assemble_masks(prototypes: jax.Array, coeffs: jax.Array) -> jax.Array:
 def box_window(boxes: jax.Array, height: int, width: int, padding: int = 1) -> jax.Array:
   """Pixels of an H x W grid inside each normalised corner box grown by `padding` pixels.
 
-  boxes [D, 4] -> bool [D, H, W]. As in YOLACT's crop: with x1 <= x2 after sorting, column j is
-  inside when floor(x1 W - padding) <= j < floor(x2 W + padding); rows likewise.
+  boxes [D, 4] -> bool [D, H, W]. YOLACT's crop rule: with x1 <= x2 after sorting, column j is
+  inside when x1 W - padding <= j < x2 W + padding, compared as floats (YOLACT also clamps the
+  bounds to [0, W], which changes no column of the grid); rows likewise. A fractional edge keeps
+  the pixel it cuts and `padding` more beyond it: with padding 1, x1 W = 2.7 and x2 W = 6.3 keep columns 2..7.
   """
   x1 = jnp.minimum(boxes[:, 0], boxes[:, 2]) * width
   x2 = jnp.maximum(boxes[:, 0], boxes[:, 2]) * width
   y1 = jnp.minimum(boxes[:, 1], boxes[:, 3]) * height
   y2 = jnp.maximum(boxes[:, 1], boxes[:, 3]) * height
-  cols = jnp.arange(width)[None, :]                                     # [1, W]
-  rows = jnp.arange(height)[None, :]                                    # [1, H]
-  in_cols = (cols >= jnp.floor(x1 - padding)[:, None]) & (cols < jnp.floor(x2 + padding)[:, None])
-  in_rows = (rows >= jnp.floor(y1 - padding)[:, None]) & (rows < jnp.floor(y2 + padding)[:, None])
+  cols = jnp.arange(width, dtype=x1.dtype)[None, :]                     # [1, W]
+  rows = jnp.arange(height, dtype=y1.dtype)[None, :]                    # [1, H]
+  in_cols = (cols >= (x1 - padding)[:, None]) & (cols < (x2 + padding)[:, None])
+  in_rows = (rows >= (y1 - padding)[:, None]) & (rows < (y2 + padding)[:, None])
   return in_rows[:, :, None] & in_cols[:, None, :]                      # [D, H, W]
 
 

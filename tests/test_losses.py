@@ -105,8 +105,7 @@ def _mask_np(protos, coeffs, masks, boxes, gt_index, state):
       loss = 0.0
       for i in range(hp):
         for j in range(wp):
-          if np.floor(y1 * hp - 1) <= i < np.floor(y2 * hp + 1) and (
-              np.floor(x1 * wp - 1) <= j < np.floor(x2 * wp + 1)):
+          if y1 * hp - 1 <= i < y2 * hp + 1 and x1 * wp - 1 <= j < x2 * wp + 1:  # YOLACT's crop
             t = target[i, j]
             loss -= t * np.log(prob[i, j]) + (1 - t) * np.log(1 - prob[i, j])
       total += loss / max((x2 - x1) * wp * (y2 - y1) * hp, 1.0)

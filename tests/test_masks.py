@@ -8,6 +8,7 @@ from imseg_jax import masks
 ASSEMBLE_BATCH = jax.jit(jax.vmap(masks.assemble_masks))
 CROP = jax.jit(masks.crop_masks, static_argnames='padding')
 RESIZE = jax.jit(masks.resize_masks, static_argnums=1)
+BOX_WINDOW = jax.jit(masks.box_window, static_argnums=(1, 2, 3))
 DETECTION_MASKS = jax.jit(lambda prototypes, coeffs, boxes: masks.image_masks(
     masks.detection_masks(prototypes, coeffs, boxes), (12, 16), 0.5))
 
@@ -17,14 +18,14 @@ def _sigmoid(x):
 
 
 def _crop_np(mask, box, padding):
+  """YOLACT's crop: keep pixel (i, j) when x1 W - padding <= j < x2 W + padding (floats)."""
   h, w = mask.shape
   x1, x2 = sorted([box[0] * w, box[2] * w])
   y1, y2 = sorted([box[1] * h, box[3] * h])
   out = np.zeros_like(mask)
   for i in range(h):
     for j in range(w):
-      if np.floor(y1 - padding) <= i < np.floor(y2 + padding) and (
-          np.floor(x1 - padding) <= j < np.floor(x2 + padding)):
+      if y1 - padding <= i < y2 + padding and x1 - padding <= j < x2 + padding:
         out[i, j] = mask[i, j]
   return out
 
@@ -72,11 +73,29 @@ def test_crop_matches_numpy():
     expected = [_crop_np(soft[d], boxes[d], padding) for d in range(5)]
     np.testing.assert_allclose(cropped, expected, rtol=1e-6)
   # Hand case on a 4 x 4 grid: box covering pixel (1, 1) only, grown by one pixel.
-  window = jax.jit(masks.box_window, static_argnums=(1, 2, 3))(
-      np.array([[0.25, 0.25, 0.5, 0.5]], np.float32), 4, 4, 1)[0]
+  window = BOX_WINDOW(np.array([[0.25, 0.25, 0.5, 0.5]], np.float32), 4, 4, 1)[0]
   expected = np.zeros((4, 4), bool)
   expected[0:3, 0:3] = True
   np.testing.assert_array_equal(window, expected)
+
+
+def test_crop_window_with_fractional_edges_follows_yolact():
+  # A 6 x 10 grid. Box x 0.27..0.63 -> 2.7..6.3 px, y 0.45..0.9 -> 2.7..5.4 px.
+  # padding 1: columns with 1.7 <= j < 7.3 -> 2..7, rows with 1.7 <= i < 6.4 -> 2..5.
+  # (Flooring the bounds would give columns 1..6 and rows 1..5: one pixel up-left.)
+  # padding 0: columns with 2.7 <= j < 6.3 -> 3..6, rows with 2.7 <= i < 5.4 -> 3..5.
+  # The same box given with swapped corners is sorted first; a box reaching outside the grid
+  # (x -0.3..0.05 -> -3..0.5 px, y 0.5..1.4 -> 3..8.4 px) keeps columns 0..1 and rows 2..5.
+  boxes = np.array([[0.27, 0.45, 0.63, 0.9], [0.63, 0.9, 0.27, 0.45], [-0.3, 0.5, 0.05, 1.4]],
+                   np.float32)
+  expected = np.zeros((3, 6, 10), bool)
+  expected[0, 2:6, 2:8] = True
+  expected[1, 2:6, 2:8] = True
+  expected[2, 2:6, 0:2] = True
+  np.testing.assert_array_equal(BOX_WINDOW(boxes, 6, 10, 1), expected)
+  expected = np.zeros((6, 10), bool)
+  expected[3:6, 3:7] = True
+  np.testing.assert_array_equal(BOX_WINDOW(boxes[:1], 6, 10, 0)[0], expected)
 
 
 def test_resize_and_binarize():
