@@ -115,7 +115,8 @@ def base_config() -> ml_collections.ConfigDict:
 
   # Post-processing and evaluation.
   c.eval = ml_collections.ConfigDict()
-  c.eval.score_threshold = 0.05
+  c.eval.score_threshold = 0.05            # candidates: anchors whose best foreground score is above
+  c.eval.second_threshold = False          # True: drop detections scoring under it after NMS too
   c.eval.nms_iou = 0.5
   c.eval.nms_top_k = 200
   c.eval.max_detections = 100
