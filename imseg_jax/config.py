@@ -73,6 +73,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.model.anchors.reference_size = 550              # scales are relative to this input size
   c.model.anchors.aspect_ratios = (1.0, 0.5, 2.0)
   c.model.anchors.square_quirk = False     # True: YOLACT's h = w bug (three squares per location)
+  c.model.anchors.size_rule = 'min_side'   # 'min_side' | 'max_size' (YOLACT); equal on square inputs
 
   # Loss (YOLACT weights; false-positive suppression on frames with no positives).
   c.loss = ml_collections.ConfigDict()
