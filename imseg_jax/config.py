@@ -35,9 +35,10 @@ def base_config() -> ml_collections.ConfigDict:
   c.data.augment.photometric_prob = 0.5    # each photometric change (RGB only) with this probability
   c.data.augment.expand_prob = 0.5
   c.data.augment.expand_max_ratio = 4.0
-  c.data.augment.crop_prob = 0.5           # SSD random sample crop; may produce negative frames
+  c.data.augment.crop_prob = 1.0           # SSD random sample crop tried (YOLACT: always); may empty a frame
+  c.data.augment.crop_iou_rule = 'yolact'  # 'yolact': its inert IoU check (free crops) | 'ssd': min IoU
   c.data.augment.mirror_prob = 0.5
-  c.data.augment.min_box_px = 4.0          # boxes smaller than this (at input size) are dropped
+  c.data.augment.min_box_px = 4 / 550      # boxes not wider and taller (input px) are dropped (YOLACT's)
   c.datasets = ml_collections.ConfigDict()
   c.datasets.main = ml_collections.ConfigDict()
   c.datasets.main.root = ''                # '' = generate the synthetic set into the cache dir

@@ -180,12 +180,53 @@ def test_crowd_only_centres_do_not_satisfy_the_crop():
 
 
 def test_small_and_empty_instances_are_dropped():
-  s = make_sample(rects=((4, 6, 24, 30), (30, 10, 32, 40), (40, 30, 50, 44)))
+  # Widths 20, 2, 4 and 5 px; the third instance's mask is emptied.
+  rects = ((4, 6, 24, 30), (30, 10, 32, 40), (40, 30, 50, 44), (52, 2, 57, 20), (8, 36, 12, 46))
+  s = make_sample(rects=rects)
   s['masks'][2] = 0
+  # YOLACT's rule (the default, 4/550 px) keeps every box with a mask, the 2 px one too.
+  default = aug.augment(s, np.random.default_rng(0), aug_cfg(min_box_px=4 / 550), (H, W))
+  np.testing.assert_array_equal(default['classes'], [1, 2, 4, 5])
+  # 4 px: a box must be wider and taller than 4 px (the 4 px wide one goes too).
   out = aug.augment(s, np.random.default_rng(0), aug_cfg(min_box_px=4.0), (H, W))
-  np.testing.assert_array_equal(out['classes'], [1])
+  np.testing.assert_array_equal(out['classes'], [1, 4])
   kept = aug.augment(s, np.random.default_rng(0), aug_cfg(enabled=False, min_box_px=4.0), (H, W))
-  np.testing.assert_array_equal(kept['classes'], [1, 2, 3])
+  np.testing.assert_array_equal(kept['classes'], [1, 2, 3, 4, 5])
+
+
+def test_yolact_defaults():
+  cfg = config.base_config().data.augment
+  assert (cfg.crop_prob, cfg.crop_iou_rule, cfg.min_box_px) == (1.0, 'yolact', 4 / 550)
+
+
+def test_crop_window_rules():
+  # Mode (0.3, no max): the SSD rule needs some box at IoU >= 0.3; YOLACT's check never rejects.
+  low = np.array([0.05, 0.2])
+  assert not aug._window_passes(low, (0.3, None), 'ssd')
+  assert aug._window_passes(low, (0.3, None), 'yolact')
+  assert aug._window_passes(np.array([0.05, 0.5]), (0.3, None), 'ssd')
+  # As written, YOLACT's check rejects only a window with an IoU under the min *and* one over the
+  # max, which a bounded mode (none of YOLACT's) would show; the SSD rule accepts that one.
+  assert not aug._window_passes(np.array([0.05, 0.6]), (0.1, 0.5), 'yolact')
+  assert aug._window_passes(np.array([0.05, 0.6]), (0.1, 0.5), 'ssd')
+  assert aug._window_passes(np.array([0.2, 0.6]), (0.1, 0.5), 'yolact')
+
+
+def test_crop_rate_on_a_small_box():
+  # One 4 x 4 px box: every window (at least 0.3 of each side) has IoU < 16 / 276 < 0.1 with it.
+  # Modes are drawn uniformly from six: 'keep the frame', 'free', four IoU modes. YOLACT's check
+  # lets every mode but 'keep' crop: 5/6 of the samples. Under the SSD rule the IoU modes always
+  # fail and draw again, so a sample is cropped when 'free' comes before 'keep': 1/2.
+  s = make_sample(rects=((30, 20, 34, 24),))
+  rates = {}
+  for rule in aug.CROP_IOU_RULES:
+    cfg = aug_cfg(crop_prob=1.0, crop_iou_rule=rule)
+    cropped = [not np.array_equal(aug.augment(s, np.random.default_rng(seed), cfg, (H, W))['image'],
+                                  s['image']) for seed in range(120)]
+    rates[rule] = np.mean(cropped)
+  assert 0.72 < rates['yolact'] < 0.94 and 0.38 < rates['ssd'] < 0.62, rates
+  with pytest.raises(ValueError, match='data.augment.crop_iou_rule'):
+    aug.augment(s, np.random.default_rng(0), aug_cfg(crop_iou_rule='iou'), (H, W))
 
 
 def test_disabled_is_resize_only_and_seeded_is_deterministic():

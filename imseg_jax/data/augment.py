@@ -21,16 +21,26 @@ FRAME_KEYS = ('image', 'pair')
 # SSD's random-crop modes: None = keep the frame; else (min IoU, max IoU) with a kept box.
 _CROP_MODES = (None, (0.1, None), (0.3, None), (0.7, None), (0.9, None), (None, None))
 _CROP_TRIALS = 50        # crop windows tried per mode (SSD)
-_CROP_MODE_TRIES = 20    # modes tried before giving up and keeping the frame
+_CROP_MODE_TRIES = 20    # modes tried before giving up and keeping the frame (YOLACT: no limit)
+CROP_IOU_RULES = ('yolact', 'ssd')   # values of data.augment.crop_iou_rule (see _window_passes)
 
 
 def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, int]) -> dict:
   """Photometric, mirror, expand, SSD crop, resize to `out_hw`; drops small or emptied instances.
 
+  The crop is attempted with probability `crop_prob` (YOLACT: 1, every sample; one mode in six
+  keeps the whole frame) under `crop_iou_rule`. After the resize an instance is kept when its box
+  is wider and taller than `min_box_px` and its mask is not empty. YOLACT compares its pixel box
+  sizes with 4/550 (a fraction meant for normalised boxes), so in effect it drops no box: the
+  default 4/550 px does the same; 4.0 drops boxes under 4 px as intended. An instance whose mask
+  vanished in the resize is always dropped (YOLACT would keep it with an empty mask target).
   With `aug_cfg.enabled` False this is `resize_sample` alone.
   """
   if not aug_cfg.enabled:
     return resize_sample(sample, out_hw)
+  if aug_cfg.crop_iou_rule not in CROP_IOU_RULES:
+    raise ValueError(f'data/augment.py: data.augment.crop_iou_rule must be one of '
+                     f'{CROP_IOU_RULES}, got {aug_cfg.crop_iou_rule!r}')
   s = dict(sample)
   s['boxes'] = np.asarray(s['boxes'], np.float32).reshape(-1, 4)
   _photometric(s, rng, aug_cfg.photometric_prob)
@@ -41,10 +51,10 @@ def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, 
   if rng.random() < aug_cfg.expand_prob:
     s = _expand(s, rng, aug_cfg.expand_max_ratio)
   if rng.random() < aug_cfg.crop_prob:
-    s = _random_crop(s, rng)
+    s = _random_crop(s, rng, aug_cfg.crop_iou_rule)
   s = resize_sample(s, out_hw)
   wh = s['boxes'][:, 2:] - s['boxes'][:, :2]                       # [N, 2]
-  keep = (wh >= aug_cfg.min_box_px).all(axis=1) & s['masks'].any(axis=(1, 2))
+  keep = (wh > aug_cfg.min_box_px).all(axis=1) & s['masks'].any(axis=(1, 2))
   return _select(s, keep)
 
 
@@ -156,7 +166,24 @@ def _iou_with(boxes: np.ndarray, rect: np.ndarray) -> np.ndarray:
   return inter / np.maximum(area + rect_area - inter, 1e-9)
 
 
-def _find_crop(s: dict, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray] | None:
+def _window_passes(overlap: np.ndarray, mode: tuple, rule: str) -> bool:
+  """Whether a crop window with IoUs `overlap` [N] against the boxes satisfies `mode`.
+
+  'ssd', SSD's intent: some box overlaps the window by at least the mode's min IoU (and none by
+  more than its max). 'yolact', YOLACT's check as written: the window is rejected only when some
+  IoU is below the min *and* some above the max; no mode bounds the max, so no window is ever
+  rejected and every mode is a free crop. YOLACT's author kept it so: the SSD rule halved mAP in
+  his early training.
+  """
+  min_iou = -np.inf if mode[0] is None else mode[0]
+  max_iou = np.inf if mode[1] is None else mode[1]
+  if rule == 'ssd':
+    return overlap.max() >= min_iou and overlap.min() <= max_iou
+  return not (overlap.min() < min_iou and overlap.max() > max_iou)
+
+
+def _find_crop(s: dict, rng: np.random.Generator,
+               iou_rule: str) -> tuple[np.ndarray, np.ndarray] | None:
   """SSD's crop search: a window [4] (integer corners) and the kept instances [N], or None."""
   h, w = s['image'].shape[:2]
   boxes = s['boxes']
@@ -168,8 +195,6 @@ def _find_crop(s: dict, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarra
     mode = _CROP_MODES[rng.integers(len(_CROP_MODES))]
     if mode is None:
       return None
-    min_iou = -np.inf if mode[0] is None else mode[0]
-    max_iou = np.inf if mode[1] is None else mode[1]
     for _ in range(_CROP_TRIALS):
       cw, ch = rng.uniform(0.3 * w, w), rng.uniform(0.3 * h, h)
       if not 0.5 <= ch / cw <= 2:
@@ -179,8 +204,7 @@ def _find_crop(s: dict, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarra
       inside = ((rect[:2] < centres) & (centres < rect[2:])).all(axis=1)   # [N]
       if not boxes.shape[0]:
         return rect, inside
-      overlap = _iou_with(boxes[regular], rect)
-      if overlap.max() < min_iou or overlap.min() > max_iou:
+      if not _window_passes(_iou_with(boxes[regular], rect), mode, iou_rule):
         continue
       if not (inside & regular).any():
         continue
@@ -188,9 +212,9 @@ def _find_crop(s: dict, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarra
   return None
 
 
-def _random_crop(s: dict, rng: np.random.Generator) -> dict:
+def _random_crop(s: dict, rng: np.random.Generator, iou_rule: str) -> dict:
   """SSD random sample crop; boxes whose centre leaves the window are dropped, the rest clipped."""
-  found = _find_crop(s, rng)
+  found = _find_crop(s, rng, iou_rule)
   if found is None:
     return s
   rect, inside = found
