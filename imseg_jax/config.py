@@ -66,8 +66,9 @@ def base_config() -> ml_collections.ConfigDict:
   c.model.protonet_channels = 256
   c.model.head_channels = 256
   c.model.segm_aux = True                  # semantic-segmentation auxiliary conv on P3 (training only)
-  c.model.frozen_bn = True                 # BatchNorm uses running statistics, never updates them
+  c.model.frozen_bn = True                 # BatchNorm keeps its (pretrained) statistics and affine; see check_config
   c.model.freeze_stages = 0                # backbone stages (from the stem) excluded from training
+  c.model.drop_path_rate = 0.0             # EfficientNet stochastic depth, last block's rate (torchvision: 0.2)
   c.model.pretrained = ''                  # torchvision ImageNet weights (.pth/.npz) for every backbone; '' = random
   c.model.anchors = ml_collections.ConfigDict()
   c.model.anchors.scales = (24, 48, 96, 192, 384)   # px at the reference size, P3..P7
@@ -126,6 +127,31 @@ def base_config() -> ml_collections.ConfigDict:
   c.eval.moving_score = 0.5                # motion instances above this form the pixel moving mask
   c.eval.batch_size = 4
   return c
+
+
+def check_config(cfg: ml_collections.ConfigDict) -> None:
+  """Refuses a training config that would not train the model it describes; raises ValueError.
+
+  Frozen BatchNorm (`model.frozen_bn`) and frozen backbone stages (`model.freeze_stages`) keep what
+  the backbone starts with, which is only worth keeping when it is pretrained (`model.pretrained`).
+  A randomly initialised BatchNorm is the identity (mean 0, variance 1, scale 1, bias 0): frozen,
+  the network would train without any normalisation; frozen random stages would never learn.
+  """
+  model = cfg.model
+  if model.pretrained:
+    return
+  if model.frozen_bn:
+    raise ValueError(
+        'model.frozen_bn is true but model.pretrained is empty: without pretrained statistics '
+        'every BatchNorm is the identity and would stay frozen, so the network would train with no '
+        'normalisation. To train from scratch set model.frozen_bn=false '
+        '(--config.model.frozen_bn=false); to keep BatchNorm frozen, name the ImageNet weights in '
+        'model.pretrained.')
+  if model.freeze_stages > 0:
+    raise ValueError(
+        f'model.freeze_stages is {model.freeze_stages} but model.pretrained is empty: the frozen '
+        'backbone stages would keep their random initialisation. To train from scratch set '
+        'model.freeze_stages=0; to freeze pretrained stages, name the weights in model.pretrained.')
 
 
 def load_config(spec: str) -> ml_collections.ConfigDict:

@@ -1,13 +1,16 @@
-"""Backbones: output levels, strides and channels, exact parameter counts, BatchNorm modes."""
+"""Backbones: output levels, strides and channels, exact parameter counts, BatchNorm modes,
+EfficientNet's stochastic depth."""
 
 import math
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from imseg_jax.models import backbones
+from imseg_jax.models.backbones import efficientnet
 
 # torchvision's totals minus the excluded parts (classifier, final 1x1 conv + BN).
 PARAM_COUNTS = {
@@ -116,3 +119,58 @@ def test_tiny_forward_and_batch_stats(name, frozen):
   changed = jax.tree.leaves(jax.tree.map(lambda a, b: bool(np.any(a != b)),
                                          variables['batch_stats'], updates['batch_stats']))
   assert not any(changed) if frozen else all(changed)
+
+
+def _drop_path_rates(name, rate):
+  """{block name: stochastic depth rate} of every MBConv of an EfficientNet, read while it runs."""
+  rates = {}
+
+  def record(next_fun, args, kwargs, context):
+    if isinstance(context.module, efficientnet.MBConv) and context.method_name == '__call__':
+      rates[context.module.name] = context.module.drop_path
+    return next_fun(*args, **kwargs)
+
+  model = backbones.get_backbone(name, width_multiplier=0.25, drop_path_rate=rate)
+  with nn.intercept_methods(record):
+    jax.eval_shape(model.init, jax.random.key(0), jax.ShapeDtypeStruct((1, 32, 32, 3), jnp.float32))
+  return rates
+
+
+def test_efficientnet_drop_path_rates_grow_linearly_over_blocks():
+  # B0 has 1 + 2 + 2 + 3 + 3 + 4 + 1 = 16 blocks; block i (from 0, over all stages) gets 0.2 i / 16.
+  rates = _drop_path_rates('efficientnet_b0', 0.2)
+  assert len(rates) == 16
+  assert rates['stage1_0'] == 0.0
+  assert rates['stage2_1'] == pytest.approx(0.2 * 2 / 16)
+  assert rates['stage6_3'] == pytest.approx(0.2 * 14 / 16)
+  assert rates['stage7_0'] == pytest.approx(0.2 * 15 / 16)
+  # B1 (depth x1.1, ceil): 2 + 3 + 3 + 4 + 4 + 5 + 2 = 23 blocks; its last is block 22.
+  rates = _drop_path_rates('efficientnet_b1', 0.2)
+  assert len(rates) == 23 and rates['stage7_1'] == pytest.approx(0.2 * 22 / 23)
+
+
+def test_mbconv_drop_path_drops_whole_samples_and_rescales():
+  block = efficientnet.MBConv(8, 3, 1, 2, drop_path=0.5, frozen_bn=True)
+  x = jnp.asarray(np.random.default_rng(0).standard_normal((8, 4, 4, 8)), jnp.float32)
+  variables = _random_variables(jax.eval_shape(block.init, jax.random.key(0), x))
+  branch = block.apply(variables, x) - x                          # inference: x + branch
+  out = block.apply(variables, x, train=True, rngs={'dropout': jax.random.key(1)})
+  dropped = [bool(np.allclose(out[i], x[i], atol=1e-6)) for i in range(8)]
+  for i in range(8):                                              # kept: x + branch / (1 - 0.5)
+    if not dropped[i]:
+      np.testing.assert_allclose(out[i], x[i] + 2 * branch[i], rtol=1e-5, atol=1e-5)
+  assert 0 < sum(dropped) < 8
+  assert np.abs(branch).max() > 0
+
+
+def test_drop_path_needs_efficientnet_and_a_dropout_rng():
+  with pytest.raises(ValueError, match='model.drop_path_rate'):
+    backbones.get_backbone('resnet50', drop_path_rate=0.2)
+  with pytest.raises(ValueError, match='model.drop_path_rate'):
+    backbones.get_backbone('efficientnet_b0', drop_path_rate=1.0)
+  model = backbones.get_backbone('efficientnet_b0', width_multiplier=0.25, drop_path_rate=0.2)
+  x = jax.ShapeDtypeStruct((1, 32, 32, 3), jnp.float32)
+  variables = jax.eval_shape(model.init, jax.random.key(0), x)
+  with pytest.raises(ValueError, match="'dropout' rng"):
+    jax.eval_shape(lambda v, x: model.apply(v, x, train=True), variables, x)
+  jax.eval_shape(lambda v, x: model.apply(v, x, train=False), variables, x)

@@ -6,6 +6,7 @@ Shapes and counts use jax.eval_shape (no compile); one tiny model is compiled an
 import json
 import pathlib
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,7 +15,9 @@ import pytest
 from imseg_jax import anchors as anchors_lib
 from imseg_jax import benchmark
 from imseg_jax import config as config_lib
+from imseg_jax.models import layers
 from imseg_jax.models import pretrained
+from imseg_jax.models import two_stream
 from imseg_jax.models import yolact
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -284,3 +287,75 @@ def test_benchmark_cli_config_errors(tmp_path, capsys):
   assert benchmark.main(['--config', TINY, '--config.model.no_such_key=1']) == 2
   err = capsys.readouterr().err
   assert 'no_such_key' in err and 'valid keys' in err
+
+
+class _BatchNormOnly(nn.Module):
+  """A 'backbone' that is one trainable BatchNorm, so its statistics can be worked out by hand."""
+
+  @nn.compact
+  def __call__(self, x, train=False):
+    return layers.BatchNorm(frozen=False, name='bn')(x, train)
+
+
+class _SharedStreams(nn.Module):
+  def setup(self):
+    self.backbone = _BatchNormOnly()
+    self.motion_stream_statistics = two_stream.MotionStreamStatistics()
+
+  def __call__(self, image, motion, train=False):
+    return self.backbone(image, train), self.motion_stream_statistics(self.backbone, motion, train)
+
+
+def test_shared_streams_keep_their_own_batch_norm_statistics():
+  net = _SharedStreams()
+  image = jnp.array([1.0, 3.0]).reshape(2, 1, 1, 1)     # mean 2, variance 1 (unbiased 2)
+  motion = jnp.array([10.0, 30.0]).reshape(2, 1, 1, 1)  # mean 20, variance 100 (unbiased 200)
+  variables = net.init(jax.random.key(0), image, motion)
+  assert set(variables['batch_stats']) == {'backbone', 'motion_stream_statistics'}
+  assert set(variables['params']) == {'backbone'}       # one set of weights
+
+  def loss(params):
+    (a, b), updates = net.apply({**variables, 'params': params}, image, motion, train=True,
+                                mutable=['batch_stats'])
+    return jnp.sum(a[:, 0, 0, 0] * jnp.array([1.0, 2.0]) + b[:, 0, 0, 0] * jnp.array([3.0, 5.0])), (
+        a, b, updates)
+
+  grads, (a, b, updates) = jax.grad(loss, has_aux=True)(variables['params'])
+  # Each stream normalised by its own batch: both give (-1, 1) (eps 1e-5 aside).
+  np.testing.assert_allclose(a.ravel(), [-1, 1], rtol=1e-4)
+  np.testing.assert_allclose(b.ravel(), [-1, 1], rtol=1e-4)
+  # Running statistics, momentum 0.1 from (0, 1): image 0.1 * 2 and 0.9 + 0.1 * 2; motion
+  # 0.1 * 20 and 0.9 + 0.1 * 200. One BatchNorm over both batches would give mean 1.1 in both.
+  stats = updates['batch_stats']
+  np.testing.assert_allclose(stats['backbone']['bn']['mean'], [0.2], rtol=1e-6)
+  np.testing.assert_allclose(stats['backbone']['bn']['var'], [1.1], rtol=1e-6)
+  np.testing.assert_allclose(stats['motion_stream_statistics']['bn']['mean'], [2.0], rtol=1e-6)
+  np.testing.assert_allclose(stats['motion_stream_statistics']['bn']['var'], [20.9], rtol=1e-6)
+  # The shared scale and bias get both streams' gradients: scale -1 + 2 - 3 + 5, bias 1 + 2 + 3 + 5.
+  np.testing.assert_allclose(grads['backbone']['bn']['scale'], [3.0], rtol=1e-4)
+  np.testing.assert_allclose(grads['backbone']['bn']['bias'], [11.0], rtol=1e-6)
+  # Inference normalises each stream with its own running statistics.
+  a, b = net.apply({**variables, 'batch_stats': stats}, image, motion)
+  np.testing.assert_allclose(a.ravel(), (np.array([1, 3]) - 0.2) / np.sqrt(1.1 + 1e-5), rtol=1e-5)
+  np.testing.assert_allclose(b.ravel(), (np.array([10, 30]) - 2.0) / np.sqrt(20.9 + 1e-5),
+                             rtol=1e-5)
+
+
+@pytest.mark.parametrize('shared,frozen', [(True, False), (True, True), (False, False)])
+def test_batch_stats_per_stream(shared, frozen):
+  cfg = _tiny_model_cfg(shared_streams=shared, frozen_bn=frozen)
+  variables, out = _shapes(cfg, batch=1, train=False)
+  stats = variables['batch_stats']
+  expected = {'backbone'} | ({'motion_stream_statistics'} if shared and not frozen else set()) | (
+      set() if shared else {'motion_backbone'})
+  assert set(stats) == expected
+  for key in expected - {'backbone'}:
+    assert jax.tree.structure(stats[key]) == jax.tree.structure(stats['backbone'])
+  assert 'motion_stream_statistics' not in variables['params']
+  model = yolact.build_model(cfg, 5)
+  image = jax.ShapeDtypeStruct((2, H, W, 3), jnp.float32)
+  motion = jax.ShapeDtypeStruct((2, H, W, 2), jnp.float32)
+  _, updates = jax.eval_shape(lambda v, i, m: model.apply(v, i, m, train=True,
+                                                          mutable=['batch_stats']),
+                              variables, image, motion)
+  assert set(updates['batch_stats']) == expected

@@ -11,8 +11,11 @@
   backbone's width, then one FPN.
 
 With `model.shared_streams` (the paper's WS) one backbone (and, when fusing after the FPN, one
-FPN) serves both inputs, run on the two stacked as one batch. One stem then has to take both, so
-a 2-channel flow input is given its magnitude as a third channel: (dx, dy, sqrt(dx^2 + dy^2)).
+FPN) serves both inputs. One stem then has to take both, so a 2-channel flow input is given its
+magnitude as a third channel: (dx, dy, sqrt(dx^2 + dy^2)). With frozen BatchNorm the two inputs
+run stacked as one batch; with trainable BatchNorm one BN would normalise images and flow with
+their mixed statistics, so the motion stream runs on its own with its own statistics
+(`MotionStreamStatistics`), the weights staying shared.
 """
 
 from __future__ import annotations
@@ -58,8 +61,34 @@ class Fusion(nn.Module):
         jnp.concatenate([a[k], b[k]], axis=-1)) for k in a}
 
 
+class MotionStreamStatistics(nn.Module):
+  """Runs a weight-shared backbone on the motion stream with the stream's own BatchNorm statistics.
+
+  Holds a copy of the backbone's `batch_stats` tree for the motion stream (under this module's
+  name; it starts from the backbone's initial statistics) and applies the backbone functionally
+  with its parameters and these statistics. So both streams share every weight, BatchNorm scale
+  and bias included, which get the gradients of both; each stream normalises with, and keeps the
+  running averages of, its own batch statistics. The shared backbone must have run (on the image
+  stream) before this is called.
+  """
+
+  @nn.compact
+  def __call__(self, backbone: nn.Module, x: jax.Array, train: bool) -> Features:
+    shared = backbone.variables
+    stats = {key: self.variable('batch_stats', key, lambda v=value: v)
+             for key, value in shared['batch_stats'].items()}
+    rngs = {'dropout': self.make_rng('dropout')} if self.has_rng('dropout') else {}
+    out, updates = backbone.clone(parent=None).apply(
+        {'params': shared['params'], 'batch_stats': {k: v.value for k, v in stats.items()}},
+        x, train, mutable=['batch_stats'], rngs=rngs)
+    if train and not self.is_initializing():
+      for key, variable in stats.items():
+        variable.value = updates['batch_stats'][key]
+    return out
+
+
 def _run_streams(modules: Sequence[Callable], a, b, *args):
-  """Stream a through modules[0], b through modules[-1]; one shared module runs both as a batch."""
+  """Stream a through modules[0], then b through modules[-1]; one module runs both as a batch."""
   if len(modules) == 2:
     return modules[0](a, *args), modules[1](b, *args)
   batch = jax.tree.map(lambda x, y: jnp.concatenate([x, y], axis=0), a, b)
@@ -73,8 +102,8 @@ def fused_pyramid(image: jax.Array, motion: jax.Array, *, backbones: Sequence[Ca
                   train: bool) -> Features:
   """P3..P7 of the image and motion streams fused at `point` ('features' or 'fpn').
 
-  backbones: (image, motion) backbones, or one shared backbone (WS); fpns likewise (one FPN when
-  fusing the features).
+  backbones: (image, motion) backbones, or one shared backbone (WS; both inputs as one batch);
+  fpns likewise (one FPN when fusing the features).
   """
   c_image, c_motion = _run_streams(backbones, image, motion, train)
   if point == 'features':

@@ -12,6 +12,9 @@ Parameter tree (top level):
 - `motion_head`, `semantic_head`: everything of each head, its auxiliary segmentation conv too.
 Everything but the heads is the shared trunk. Motion inputs: `motion_channels(model_cfg)`; a WS
 model extends a 2-channel flow with its magnitude internally (`two_stream.with_magnitude`).
+`batch_stats` mirrors the backbones; a WS model with trainable BatchNorm adds
+`motion_stream_statistics`, the motion stream's own statistics of the shared backbone
+(`two_stream.MotionStreamStatistics`).
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ class Yolact(nn.Module):
   backbone_name: str
   width_multiplier: float
   frozen_bn: bool
+  drop_path_rate: float
   motion_mode: str
   shared_streams: bool
   fusion_name: str
@@ -71,7 +75,8 @@ class Yolact(nn.Module):
   def setup(self):
     make_backbone = functools.partial(backbones.get_backbone, self.backbone_name,
                                       width_multiplier=self.width_multiplier,
-                                      frozen_bn=self.frozen_bn)
+                                      frozen_bn=self.frozen_bn,
+                                      drop_path_rate=self.drop_path_rate)
     self.backbone = make_backbone()
     self.fpn = FPN(self.fpn_channels)
     if self.motion_mode != 'rgb':
@@ -80,6 +85,8 @@ class Yolact(nn.Module):
         self.motion_backbone = make_backbone()
         if point == 'fpn':
           self.motion_fpn = FPN(self.fpn_channels)
+      elif not self.frozen_bn:
+        self.motion_stream_statistics = two_stream.MotionStreamStatistics()
       self.fusion = two_stream.Fusion(method)
     self.protonet = Protonet(self.protonet_channels, self.num_prototypes)
     head = functools.partial(PredictionHead, num_prototypes=self.num_prototypes,
@@ -98,6 +105,8 @@ class Yolact(nn.Module):
       if motion.shape[-1] == 2:
         motion = two_stream.with_magnitude(motion)
       stream_backbones, stream_fpns = [self.backbone], [self.fpn]
+      if not self.frozen_bn:
+        stream_backbones.append(functools.partial(self.motion_stream_statistics, self.backbone))
     else:
       stream_backbones = [self.backbone, self.motion_backbone]
       stream_fpns = [self.fpn, self.motion_fpn] if point == 'fpn' else [self.fpn]
@@ -145,6 +154,7 @@ def build_model(model_cfg, num_semantic_classes: int) -> Yolact:
       backbone_name=model_cfg.backbone,
       width_multiplier=float(model_cfg.width_multiplier),
       frozen_bn=bool(model_cfg.frozen_bn),
+      drop_path_rate=float(model_cfg.drop_path_rate),
       motion_mode=model_cfg.motion_mode,
       shared_streams=bool(model_cfg.shared_streams),
       fusion_name=model_cfg.fusion,

@@ -34,12 +34,21 @@ def _check_name(name: str) -> None:
 
 
 def get_backbone(name: str, *, width_multiplier: float = 1.0, frozen_bn: bool = True,
-                 dtype=jnp.float32) -> nn.Module:
-  """The backbone module `name` (see BACKBONES); width_multiplier < 1 gives thinner variants."""
+                 drop_path_rate: float = 0.0, dtype=jnp.float32) -> nn.Module:
+  """The backbone module `name` (see BACKBONES); width_multiplier < 1 gives thinner variants.
+
+  drop_path_rate: stochastic depth, which only the EfficientNets have (see efficientnet.py).
+  """
   _check_name(name)
   if width_multiplier <= 0:
     raise ValueError(f'imseg_jax/models/backbones: width_multiplier must be > 0, '
                      f'got {width_multiplier}')
+  if not 0 <= drop_path_rate < 1:
+    raise ValueError(f'imseg_jax/models/backbones: model.drop_path_rate must be in [0, 1), '
+                     f'got {drop_path_rate}')
+  if drop_path_rate and not name.startswith('efficientnet'):
+    raise ValueError(f'imseg_jax/models/backbones: model.drop_path_rate is {drop_path_rate}, but '
+                     f'{name} has no stochastic depth (only the EfficientNets); set it to 0')
   common = dict(width_multiplier=width_multiplier, frozen_bn=frozen_bn, dtype=dtype)
   if name.startswith('resnet'):
     return resnet.ResNet(depth=int(name[len('resnet'):]), **common)
@@ -47,7 +56,7 @@ def get_backbone(name: str, *, width_multiplier: float = 1.0, frozen_bn: bool = 
     return mobilenet_v2.MobileNetV2(**common)
   if name == 'shufflenet_v2':
     return shufflenet_v2.ShuffleNetV2(**common)
-  return efficientnet.EfficientNet(variant=name[-2:], **common)
+  return efficientnet.EfficientNet(variant=name[-2:], drop_path_rate=drop_path_rate, **common)
 
 
 def feature_channels(name: str, width_multiplier: float = 1.0) -> tuple[int, int, int]:

@@ -3,8 +3,10 @@
 C3/C4/C5 are the outputs of stages 3, 5 and 7, the last stages at strides 8, 16 and 32 (40/112/320
 channels for B0 and B1); the 1x1 head conv and the classifier are left out. Stage i of the
 parameter tree is torchvision's features[i]. BatchNorm epsilon is 1e-5, as torchvision's B0..B4
-(only its B5..B7 and V2 models use 1e-3). Stochastic depth is not implemented: it is an identity
-at inference, so imported weights give the same outputs.
+(only its B5..B7 and V2 models use 1e-3). Stochastic depth as torchvision trains it (0.2 for
+B0..B3): in training, the residual branch of MBConv block i of n (counted over every stage from
+0) is dropped per sample with probability drop_path_rate * i / n, kept branches scaled by
+1 / (1 - that rate); it draws from the 'dropout' rng and is the identity at inference.
 """
 
 from __future__ import annotations
@@ -56,11 +58,15 @@ class SqueezeExcitation(nn.Module):
 
 
 class MBConv(nn.Module):
-  """1x1 expand + SiLU, k x k depthwise + SiLU, SE, linear 1x1 project; residual if shapes match."""
+  """1x1 expand + SiLU, k x k depthwise + SiLU, SE, linear 1x1 project; residual if shapes match.
+
+  drop_path: the stochastic depth rate of the residual branch (blocks without residual have none).
+  """
   features: int
   kernel_size: int
   strides: int
   expansion: int
+  drop_path: float = 0.0
   frozen_bn: bool = True
   dtype: jnp.dtype = jnp.float32
 
@@ -77,27 +83,41 @@ class MBConv(nn.Module):
     y = SqueezeExcitation(max(1, in_channels // 4), dtype=self.dtype, name='se')(y)
     y = layers.ConvBN(self.features, 1, name='project', **common)(y, train)
     if self.strides == 1 and in_channels == self.features:
-      y = x + y
+      # torchvision's StochasticDepth(p, 'row'): one keep/drop draw per sample.
+      y = x + nn.Dropout(self.drop_path, broadcast_dims=(1, 2, 3), deterministic=not train,
+                         name='drop_path')(y)
     return y
 
 
 class EfficientNet(nn.Module):
-  """EfficientNet feature extractor: x [B, H, W, Cin] -> {'C3', 'C4', 'C5'}."""
+  """EfficientNet feature extractor: x [B, H, W, Cin] -> {'C3', 'C4', 'C5'}.
+
+  drop_path_rate: stochastic depth of the last block (torchvision: 0.2); 0 turns it off. When it
+  is on, training needs a 'dropout' rng (`apply(..., rngs={'dropout': key})`).
+  """
   variant: str = 'b0'
   width_multiplier: float = 1.0
+  drop_path_rate: float = 0.0
   frozen_bn: bool = True
   dtype: jnp.dtype = jnp.float32
 
   @nn.compact
   def __call__(self, x: jax.Array, train: bool = False) -> dict[str, jax.Array]:
+    if train and self.drop_path_rate > 0 and not self.has_rng('dropout'):
+      raise ValueError("imseg_jax/models/backbones/efficientnet.py: model.drop_path_rate > 0 needs "
+                       "a 'dropout' rng in training: model.apply(..., rngs={'dropout': key})")
     width, depth = _coefficients(self.variant, self.width_multiplier)
     common = dict(frozen_bn=self.frozen_bn, dtype=self.dtype)
     x = layers.ConvBN(layers.make_divisible(_STEM_CHANNELS * width), 3, 2, act=nn.silu,
                       name='stem', **common)(x, train)
+    depths = [math.ceil(stage[-1] * depth) for stage in _STAGES]
+    index = 0                                  # the block's position over all stages
     stage_outputs = {}
-    for stage, (expansion, kernel, strides, channels, blocks) in enumerate(_STAGES, start=1):
-      for block in range(math.ceil(blocks * depth)):
+    for stage, (expansion, kernel, strides, channels, _) in enumerate(_STAGES, start=1):
+      for block in range(depths[stage - 1]):
         x = MBConv(layers.make_divisible(channels * width), kernel, strides if block == 0 else 1,
-                   expansion, name=f'stage{stage}_{block}', **common)(x, train)
+                   expansion, drop_path=self.drop_path_rate * index / sum(depths),
+                   name=f'stage{stage}_{block}', **common)(x, train)
+        index += 1
       stage_outputs[stage] = x
     return {level: stage_outputs[stage] for level, stage in _FEATURE_STAGES.items()}
