@@ -1,9 +1,13 @@
-"""Config loading and command-line overrides."""
+"""Config loading, command-line overrides and the training-config check."""
+
+import pathlib
 
 import pytest
 
 from imseg_jax import config as config_lib
 from imseg_jax import train
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 
 def _write_config(tmp_path):
@@ -73,3 +77,18 @@ def test_cli_reports_mistyped_key(capsys):
 def test_default_workdir():
   assert train.default_workdir('configs/kitti/rgbof_mobilenet_v2.py:fast') == (
       'workdirs/kitti_rgbof_mobilenet_v2-fast')
+
+
+def test_check_config_refuses_frozen_batch_norm_without_weights():
+  cfg = config_lib.load_config(str(ROOT / 'configs' / 'kitti' / 'rgbof_resnet101.py'))
+  config_lib.check_config(cfg)                   # ImageNet weights: frozen BatchNorm is fine
+  config_lib.apply_override(cfg, 'model.pretrained=')
+  with pytest.raises(ValueError, match='set model.frozen_bn=false'):
+    config_lib.check_config(cfg)
+  config_lib.apply_override(cfg, 'model.frozen_bn=false')
+  config_lib.check_config(cfg)
+  config_lib.apply_override(cfg, 'model.freeze_stages=2')
+  with pytest.raises(ValueError, match='set model.freeze_stages=0'):
+    config_lib.check_config(cfg)
+  config_lib.check_config(config_lib.load_config(str(ROOT / 'configs' / 'synthetic' /
+                                                     'default.py')))

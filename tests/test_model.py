@@ -182,6 +182,11 @@ def test_kitti_configs_share_the_paper_settings():
     assert (cfg.train.batch_size, cfg.train.lr, cfg.train.lr_steps) == (4, 1e-4, (280_000, 600_000))
     assert cfg.train.weight_decay == 5e-4 and cfg.train.momentum == 0.9
     assert cfg.model.pretrained == pretrained.default_weights_path(cfg.model.backbone)
+    assert cfg.train.num_steps == 388_000                      # 150 epochs of 10,335 frames / 4
+    assert cfg.model.anchors.square_quirk and cfg.model.anchors.size_rule == 'max_size'
+    efficientnet = cfg.model.backbone.startswith('efficientnet')
+    assert cfg.model.drop_path_rate == (0.2 if efficientnet else 0.0)
+    config_lib.check_config(cfg)
     if name == 'rgbof_resnet101':
       assert cfg.model.pretrained == 'weights/resnet101-63fe2227.pth'
     expected_heads = {'multitask': ('semantic', 'motion'), 'semantic': ('semantic',)}

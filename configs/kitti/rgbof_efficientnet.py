@@ -1,5 +1,7 @@
 """KITTI InstanceMotSeg: RGB+OF, two EfficientNet-B1 streams (paper: 21.2M; B1 fits).
 
+Stochastic depth 0.2 in both streams (`model.drop_path_rate`, as torchvision trains B1).
+
   python -m imseg_jax.train --config configs/kitti/rgbof_efficientnet.py \
       --workdir workdirs/kitti/rgbof_efficientnet
   python -m imseg_jax.benchmark --config configs/kitti/rgbof_efficientnet.py
