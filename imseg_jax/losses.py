@@ -17,9 +17,12 @@ w_segm the weights of `loss_cfg`:
   segm = w_segm * sum over frames of the per-pixel BCE of `segm_logits` against the per-class union
          of GT masks at H3 x W3, divided by H3 * W3 / B
 
-False-positive suppression (the paper's change: frames with no positive anchor stay in training).
-For each such *negative frame* f, let fp_f be the mean of -log p(background) over its
-fp_num_negatives hardest negative anchors (fewer if it has fewer; 0 if none), and
+False-positive suppression. The paper says in one sentence that frames with no moving object stay
+in training and that the loss pushes down the confidences of false positives there; how is not
+given. What follows is this project's formulation, and its two hyperparameters (fp_num_negatives =
+16, fp_max_share = 0.5) are its own choices, not the paper's. For each *negative frame* f (no
+positive anchor), let fp_f be the mean of -log p(background) over its fp_num_negatives hardest
+negative anchors (fewer if it has fewer; 0 if none), and
 
   fp_raw = w_conf * sum over negative frames of fp_f / B
   fp     = fp_raw * min(1, fp_max_share * sg(conf) / sg(fp_raw))   when P > 0
