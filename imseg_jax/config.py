@@ -35,10 +35,10 @@ def base_config() -> ml_collections.ConfigDict:
   c.data.augment.photometric_prob = 0.5    # each photometric change (RGB only) with this probability
   c.data.augment.expand_prob = 0.5
   c.data.augment.expand_max_ratio = 4.0
-  c.data.augment.crop_prob = 1.0           # SSD random sample crop tried (YOLACT: always); may empty a frame
-  c.data.augment.crop_iou_rule = 'yolact'  # 'yolact': its inert IoU check (free crops) | 'ssd': min IoU
+  c.data.augment.crop_prob = 1.0           # SSD random crop tried (YOLACT: always)
+  c.data.augment.crop_iou_rule = 'yolact'  # 'yolact': its inert IoU check | 'ssd': min IoU applies
   c.data.augment.mirror_prob = 0.5
-  c.data.augment.min_box_px = 4 / 550      # boxes not wider and taller (input px) are dropped (YOLACT's)
+  c.data.augment.min_box_px = 4 / 550      # drop boxes not wider and taller (input px; YOLACT's)
   c.datasets = ml_collections.ConfigDict()
   c.datasets.main = ml_collections.ConfigDict()
   c.datasets.main.root = ''                # '' = generate the synthetic set into the cache dir
@@ -66,16 +66,16 @@ def base_config() -> ml_collections.ConfigDict:
   c.model.protonet_channels = 256
   c.model.head_channels = 256
   c.model.segm_aux = True                  # semantic-segmentation auxiliary conv on P3 (training only)
-  c.model.frozen_bn = True                 # BatchNorm keeps its (pretrained) statistics and affine; see check_config
+  c.model.frozen_bn = True                 # BatchNorm keeps its pretrained statistics and affine
   c.model.freeze_stages = 0                # backbone stages (from the stem) excluded from training
-  c.model.drop_path_rate = 0.0             # EfficientNet stochastic depth, last block's rate (torchvision: 0.2)
+  c.model.drop_path_rate = 0.0             # EfficientNet stochastic depth (torchvision: 0.2)
   c.model.pretrained = ''                  # torchvision ImageNet weights (.pth/.npz) for every backbone; '' = random
   c.model.anchors = ml_collections.ConfigDict()
   c.model.anchors.scales = (24, 48, 96, 192, 384)   # px at the reference size, P3..P7
   c.model.anchors.reference_size = 550              # scales are relative to this input size
   c.model.anchors.aspect_ratios = (1.0, 0.5, 2.0)
   c.model.anchors.square_quirk = False     # True: YOLACT's h = w bug (three squares per location)
-  c.model.anchors.size_rule = 'min_side'   # 'min_side' | 'max_size' (YOLACT); equal on square inputs
+  c.model.anchors.size_rule = 'min_side'   # 'min_side' | 'max_size' (YOLACT): equal on square input
 
   # Loss (YOLACT weights; false-positive suppression on frames with no positives).
   c.loss = ml_collections.ConfigDict()
@@ -118,7 +118,7 @@ def base_config() -> ml_collections.ConfigDict:
 
   # Post-processing and evaluation.
   c.eval = ml_collections.ConfigDict()
-  c.eval.score_threshold = 0.05            # candidates: anchors whose best foreground score is above
+  c.eval.score_threshold = 0.05            # candidates: anchors whose best class score is above
   c.eval.second_threshold = False          # True: drop detections scoring under it after NMS too
   c.eval.nms_iou = 0.5
   c.eval.nms_top_k = 200

@@ -26,7 +26,8 @@ def box_window(boxes: jax.Array, height: int, width: int, padding: int = 1) -> j
   boxes [D, 4] -> bool [D, H, W]. YOLACT's crop rule: with x1 <= x2 after sorting, column j is
   inside when x1 W - padding <= j < x2 W + padding, compared as floats (YOLACT also clamps the
   bounds to [0, W], which changes no column of the grid); rows likewise. A fractional edge keeps
-  the pixel it cuts and `padding` more beyond it: with padding 1, x1 W = 2.7 and x2 W = 6.3 keep columns 2..7.
+  the pixel it cuts and `padding` more beyond it: with padding 1, x1 W = 2.7 and x2 W = 6.3 keep
+  columns 2..7.
   """
   x1 = jnp.minimum(boxes[:, 0], boxes[:, 2]) * width
   x2 = jnp.maximum(boxes[:, 0], boxes[:, 2]) * width
