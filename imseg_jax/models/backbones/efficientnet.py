@@ -92,8 +92,9 @@ class MBConv(nn.Module):
 class EfficientNet(nn.Module):
   """EfficientNet feature extractor: x [B, H, W, Cin] -> {'C3', 'C4', 'C5'}.
 
-  drop_path_rate: stochastic depth of the last block (torchvision: 0.2); 0 turns it off. When it
-  is on, training needs a 'dropout' rng (`apply(..., rngs={'dropout': key})`).
+  drop_path_rate: the stochastic depth rate p (torchvision: 0.2) of which block i of n gets p i / n;
+  0 turns it off. When it is on, training needs a 'dropout' rng
+  (`apply(..., rngs={'dropout': key})`).
   """
   variant: str = 'b0'
   width_multiplier: float = 1.0
