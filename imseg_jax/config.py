@@ -43,9 +43,10 @@ def base_config() -> ml_collections.ConfigDict:
   c.data.augment.photometric_prob = 0.5    # each photometric change (RGB only) with this probability
   c.data.augment.expand_prob = 0.5
   c.data.augment.expand_max_ratio = 4.0
-  c.data.augment.crop_prob = 0.5           # SSD random sample crop; may produce negative frames
+  c.data.augment.crop_prob = 1.0           # SSD random crop tried (YOLACT: always)
+  c.data.augment.crop_iou_rule = 'yolact'  # 'yolact': its inert IoU check | 'ssd': min IoU applies
   c.data.augment.mirror_prob = 0.5
-  c.data.augment.min_box_px = 4.0          # boxes smaller than this (at input size) are dropped
+  c.data.augment.min_box_px = 4 / 550      # drop boxes not wider and taller (input px; YOLACT's)
   c.datasets = ml_collections.ConfigDict()
   c.datasets.main = ml_collections.ConfigDict()
   c.datasets.main.root = ''                # '' = generate the synthetic set into the cache dir
@@ -73,14 +74,16 @@ def base_config() -> ml_collections.ConfigDict:
   c.model.protonet_channels = 256
   c.model.head_channels = 256
   c.model.segm_aux = True                  # semantic-segmentation auxiliary conv on P3 (training only)
-  c.model.frozen_bn = True                 # BatchNorm uses running statistics, never updates them
+  c.model.frozen_bn = True                 # BatchNorm keeps its pretrained statistics and affine
   c.model.freeze_stages = 0                # backbone stages (from the stem) excluded from training
+  c.model.drop_path_rate = 0.0             # EfficientNet stochastic depth (torchvision: 0.2)
   c.model.pretrained = ''                  # torchvision ImageNet weights (.pth/.npz) for every backbone; '' = random
   c.model.anchors = ml_collections.ConfigDict()
   c.model.anchors.scales = (24, 48, 96, 192, 384)   # px at the reference size, P3..P7
   c.model.anchors.reference_size = 550              # scales are relative to this input size
   c.model.anchors.aspect_ratios = (1.0, 0.5, 2.0)
   c.model.anchors.square_quirk = False     # True: YOLACT's h = w bug (three squares per location)
+  c.model.anchors.size_rule = 'min_side'   # 'min_side' | 'max_size' (YOLACT): equal on square input
 
   # Loss (YOLACT weights; false-positive suppression on frames with no positives).
   c.loss = ml_collections.ConfigDict()
@@ -123,7 +126,8 @@ def base_config() -> ml_collections.ConfigDict:
 
   # Post-processing and evaluation.
   c.eval = ml_collections.ConfigDict()
-  c.eval.score_threshold = 0.05
+  c.eval.score_threshold = 0.05            # candidates: anchors whose best class score is above
+  c.eval.second_threshold = False          # True: drop detections scoring under it after NMS too
   c.eval.nms_iou = 0.5
   c.eval.nms_top_k = 200
   c.eval.max_detections = 100
@@ -131,6 +135,31 @@ def base_config() -> ml_collections.ConfigDict:
   c.eval.moving_score = 0.5                # motion instances above this form the pixel moving mask
   c.eval.batch_size = 4
   return c
+
+
+def check_config(cfg: ml_collections.ConfigDict) -> None:
+  """Refuses a training config that would not train the model it describes; raises ValueError.
+
+  Frozen BatchNorm (`model.frozen_bn`) and frozen backbone stages (`model.freeze_stages`) keep what
+  the backbone starts with, which is only worth keeping when it is pretrained (`model.pretrained`).
+  A randomly initialised BatchNorm is the identity (mean 0, variance 1, scale 1, bias 0): frozen,
+  the network would train without any normalisation; frozen random stages would never learn.
+  """
+  model = cfg.model
+  if model.pretrained:
+    return
+  if model.frozen_bn:
+    raise ValueError(
+        'model.frozen_bn is true but model.pretrained is empty: without pretrained statistics '
+        'every BatchNorm is the identity and would stay frozen, so the network would train with no '
+        'normalisation. To train from scratch set model.frozen_bn=false '
+        '(--config.model.frozen_bn=false); to keep BatchNorm frozen, name the ImageNet weights in '
+        'model.pretrained.')
+  if model.freeze_stages > 0:
+    raise ValueError(
+        f'model.freeze_stages is {model.freeze_stages} but model.pretrained is empty: the frozen '
+        'backbone stages would keep their random initialisation. To train from scratch set '
+        'model.freeze_stages=0; to freeze pretrained stages, name the weights in model.pretrained.')
 
 
 def load_config(spec: str) -> ml_collections.ConfigDict:

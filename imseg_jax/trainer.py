@@ -61,12 +61,17 @@ def train_step(setup: Setup, state: TrainState, batch: dict, rng: jax.Array, tas
   head_part = config_lib.head_params_key(task)
   trained = ('trunk', head_part)
   mutable = [] if cfg.model.frozen_bn else ['batch_stats']
+  # Stochastic depth (model.drop_path_rate) draws its own keys; the loss keeps `rng` as it was.
+  dropout_rng = jax.random.fold_in(rng, 1)
+  if axis_name is not None:
+    dropout_rng = jax.random.fold_in(dropout_rng, jax.lax.axis_index(axis_name))
 
   def loss_fn(trained_params):
     params = merge_params({**state.params, **trained_params})
     variables = {'params': params, 'batch_stats': state.batch_stats}
     outputs, new_vars = setup.model.apply(variables, batch['image'], batch.get('motion'),
-                                          train=True, mutable=mutable)
+                                          train=True, mutable=mutable,
+                                          rngs={'dropout': dropout_rng})
     targets = losses.task_targets(batch, task)
     loss, terms = losses.head_loss(outputs[task], outputs['prototypes'], targets, setup.anchors,
                                    cfg.loss, rng, axis_name=axis_name)
@@ -234,6 +239,7 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
   SIGINT/SIGTERM stop the run after the current step with a checkpoint. Returns the final
   validation metrics, or {} when the run was stopped early.
   """
+  config_lib.check_config(cfg)
   os.makedirs(workdir, exist_ok=True)
   cfg = datasets.resolve_datasets(cfg, progress)
   checkpoints.write_config(workdir, cfg)

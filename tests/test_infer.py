@@ -127,7 +127,9 @@ def test_predictor_maps_detections_to_the_frame_size(tiny, frames):
     assert 0 < n <= cfg.eval.max_detections
     assert d['masks'].shape == (n,) + ROOT_HW and d['masks'].dtype == bool
     assert d['coeffs'].shape == (n, cfg.model.num_prototypes)
-    assert np.all(np.diff(d['scores']) <= 0) and d['scores'].min() > cfg.eval.score_threshold
+    assert np.all(np.diff(d['scores']) <= 0)
+    if head == 'motion':        # semantic detections may score under it (YOLACT's order)
+      assert d['scores'].min() > cfg.eval.score_threshold
     assert np.all(d['boxes'][:, 2] <= ROOT_HW[1]) and np.all(d['boxes'][:, 3] <= ROOT_HW[0])
   assert set(dets['motion']['classes'].tolist()) == {1}
   high = predictor(frame, flow, min_score=float(np.median(dets['motion']['scores'])))

@@ -201,7 +201,7 @@ def test_interrupted_save_leaves_previous_checkpoint_loadable(repo_root, cache, 
   _, _, variables = checkpoints.load_for_inference(str(workdir))
   assert jax.tree_util.tree_leaves(variables)
   manager = checkpoints.checkpoint_manager(str(workdir), checkpoints.read_config(str(workdir)),
-                                       read_only=True)
+                                           read_only=True)
   assert manager.latest_step() == 2
 
 
@@ -216,9 +216,11 @@ DATA_PARALLEL_SCRIPT = textwrap.dedent('''
     jax.config.update('jax_num_cpu_devices', 4)
     import jax.numpy as jnp
     import numpy as np
-    from imseg_jax import config as config_lib, trainer
+    from imseg_jax import config as config_lib, train_state, trainer
+    from imseg_jax.data import datasets
     cfg = config_lib.load_config(sys.argv[1])
     cfg.train.batch_size = 4
+    cfg.model.frozen_bn = True    # one sample per device: per-device BN statistics would differ
     cfg = datasets.resolve_datasets(cfg)
     setup = train_state.make_setup(cfg)
     local = trainer.model_batch(next(trainer.make_train_iterators(cfg)['motion']))
