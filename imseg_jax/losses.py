@@ -46,9 +46,9 @@ import jax
 import jax.numpy as jnp
 
 from imseg_jax import boxes as box_lib
+from imseg_jax import config as config_lib
 from imseg_jax import masks as mask_lib
 
-HEADS = ('motion', 'semantic')
 
 
 def task_targets(batch, head: str) -> dict:
@@ -69,7 +69,8 @@ def task_targets(batch, head: str) -> dict:
     labels = jnp.where(valid, jnp.asarray(batch['classes']), 0).astype(jnp.int32)
     crowd = (jnp.asarray(batch['crowd']).astype(bool) | (labels == 0)) & valid
   else:
-    raise ValueError(f'imseg_jax/losses.py: unknown head {head!r}, expected one of {HEADS}')
+    raise ValueError(f'imseg_jax/losses.py: unknown head {head!r}, expected one of '
+                     f'{config_lib.HEADS}')
   return dict(boxes=jnp.asarray(batch['boxes'], jnp.float32), labels=labels,
               masks=jnp.asarray(batch['masks']), valid=valid, crowd=crowd)
 

@@ -75,7 +75,7 @@ def binarize(masks: jax.Array, threshold: float = 0.5) -> jax.Array:
 
 
 def detection_masks(prototypes: jax.Array, coeffs: jax.Array, boxes: jax.Array) -> jax.Array:
-  """Soft masks of one image's detections at prototype resolution (REFERENCE.md section 4).
+  """Soft masks of one image's detections at prototype resolution (docs/reference.md §4).
 
   prototypes [Hp, Wp, K], coeffs [D, K], predicted corner boxes [D, 4] -> [D, Hp, Wp]:
   sigmoid(P @ c^T) cropped with the box (1 px padding). `image_masks` makes the final masks.

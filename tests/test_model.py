@@ -149,7 +149,7 @@ def test_shared_streams_have_single_stream_parameters():
   assert counts['two'] > 1.5 * counts['rgb']
 
 
-# (config file, paper's count in M, the fitted design's count in M); REFERENCE.md section 1.
+# (config file, paper's count in M, the fitted design's count in M); docs/reference.md §1.
 PAPER_COUNTS = [
     ('rgb_resnet101', 49.6, 49.59),
     ('rgbrgb_resnet101', 95.9, 95.96),

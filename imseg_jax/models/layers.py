@@ -2,7 +2,7 @@
 
 On XLA:CPU a grouped `conv_general_dilated` is very slow for depthwise convolutions (77 ms for
 1x138x138x144, backward ~11x forward) and a 1x1 convolution is 2.5x faster as a matmul
-(REFERENCE.md section 7). So depthwise convolutions and max pooling are computed as k*k shifted
+(docs/reference.md §6). So depthwise convolutions and max pooling are computed as k*k shifted
 (strided) slices of the padded input, and 1x1 convolutions as `x @ W`; dense k x k convolutions
 stay on `conv_general_dilated`, which runs near the machine's peak. The depthwise and 1x1 layers
 have custom gradients (`jax.custom_vjp`, so reverse mode only) for the kernel: autodiff's

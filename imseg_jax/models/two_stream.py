@@ -3,7 +3,7 @@
 `model.fusion` says where the streams meet and how:
 
 - 'sum_fpn' (default): each stream has its own backbone and FPN; P3..P7 are summed. This is the
-  design whose parameter counts match the paper's two-stream rows (REFERENCE.md section 1).
+  design whose parameter counts match the paper's two-stream rows (docs/reference.md §1).
 - 'concat_fpn': own backbones and FPNs; P3..P7 concatenated, then a 1x1 conv per level back to
   the FPN width.
 - 'sum_features': own backbones; C3..C5 summed, then one FPN.

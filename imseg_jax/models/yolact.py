@@ -1,7 +1,7 @@
 """The InstanceMotSeg network: YOLACT with a two-stream encoder and one head per task.
 
 image (+ motion) -> backbone(s) -> FPN(s) -> fused P3..P7 -> shared protonet on P3 and, per task,
-a prediction head over P3..P7 (REFERENCE.md section 2; fusion variants in `two_stream.py`).
+a prediction head over P3..P7 (docs/reference.md §2; fusion variants in `two_stream.py`).
 
 Parameter tree (top level):
 - `backbone`, `fpn`: the image stream (the only stream for RGB-only and shared-stream WS models);
@@ -27,15 +27,15 @@ import jax
 import jax.numpy as jnp
 
 from imseg_jax import anchors
+from imseg_jax import config as config_lib
 from imseg_jax.models import backbones
 from imseg_jax.models import two_stream
 from imseg_jax.models.fpn import FPN
-from imseg_jax.models.heads import SEGM_AUX_NAME
 from imseg_jax.models.heads import PredictionHead
+from imseg_jax.models.heads import SEGM_AUX_NAME
 from imseg_jax.models.protonet import Protonet
 
 MOTION_CHANNELS = {'rgb': 0, 'rgb_rgb': 3, 'rgb_of': 2}
-HEADS = ('motion', 'semantic')
 
 level_shapes = anchors.level_shapes
 
@@ -144,9 +144,10 @@ def build_model(model_cfg, num_semantic_classes: int) -> Yolact:
   motion_channels(model_cfg)
   two_stream.parse_fusion(model_cfg.fusion)
   heads = tuple(model_cfg.heads)
-  if not heads or any(h not in HEADS for h in heads) or len(set(heads)) != len(heads):
+  if (not heads or any(h not in config_lib.HEADS for h in heads)
+      or len(set(heads)) != len(heads)):
     raise ValueError(f'imseg_jax/models/yolact.py: model.heads must be distinct names from '
-                     f'{HEADS}, got {heads}')
+                     f'{config_lib.HEADS}, got {heads}')
   if 'semantic' in heads and num_semantic_classes < 1:
     raise ValueError(f'imseg_jax/models/yolact.py: the semantic head needs at least one class, '
                      f'got num_semantic_classes={num_semantic_classes}')
