@@ -131,6 +131,7 @@ def synthetic_tiny(variant: str | None = None) -> ml_collections.ConfigDict:
   c.model.protonet_channels = 16
   c.model.head_channels = 16
   c.model.num_prototypes = 8
+  c.model.frozen_bn = False                # from scratch: BatchNorm trains (config.check_config)
   c.model.anchors.scales = (8, 16, 32, 64, 128)
   c.model.anchors.reference_size = 64
   for key, value in TINY_VARIANTS[variant].items():

@@ -239,6 +239,7 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
   SIGINT/SIGTERM stop the run after the current step with a checkpoint. Returns the final
   validation metrics, or {} when the run was stopped early.
   """
+  config_lib.check_config(cfg)
   os.makedirs(workdir, exist_ok=True)
   cfg = datasets.resolve_datasets(cfg, progress)
   checkpoints.write_config(workdir, cfg)

@@ -92,3 +92,11 @@ def test_check_config_refuses_frozen_batch_norm_without_weights():
     config_lib.check_config(cfg)
   config_lib.check_config(config_lib.load_config(str(ROOT / 'configs' / 'synthetic' /
                                                      'default.py')))
+
+
+def test_training_refuses_frozen_batch_norm_without_weights(repo_root, tmp_path, capsys):
+  tiny = str(repo_root / 'configs' / 'synthetic' / 'tiny.py')
+  assert train.main(['--config', tiny, '--workdir', str(tmp_path / 'w'),
+                     '--config.model.frozen_bn=true']) == 2
+  assert 'set model.frozen_bn=false' in capsys.readouterr().err
+  assert not (tmp_path / 'w').exists()           # refused before anything is written

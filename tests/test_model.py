@@ -48,8 +48,11 @@ def _shapes(model_cfg, height=H, width=W, batch=2, train=False, num_classes=5):
   variables = _variables(model_cfg, height, width, num_classes)
   image = jax.ShapeDtypeStruct((batch, height, width, 3), jnp.float32)
   motion = jax.ShapeDtypeStruct((batch, height, width, channels), jnp.float32) if channels else None
-  out = jax.eval_shape(lambda v, i, m: model.apply(v, i, m, train=train), variables, image, motion)
-  return variables, out
+  # Training with trainable BatchNorm updates its statistics: the outputs come with them.
+  mutable = ['batch_stats'] if train and not model_cfg.frozen_bn else False
+  apply = lambda v, i, m: model.apply(v, i, m, train=train, mutable=mutable)
+  out = jax.eval_shape(apply, variables, image, motion)
+  return variables, out[0] if mutable else out
 
 
 def _check_outputs(out, model_cfg, height, width, batch, num_classes, train):
