@@ -65,12 +65,13 @@ def write_config(workdir: str, cfg) -> str:
 
 
 def read_config(workdir: str) -> ml_collections.ConfigDict:
-  """The config a workdir was trained with; FileNotFoundError if it is not a training workdir."""
+  """The config a workdir was trained with (keys added since get their defaults);
+  FileNotFoundError if it is not a training workdir."""
   path = os.path.join(workdir, 'config.json')
   if not os.path.isfile(path):
     raise FileNotFoundError(f'{workdir} has no config.json: not a training workdir')
   with open(path) as f:
-    return ml_collections.ConfigDict(json.load(f))
+    return config_lib.with_defaults(json.load(f))
 
 
 def load_for_inference(workdir: str, step: int | None = None):

@@ -162,6 +162,26 @@ def check_config(cfg: ml_collections.ConfigDict) -> None:
         'model.freeze_stages=0; to freeze pretrained stages, name the weights in model.pretrained.')
 
 
+def with_defaults(values: dict) -> ml_collections.ConfigDict:
+  """`base_config()` with a saved config's `values` laid over it.
+
+  Keys a later version added get their defaults, so a workdir written before them still loads;
+  keys the base config lacks (a config's extra datasets) are kept. JSON lists become tuples where
+  the base value is a tuple.
+  """
+  def merge(node, items):
+    for key, value in items.items():
+      current = node.get(key) if key in node else None
+      if isinstance(value, dict) and isinstance(current, ml_collections.ConfigDict):
+        merge(current, value)
+      else:
+        node[key] = tuple(value) if isinstance(current, tuple) and isinstance(value, list) else value
+
+  cfg = base_config()
+  merge(cfg, values)
+  return cfg
+
+
 def load_config(spec: str) -> ml_collections.ConfigDict:
   """Loads `path/to/config.py[:arg]` by calling its `get_config(arg)`."""
   path, _, arg = spec.partition(':')

@@ -264,7 +264,8 @@ def collect_row(out_dir: str, name: str) -> dict:
       'input': MOTION_INPUTS[m.motion_mode] + (' WS' if m.shared_streams else ''),
       'backbone': f'{m.backbone} x{m.width_multiplier:g}',
       'heads': '+'.join(m.heads),
-      'fp_suppression': bool(cfg.loss.fp_suppression),
+      'fp_suppression': (f'{int(cfg.loss.fp_num_negatives)} hardest, cap {cfg.loss.fp_max_share:g}'
+                         if cfg.loss.fp_suppression else 'off'),
       'steps': int(cfg.train.num_steps),
       'params': param_count(cfg),
       'ms_per_frame': metrics['latency/ms_per_frame'],
@@ -295,7 +296,7 @@ def table_cells(row: dict) -> list[str]:
   """The row's cells in COLUMNS order (n/a for metrics a run lacks)."""
   metrics = row['metrics']
   return [row['name'], row['input'], row['backbone'], row['heads'],
-          'on' if row['fp_suppression'] else 'off', str(row['steps']),
+          row['fp_suppression'], str(row['steps']),
           f'{row["params"] / 1e6:.3f}', f'{row["ms_per_frame"]:.1f}'] + [
               _cell(metrics.get(key)) for key in _METRIC_COLUMNS]
 
@@ -319,6 +320,9 @@ def write_report(out_dir: str, rows: list[dict], tiny: bool, failures: dict | No
       'validation split. Mask/box AP, AP50, AP75 and moving IoU are the motion head\'s '
       '(class-agnostic); Sem. columns are the semantic head\'s. The multi-task run alternates '
       'one motion step and one semantic step, so each head sees half of its steps. '
+      'FP supp.: the false-positive suppression term\'s hardest negatives per negative frame '
+      '(`loss.fp_num_negatives`) and its cap as a share of the confidence loss '
+      '(`loss.fp_max_share`), this project\'s choices (README). '
       f'ms/frame: network + post-processing at evaluation batch {", ".join(map(str, batches))} '
       f'on {device.platform}:{device.device_kind}, flow excluded, measured during evaluation '
       '(a shared machine is noisy: compare rows of one report).',

@@ -1,5 +1,6 @@
 """Config loading, command-line overrides and the training-config check."""
 
+import json
 import pathlib
 
 import pytest
@@ -100,3 +101,17 @@ def test_training_refuses_frozen_batch_norm_without_weights(repo_root, tmp_path,
                      '--config.model.frozen_bn=true']) == 2
   assert 'set model.frozen_bn=false' in capsys.readouterr().err
   assert not (tmp_path / 'w').exists()           # refused before anything is written
+
+
+def test_a_saved_config_without_newer_keys_loads_with_their_defaults(repo_root, tmp_path):
+  from imseg_jax import checkpoints
+  cfg = config_lib.load_config(str(repo_root / 'configs' / 'synthetic' / 'tiny.py'))
+  saved = cfg.to_dict()
+  del saved['model']['drop_path_rate'], saved['eval']['second_threshold']  # keys added later
+  saved['datasets']['davis'] = dict(saved['datasets']['main'], root='/data/davis')
+  (tmp_path / 'config.json').write_text(json.dumps(saved))
+  loaded = checkpoints.read_config(str(tmp_path))
+  assert loaded.model.drop_path_rate == 0.0 and loaded.eval.second_threshold is False
+  assert loaded.datasets.davis.root == '/data/davis'
+  assert loaded.model.heads == cfg.model.heads and isinstance(loaded.model.heads, tuple)
+  assert loaded.model.anchors.scales == cfg.model.anchors.scales

@@ -99,7 +99,8 @@ def test_tables_have_the_runs_and_columns(ablation):
   mt = dict(zip(header[:8], multi[1][:8]))
   assert (rgb['Run'], rgb['Input'], rgb['Heads'], rgb['Steps']) == ('rgb', 'RGB-only', 'motion',
                                                                     '4')
-  assert (mt['Input'], mt['Heads'], mt['FP supp.']) == ('RGB+OF', 'motion+semantic', 'on')
+  assert (mt['Input'], mt['Heads'], mt['FP supp.']) == ('RGB+OF', 'motion+semantic',
+                                                       '16 hardest, cap 0.5')
   assert float(mt['Params (M)']) > float(rgb['Params (M)']) > 0        # two streams, two heads
   assert float(rgb['ms/frame']) > 0
   assert motion[1][-2:] == ['n/a', 'n/a']                               # no semantic head
