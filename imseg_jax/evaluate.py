@@ -291,6 +291,7 @@ def evaluate_model(model, variables, cfg, root: str, split: str, *, max_images: 
   loader = pipeline.make_loader(root, split, cfg.data, cfg.model.motion_mode,
                                 int(cfg.eval.batch_size), train=False, seed=0)
   acc = _Accumulator(cfg, data)
+  threshold = float(cfg.eval.mask_threshold)
   seconds, timed_frames, compiled = 0.0, 0, False
   with tqdm.tqdm(total=total, desc=f'evaluate {split}', disable=not progress,
                  dynamic_ncols=True) as bar:
@@ -311,7 +312,9 @@ def evaluate_model(model, variables, cfg, root: str, split: str, *, max_images: 
           continue
         im = images[int(image_id)]
         hw = (im['height'], im['width'])
-        acc.add(im, {head: predict_lib.to_original(out[head], b, hw) for head in cfg.model.heads})
+        acc.add(im, {head: predict_lib.to_original(out[head], b, hw,
+                                                  mask_threshold=threshold)
+                     for head in cfg.model.heads})
         bar.update(1)
   results = acc.metrics()
   ms = seconds / max(timed_frames, 1) * 1000.0

@@ -16,12 +16,12 @@ from __future__ import annotations
 import functools
 import json
 
+import cv2
 import jax
 import ml_collections
 import numpy as np
 
 from imseg_jax import anchors as anchors_lib
-from imseg_jax import masks as mask_lib
 from imseg_jax import postprocess
 from imseg_jax.data import augment as augment_lib
 from imseg_jax.data import format as fmt
@@ -33,9 +33,11 @@ def make_predict_fn(model, cfg):
   """Jitted `(variables, image [B, H, W, 3], motion [B, H, W, c] | None) -> outputs`.
 
   Outputs: `prototypes` [B, Hp, Wp, K] and, per head in `cfg.model.heads`, the detections of
-  `postprocess.detect` (`boxes` [B, D, 4] normalised corner, `scores`, `classes`, `coeffs`,
-  `valid`) with `masks` bool [B, D, H, W]: its soft masks resized to the input resolution and
-  thresholded at `eval.mask_threshold`. Shapes are fixed, so it compiles once per batch size;
+  `postprocess.detect`: `boxes` [B, D, 4] normalised corner, `scores`, `classes`, `coeffs`,
+  `valid`, and `masks` float [B, D, Hp, Wp], the soft masks cropped to their boxes at prototype
+  resolution. As in YOLACT they are resized straight to each frame's own size and only then
+  thresholded (`to_original`), never binarised at the input size first and stretched again.
+  Shapes are fixed, so it compiles once per batch size;
   the function is cached per (model, input size, model and eval config), so periodic validation
   and repeated predictors reuse its compilation.
   """
@@ -52,15 +54,10 @@ def _cached_predict_fn(model, key: str):
   anchors = anchors_lib.make_anchors(cfg.model, height, width)
   heads = tuple(cfg.model.heads)
   eval_cfg = cfg.eval
-  one_image_masks = functools.partial(mask_lib.image_masks, out_hw=(height, width),
-                                      threshold=float(cfg.eval.mask_threshold))
 
   def predict(variables, image, motion):
     out = model.apply(variables, image, motion, train=False)
-    result = {'prototypes': out['prototypes'], **detect_heads(out, anchors, eval_cfg, heads)}
-    for head in heads:
-      result[head]['masks'] = jax.vmap(one_image_masks)(result[head]['masks'])
-    return result
+    return {'prototypes': out['prototypes'], **detect_heads(out, anchors, eval_cfg, heads)}
 
   return jax.jit(predict)
 
@@ -73,12 +70,14 @@ def detect_heads(out: dict, anchors, eval_cfg, heads) -> dict:
 
 
 def to_original(head_dets: dict, index: int, original_hw: tuple[int, int],
-                min_score: float = 0.0) -> dict:
+                min_score: float = 0.0, mask_threshold: float = 0.5) -> dict:
   """One image's valid detections of one head mapped to its original size (NumPy).
 
   `head_dets` is a head's entry of the predict function's outputs (batch arrays, already on the
   host); returns `boxes` [D, 4] corner pixels, `scores` [D], `classes` [D], `coeffs` [D, K] and
-  `masks` bool [D, H, W], sorted by score.
+  `masks` bool [D, H, W], sorted by score: the soft prototype-resolution masks resized
+  bilinearly (half-pixel centres, as YOLACT's interpolation) to H x W, then thresholded at
+  `mask_threshold` (`eval.mask_threshold`).
   """
   h, w = original_hw
   scores = np.asarray(head_dets['scores'][index])
@@ -86,16 +85,28 @@ def to_original(head_dets: dict, index: int, original_hw: tuple[int, int],
   keep = keep[np.argsort(-scores[keep], kind='stable')]
   boxes = np.asarray(head_dets['boxes'][index])[keep] * np.array([w, h, w, h], np.float32)
   boxes = np.clip(boxes, 0, np.array([w, h, w, h], np.float32))
-  masks = np.asarray(head_dets['masks'][index], bool)[keep]          # [D, H_in, W_in]
-  if masks.shape[1:] != (h, w):
-    masks = augment_lib.resize_binary_masks(masks, (h, w)).view(bool)
+  masks = resize_soft_masks(np.asarray(head_dets['masks'][index], np.float32)[keep], (h, w))
   return {
       'boxes': boxes.astype(np.float32),
       'scores': scores[keep].astype(np.float32),
       'classes': np.asarray(head_dets['classes'][index])[keep].astype(np.int32),
       'coeffs': np.asarray(head_dets['coeffs'][index])[keep].astype(np.float32),
-      'masks': masks,
+      'masks': masks > mask_threshold,
   }
+
+
+def resize_soft_masks(masks: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
+  """Bilinear resize (half-pixel centres, no antialiasing) of soft masks [D, h, w] to [D, H, W]."""
+  h, w = out_hw
+  if not len(masks):
+    return np.zeros((0, h, w), np.float32)
+  if masks.shape[1:] == (h, w):
+    return masks
+  # cv2 resizes up to 512 channels in one call: the detections become the channels.
+  chunks = np.array_split(masks, -(-len(masks) // 512))
+  out = [cv2.resize(np.ascontiguousarray(c.transpose(1, 2, 0)), (w, h),
+                    interpolation=cv2.INTER_LINEAR).reshape(h, w, -1) for c in chunks]
+  return np.concatenate(out, axis=-1).transpose(2, 0, 1)
 
 
 class Predictor:
@@ -146,7 +157,9 @@ class Predictor:
     image, motion = self.prepare(frame_rgb, motion_input)
     out = jax.device_get(self.predict_fn(self.variables, image, motion))
     original_hw = np.shape(frame_rgb)[:2]
-    dets = {head: to_original(out[head], 0, original_hw, min_score) for head in self.heads}
+    threshold = float(self.cfg.eval.mask_threshold)
+    dets = {head: to_original(out[head], 0, original_hw, min_score, threshold)
+            for head in self.heads}
     dets['prototypes'] = np.asarray(out['prototypes'][0])
     return dets
 

@@ -225,3 +225,17 @@ def test_command_prototype_figure_and_errors(tiny, frames, tmp_path, monkeypatch
   monkeypatch.undo()
   assert infer.main(['--workdir', str(tmp_path / 'none'), '--input', pair, '--output', 'x']) == 2
   assert 'config.json' in capsys.readouterr().err
+
+
+def test_masks_are_resized_soft_to_the_frame_then_thresholded():
+  # One detection whose soft mask row is (0.45, 0.9). Resized bilinearly (half-pixel centres) to
+  # 4 columns it reads 0.45, 0.5625, 0.7875, 0.9, so > 0.5 keeps columns 1..3. Binarised first
+  # (0, 1) and stretched, it would keep only columns 2..3.
+  dets = {'scores': np.array([[0.9]]), 'valid': np.array([[True]]),
+          'boxes': np.array([[[0.0, 0.0, 1.0, 1.0]]]), 'classes': np.array([[1]]),
+          'coeffs': np.zeros((1, 1, 2)), 'masks': np.array([[[[0.45, 0.9]]]], np.float32)}
+  out = predict.to_original(dets, 0, (1, 4), mask_threshold=0.5)
+  np.testing.assert_array_equal(out['masks'], [[[False, True, True, True]]])
+  np.testing.assert_allclose(predict.resize_soft_masks(dets['masks'][0], (1, 4))[0, 0],
+                             [0.45, 0.5625, 0.7875, 0.9], atol=1e-6)
+  np.testing.assert_array_equal(out['boxes'], [[0, 0, 4, 1]])
