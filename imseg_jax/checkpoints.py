@@ -45,12 +45,22 @@ def save_checkpoint(manager, state: train_state.TrainState, data_state: dict,
                metrics=metrics, force=True)
 
 
-def restore_checkpoint(manager, setup: train_state.Setup, step: int | None = None):
-  """Returns (state, data_state) of `step` (default: the latest)."""
+def restore_checkpoint(manager, setup: train_state.Setup, step: int | None = None,
+                       sharding: jax.sharding.Sharding | None = None):
+  """Returns (state, data_state) of `step` (default: the latest), every array placed with
+  `sharding` (default: this process's first device).
+
+  The target names the placement, so a checkpoint written on any device layout (8 GPUs, 4 fake
+  CPU devices) restores on the current one; the state is replicated, so only the placement
+  differs between layouts.
+  """
   step = manager.latest_step() if step is None else step
   if step is None:
     raise FileNotFoundError(f'no checkpoint in {manager.directory}')
-  target = train_state.abstract_state(setup)
+  sharding = sharding or jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+  target = jax.tree_util.tree_map(
+      lambda leaf: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=sharding),
+      train_state.abstract_state(setup))
   restored = manager.restore(step, args=ocp.args.Composite(
       state=ocp.args.StandardRestore(target), data=ocp.args.JsonRestore()))
   return restored.state, restored.data

@@ -178,12 +178,23 @@ def task_schedule(cfg) -> list[str]:
 # ----------------------------------------------------------------------------- the training loop
 
 
+def local_batch_size(batch_size: int, devices: int | None = None,
+                     processes: int | None = None) -> int:
+  """This process's share of the global `train.batch_size`, which every device must split evenly
+  (default: `jax.device_count()` devices over `jax.process_count()` processes)."""
+  devices = jax.device_count() if devices is None else devices
+  processes = jax.process_count() if processes is None else processes
+  if batch_size < 1 or batch_size % devices:
+    raise ValueError(
+        f'train.batch_size {batch_size} does not split evenly over the {devices} devices: set '
+        f'--config.train.batch_size to a multiple of {devices} (and scale train.lr with it: the '
+        'learning rate is linear in the batch size)')
+  return batch_size // processes
+
+
 def make_train_iterators(cfg) -> dict:
   """One deterministic, checkpointable training iterator per task (this host's shard)."""
-  if cfg.train.batch_size % jax.process_count():
-    raise ValueError(f'train.batch_size {cfg.train.batch_size} is not divisible by the '
-                     f'{jax.process_count()} processes')
-  local_batch = cfg.train.batch_size // jax.process_count()
+  local_batch = local_batch_size(int(cfg.train.batch_size))
   iterators = {}
   for i, head in enumerate(cfg.model.heads):
     ds = cfg.datasets[cfg.train.tasks[head].dataset]
@@ -248,7 +259,8 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
   iterators = make_train_iterators(cfg)
   manager = checkpoints.checkpoint_manager(workdir, cfg)
   if manager.latest_step() is not None:
-    state, data_state = checkpoints.restore_checkpoint(manager, setup)
+    state, data_state = checkpoints.restore_checkpoint(manager, setup,
+                                                       sharding=runner.replicated)
     for head, it in iterators.items():
       it.set_state(data_state[head])
     print(f'resumed from {workdir} at step {int(state.step)}')

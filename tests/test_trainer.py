@@ -258,3 +258,43 @@ def test_data_parallel_equals_single_device(repo_root, cache, tmp_path):
   assert result['moved'] > 1e-4            # the step really changed the parameters
   assert result['sharded'] < 1e-5, result
   assert result['pmap'] < 1e-5, result
+
+
+SAVE_ON_FOUR_DEVICES = textwrap.dedent('''
+    import sys
+    import jax
+    jax.config.update('jax_num_cpu_devices', 4)
+    from imseg_jax import checkpoints, config as config_lib, train_state, trainer
+    cfg = config_lib.load_config(sys.argv[1])
+    workdir = sys.argv[2]
+    checkpoints.write_config(workdir, cfg)
+    setup = train_state.make_setup(cfg)
+    state = trainer.Runner(setup).replicate(train_state.init_state(setup, jax.random.key(0)))
+    assert len(state.step.sharding.device_set) == 4
+    manager = checkpoints.checkpoint_manager(workdir, cfg)
+    checkpoints.save_checkpoint(manager, state, {'motion': {}})
+    manager.wait_until_finished()
+''')
+
+
+def test_a_checkpoint_written_on_four_devices_restores_on_one(repo_root, tmp_path):
+  script, workdir = tmp_path / 'save.py', tmp_path / 'workdir'
+  script.write_text(SAVE_ON_FOUR_DEVICES)
+  workdir.mkdir()
+  env = dict(os.environ, PYTHONPATH=str(repo_root))
+  out = subprocess.run([sys.executable, str(script), str(repo_root / TINY), str(workdir)],
+                       capture_output=True, text=True, env=env, cwd=repo_root, timeout=600)
+  assert out.returncode == 0, out.stderr[-3000:]
+  assert len(jax.devices()) == 1
+  cfg, _, variables = checkpoints.load_for_inference(str(workdir))
+  setup = train_state.make_setup(cfg)
+  expected = train_state.variables(train_state.init_state(setup, jax.random.key(0)))
+  for a, b in zip(jax.tree_util.tree_leaves(variables), jax.tree_util.tree_leaves(expected)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_the_global_batch_must_split_over_every_device():
+  assert trainer.local_batch_size(8, devices=4, processes=2) == 4
+  assert trainer.local_batch_size(4, devices=1, processes=1) == 4
+  with pytest.raises(ValueError, match='batch_size 4 does not split evenly over the 8 devices'):
+    trainer.local_batch_size(4, devices=8, processes=1)
