@@ -1,5 +1,7 @@
 """Test-wide settings: a persistent XLA compilation cache shared by every test (and the
-subprocesses tests start), so identical computations compile once per CI run on the 2-core CPU."""
+subprocesses tests start), so identical computations compile once per CI run on the 2-core CPU;
+full-precision float32 matmuls and convolutions, so tight tolerances also hold on GPUs (whose
+default precision rounds float32 operands to TF32 or bfloat16)."""
 
 import os
 import pathlib
@@ -13,6 +15,7 @@ CACHE = os.environ.setdefault('JAX_COMPILATION_CACHE_DIR',
 os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS', '0')
 os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES', '0')
 os.environ.setdefault('TF_CPP_MIN_LOG_LEVEL', '3')
+os.environ.setdefault('JAX_DEFAULT_MATMUL_PRECISION', 'highest')
 
 
 @pytest.fixture(scope='session')
