@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from imseg_jax import config as config_lib
-from imseg_jax import trainer
+from imseg_jax import train_state
 
 
 def test_sgd_matches_torch_on_hand_computed_steps():
@@ -22,7 +22,7 @@ def test_sgd_matches_torch_on_hand_computed_steps():
   #   t3: d = -0.19422, buf = -0.3402 - 0.19422 = -0.53442, p = -1.9422 + 0.0053442 = -1.9368558
   train_cfg = config_lib.base_config().train
   train_cfg.update(dict(optimizer='sgd', momentum=0.9, weight_decay=0.1))
-  tx = trainer.part_optimizer(train_cfg)
+  tx = train_state.part_optimizer(train_cfg)
   params = {'w': jnp.array([1.0, -2.0])}
   state = tx.init(params)
   grads = [[0.5, 0.0], [-1.0, 0.0], [0.25, 0.0]]

@@ -44,9 +44,9 @@ def cache(tmp_path_factory):
 
 @pytest.fixture(scope='module')
 def multitask(repo_root, cache):
-  """A resolved multi-task config, its setup, runner and a batch per task."""
+  """A resolved multi-task config with frozen BatchNorm, its setup, runner and a batch per task."""
   cfg = datasets.resolve_datasets(tiny_config(repo_root, 'multitask', **{
-      'train.lr': 0.05, 'train.warmup_steps': 0}))
+      'train.lr': 0.05, 'train.warmup_steps': 0, 'model.frozen_bn': True}))
   setup = train_state.make_setup(cfg)
   runner = trainer.Runner(setup)
   iterators = trainer.make_train_iterators(cfg)
