@@ -19,6 +19,10 @@ from imseg_jax.errors import DataError
 
 _JPEG_QUALITY = 95
 
+# OpenCV logs its own "[ERROR] ... can't read header" lines for undecodable buffers; every such
+# failure is reported once as a DataError naming the file (`imdecode`), so its log stays quiet.
+cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+
 
 def read_bytes(path) -> bytes:
   """Reads a whole file; a missing or unreadable file is a DataError naming it."""
@@ -90,16 +94,30 @@ def write_image(path, rgb: np.ndarray) -> None:
   write_bytes(path, data.tobytes())
 
 
+def imdecode(data: bytes, flags: int, what) -> np.ndarray:
+  """`cv2.imdecode` of an encoded image with every failure a DataError naming `what`.
+
+  OpenCV returns None for most undecodable buffers but raises `cv2.error` for some (an empty
+  buffer, some truncated headers); both, and a 0-byte file, end here as one message.
+  """
+  if not data:
+    raise DataError(f'{what}: empty image file (0 bytes)')
+  try:
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+  except cv2.error as e:
+    raise DataError(f'{what}: corrupt or unsupported image file (OpenCV: '
+                    f'{str(e).strip().splitlines()[-1]})') from None
+  if image is None:
+    raise DataError(f'{what}: corrupt or unsupported image file')
+  return image
+
+
 def decode_image(data: bytes, what) -> np.ndarray:
   """Decodes PNG/JPEG bytes of an 8-bit 3-channel image (alpha dropped) to RGB uint8 [H, W, 3].
 
   `what` (the file, or the record the bytes come from) names the source in errors.
   """
-  if not data:
-    raise DataError(f'{what}: empty image file (0 bytes)')
-  image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-  if image is None:
-    raise DataError(f'{what}: corrupt or unsupported image file')
+  image = imdecode(data, cv2.IMREAD_UNCHANGED, what)
   if image.dtype != np.uint8:
     raise DataError(f'{what}: image must be 8-bit, got {image.dtype}')
   if image.ndim != 3 or image.shape[2] not in (3, 4):

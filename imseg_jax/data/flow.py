@@ -24,6 +24,10 @@ _DIS_PRESETS = {
     'dis-fast': cv2.DISOPTICAL_FLOW_PRESET_FAST,
     'dis-medium': cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
 }
+# Flow larger than this many times the image's larger side moves a pixel far outside the frame:
+# no real motion between neighbouring frames does, so such a file is corrupt (or stores a sentinel
+# such as Middlebury's 1e9 "unknown" value, which the canonical format does not use).
+MAX_FLOW_FACTOR = 2.0
 _KITTI_OFFSET = 2.0**15
 _KITTI_SCALE = 64.0
 
@@ -70,10 +74,7 @@ def write_flo(path, flow) -> None:
 
 def read_kitti_flow(path) -> tuple[np.ndarray, np.ndarray]:
   """Reads a KITTI flow PNG: (flow float32 [H, W, 2], valid bool [H, W]); invalid flow is 0."""
-  raw = files.read_bytes(path)
-  image = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED)
-  if image is None:
-    raise DataError(f'{path}: corrupt or unsupported PNG file')
+  image = files.imdecode(files.read_bytes(path), cv2.IMREAD_UNCHANGED, path)
   if image.dtype != np.uint16 or image.ndim != 3 or image.shape[2] != 3:
     raise DataError(f'{path}: KITTI flow must be a 16-bit 3-channel PNG, got {image.dtype} '
                     f'{image.shape}')
@@ -102,13 +103,29 @@ def write_kitti_flow(path, flow, valid=None) -> None:
   files.write_bytes(path, data.tobytes())
 
 
+def check_flow_values(flow: np.ndarray, what) -> np.ndarray:
+  """Returns `flow` [H, W, 2]; a DataError naming `what` if any value is NaN or infinite, or
+  larger than MAX_FLOW_FACTOR times the image's larger side (the one rule for the validator, the
+  loaders and the TFDS records: such flow would silently change training and the metrics)."""
+  finite = np.isfinite(flow)
+  if not finite.all():
+    bad = int((~finite.all(-1)).sum())
+    raise DataError(f'{what}: flow has {bad} pixels with NaN or infinite values')
+  limit = MAX_FLOW_FACTOR * max(flow.shape[:2])
+  largest = float(np.abs(flow).max(initial=0.0))
+  if largest > limit:
+    raise DataError(f'{what}: flow value {largest:.4g} px is beyond {MAX_FLOW_FACTOR:g}x the '
+                    f'{flow.shape[1]}x{flow.shape[0]} image (corrupt file?)')
+  return flow
+
+
 def read_flow(path) -> np.ndarray:
-  """Reads .flo or KITTI .png flow: float32 [H, W, 2]."""
+  """Reads .flo or KITTI .png flow: float32 [H, W, 2], checked by `check_flow_values`."""
   ext = pathlib.Path(path).suffix.lower()
   if ext == '.flo':
-    return read_flo(path)
+    return check_flow_values(read_flo(path), path)
   if ext == '.png':
-    return read_kitti_flow(path)[0]
+    return check_flow_values(read_kitti_flow(path)[0], path)
   raise DataError(f'{path}: unknown flow file type (expected .flo or .png)')
 
 

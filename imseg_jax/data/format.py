@@ -7,7 +7,10 @@ relative to its tree, as COCO's `file_name` is relative to the image folder:
   images[i].pair_file_name  -> <root>/pairs/<pair_file_name>   its paired frame (by default t-1)
   images[i].flow_file_name  -> <root>/flow/<flow_file_name>    optional flow (.flo or KITTI .png)
 
-Images also carry `sequence` (str) and `frame_index` (int); annotations carry `moving` (0 or 1).
+Images may also carry `sequence` (str) and `frame_index` (int >= 0), which the converters write
+and nothing downstream needs; annotations carry `moving` (0 or 1). The rules every reader applies
+to an entry (`image_problem`, `annotation_problems`, `mask_problems`) are the validator's rules
+too, so a root `python -m imseg_jax.data.validate` passes is one every loader reads.
 Flow convention: `flow[y, x] = (dx, dy)` means pixel (x, y) of the annotated frame is found at
 (x + dx, y + dy) in the paired frame.
 """
@@ -34,6 +37,118 @@ ANNOTATION_DIR = 'annotations'
 IMAGE_KEYS = ('id', 'file_name', 'width', 'height', 'pair_file_name')
 ANNOTATION_KEYS = ('id', 'image_id', 'category_id', 'bbox', 'segmentation', 'moving')
 CATEGORY_KEYS = ('id', 'name')
+
+# The rules of image and annotation entries (the validator reports them all, readers the first).
+
+FILE_NAME_KEYS = ('file_name', 'pair_file_name', 'flow_file_name')
+BBOX_TOLERANCE = 1e-3          # px: boxes may touch the border up to float rounding
+AREA_TOLERANCE = 0.5           # an `area` further than this share from its mask's pixels is wrong
+MIN_MASK_IN_BOX = 0.5          # a bbox must hold at least this share of its mask's pixels
+
+
+def is_int(value) -> bool:
+  """An integer (NumPy too), not a bool."""
+  return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
+def _is_number(value) -> bool:
+  return (isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+          and bool(np.isfinite(value)))
+
+
+def file_name_problem(name) -> str | None:
+  """Why a file name of an image entry cannot be used, or None: it must be a non-empty relative
+  path that stays inside its folder (no absolute path, no `..`), so a root never reads or a
+  converter never writes outside itself."""
+  if not isinstance(name, str) or not name:
+    return 'must be a non-empty string'
+  if name.startswith(('/', '\\')) or os.path.isabs(name) or (len(name) > 1 and name[1] == ':'):
+    return 'must be relative to its folder, not absolute'
+  if '..' in name.replace('\\', '/').split('/'):
+    return 'must not leave its folder (..)'
+  return None
+
+
+def image_problem(image: dict) -> str | None:
+  """Why an image entry is malformed (its keys, size, file names, sequence, frame_index), or
+  None."""
+  missing = [k for k in IMAGE_KEYS if k not in image]
+  if missing:
+    return f'lacks required keys {missing}'
+  w, h = image['width'], image['height']
+  if not (is_int(w) and is_int(h) and w > 0 and h > 0):
+    return f'has bad width x height {w!r} x {h!r}'
+  for key in FILE_NAME_KEYS:
+    if key in image and not (key == 'flow_file_name' and image[key] in ('', None)):
+      problem = file_name_problem(image[key])
+      if problem:
+        return f'{key} {image[key]!r} {problem}'
+  if 'sequence' in image and not isinstance(image['sequence'], str):
+    return f'sequence {image["sequence"]!r} is not a string'
+  if 'frame_index' in image and not (is_int(image['frame_index']) and image['frame_index'] >= 0):
+    return f'frame_index {image["frame_index"]!r} is not an integer >= 0'
+  return None
+
+
+def _bbox_problem(bbox, w: int, h: int) -> str | None:
+  if not isinstance(bbox, (list, tuple)) or len(bbox) != 4 or not all(map(_is_number, bbox)):
+    return f'bbox {bbox!r} must be 4 finite numbers [x, y, w, h]'
+  x, y, bw, bh = bbox
+  if bw <= 0 or bh <= 0:
+    return f'bbox {list(bbox)} has a non-positive size'
+  tol = BBOX_TOLERANCE
+  if x < -tol or y < -tol or x + bw > w + tol or y + bh > h + tol:
+    return f'bbox {list(bbox)} lies outside the {w}x{h} image'
+  return None
+
+
+def annotation_problems(ann: dict, width: int, height: int) -> list[str]:
+  """The problems of an annotation's own fields on a `width` x `height` image (keys, moving,
+  iscrowd, area, bbox, the segmentation's encoding); messages start with `annotation <id>`."""
+  where = f'annotation {ann.get("id")!r}'
+  problems = [f'{where} lacks required key {k!r}' for k in ANNOTATION_KEYS if k not in ann]
+  problems += [f'{where}: {k} {ann[k]!r} is not an integer'
+               for k in ('id', 'image_id', 'category_id') if k in ann and not is_int(ann[k])]
+  if 'moving' in ann and (not is_int(ann['moving']) or ann['moving'] not in (0, 1)):
+    problems.append(f'{where}: moving must be 0 or 1, got {ann["moving"]!r}')
+  crowd = ann.get('iscrowd', 0)
+  if not is_int(crowd) or crowd not in (0, 1):
+    problems.append(f'{where}: iscrowd must be 0 or 1, got {crowd!r}')
+  if 'area' in ann and not (_is_number(ann['area']) and ann['area'] >= 0):
+    problems.append(f'{where}: area {ann["area"]!r} must be a finite number >= 0')
+  if 'bbox' in ann:
+    problem = _bbox_problem(ann['bbox'], width, height)
+    if problem:
+      problems.append(f'{where}: {problem}')
+  if 'segmentation' in ann:
+    try:
+      check_segmentation(ann['segmentation'], height, width)
+    except DataError as e:
+      problems.append(f'{where}: malformed segmentation: {e}')
+  return problems
+
+
+def mask_problems(ann: dict, mask: np.ndarray) -> list[str]:
+  """The problems of an annotation against its decoded mask [H, W] (fields already checked by
+  `annotation_problems`): an empty mask of an object that is not a crowd region, an `area` far
+  from the mask's pixel count, a bbox holding less than half of its mask."""
+  where = f'annotation {ann.get("id")!r}'
+  pixels = int(np.count_nonzero(mask))
+  if not pixels:
+    return [] if ann.get('iscrowd', 0) == 1 else [
+        f'{where}: empty mask (an object without pixels; mark it iscrowd 1 or drop it)']
+  problems = []
+  area = ann.get('area')
+  if area is not None and abs(area - pixels) > max(4.0, AREA_TOLERANCE * pixels):
+    problems.append(f'{where}: area {area:g} is inconsistent with its mask of {pixels} pixels')
+  x, y, bw, bh = ann['bbox']
+  x0, y0 = max(int(np.floor(x)), 0), max(int(np.floor(y)), 0)
+  inside = int(np.count_nonzero(mask[y0:int(np.ceil(y + bh)), x0:int(np.ceil(x + bw))]))
+  if inside < MIN_MASK_IN_BOX * pixels:
+    problems.append(f'{where}: bbox {list(ann["bbox"])} holds only {inside} of its mask\'s '
+                    f'{pixels} pixels (box far from its mask)')
+  return problems
+
 
 # Masks.
 
@@ -134,13 +249,17 @@ def decode_segmentation(segmentation, h: int, w: int) -> np.ndarray:
 
 
 def annotation_masks(anns: list[dict], h: int, w: int) -> np.ndarray:
-  """Decodes every annotation's segmentation: uint8 [N, H, W]."""
+  """Decodes every annotation's segmentation: uint8 [N, H, W]; DataError on the first
+  `mask_problems` (an empty object mask, an inconsistent area, a box far from its mask)."""
   masks = np.zeros((len(anns), h, w), np.uint8)
   for i, ann in enumerate(anns):
     try:
       masks[i] = decode_segmentation(ann['segmentation'], h, w)
     except (DataError, KeyError) as e:
       raise DataError(f'annotation {ann.get("id")}: bad segmentation: {e}') from e
+    problems = mask_problems(ann, masks[i])
+    if problems:
+      raise DataError(problems[0])
   return masks
 
 
@@ -169,19 +288,28 @@ def split_path(root, split: str) -> str:
   return os.path.join(root, ANNOTATION_DIR, f'{split}.json')
 
 
+def _entry_path(root, folder: str, image: dict, key: str) -> str:
+  """`root/folder/image[key]`; DataError naming the image if the name breaks
+  `file_name_problem`."""
+  problem = file_name_problem(image.get(key))
+  if problem:
+    raise DataError(f'image {image.get("id")}: {key} {image.get(key)!r} {problem}')
+  return os.path.join(root, folder, image[key])
+
+
 def image_path(root, image: dict) -> str:
-  return os.path.join(root, IMAGE_DIR, image['file_name'])
+  return _entry_path(root, IMAGE_DIR, image, 'file_name')
 
 
 def pair_path(root, image: dict) -> str:
-  return os.path.join(root, PAIR_DIR, image['pair_file_name'])
+  return _entry_path(root, PAIR_DIR, image, 'pair_file_name')
 
 
 def flow_path(root, image: dict) -> str:
   """Path of the image's flow file; DataError if the image has no `flow_file_name`."""
   if not image.get('flow_file_name'):
     raise DataError(f'image {image.get("id")} ({image.get("file_name")}): no flow_file_name')
-  return os.path.join(root, FLOW_DIR, image['flow_file_name'])
+  return _entry_path(root, FLOW_DIR, image, 'flow_file_name')
 
 
 def list_splits(root) -> list[str]:
@@ -239,11 +367,14 @@ def read_split(root, split: str) -> Split:
   _check_keys(path, 'images', images, IMAGE_KEYS)
   _check_keys(path, 'annotations', annotations, ANNOTATION_KEYS)
   _check_keys(path, 'categories', categories, CATEGORY_KEYS)
-  anns_by_image = {}
+  anns_by_image, by_id = {}, {}
   for image in images:
     if image['id'] in anns_by_image:
       raise DataError(f'{path}: duplicate image id {image["id"]}')
-    anns_by_image[image['id']] = []
+    problem = image_problem(image)
+    if problem:
+      raise DataError(f'{path}: image {image["id"]!r} {problem}')
+    anns_by_image[image['id']], by_id[image['id']] = [], image
   category_ids = {c['id'] for c in categories}
   for ann in annotations:
     if ann['image_id'] not in anns_by_image:
@@ -251,6 +382,10 @@ def read_split(root, split: str) -> Split:
     if ann['category_id'] not in category_ids:
       raise DataError(f'{path}: annotation {ann["id"]} has unknown category_id '
                       f'{ann["category_id"]}')
+    image = by_id[ann['image_id']]
+    problems = annotation_problems(ann, image['width'], image['height'])
+    if problems:
+      raise DataError(f'{path}: {problems[0]}')
     anns_by_image[ann['image_id']].append(ann)
   return Split(root=str(root), split=split, images=images, anns_by_image=anns_by_image,
                categories=categories)

@@ -169,9 +169,7 @@ def _load_npz(path, hw: tuple[int, int], channels: int | None) -> np.ndarray:
 
 
 def _read_binary(path, hw: tuple[int, int]) -> np.ndarray:
-  image = cv2.imdecode(np.frombuffer(files.read_bytes(path), np.uint8), cv2.IMREAD_GRAYSCALE)
-  if image is None:
-    raise DataError(f'{path}: corrupt or unsupported image file')
+  image = files.imdecode(files.read_bytes(path), cv2.IMREAD_GRAYSCALE, path)
   if image.shape != hw:
     raise DataError(f'{path}: size {image.shape[1]}x{image.shape[0]} differs from the frame '
                     f'{hw[1]}x{hw[0]}')

@@ -154,7 +154,8 @@ class TfdsFrameSource:
     image = files.decode_image(record['image'], where)
     sample = {'image': image, 'pair': files.decode_image(record['pair'], where)}
     if self._need_flow:
-      sample['flow'] = (record['flow'] if self._flow_source == 'file' else
+      sample['flow'] = (flow_lib.check_flow_values(record['flow'], where)
+                        if self._flow_source == 'file' else
                         flow_lib.compute_flow(sample['image'], sample['pair'], self._flow_source))
     objects = record['objects']
     classes = _labels([name.decode() for name in objects['category']], self._label_of, where)

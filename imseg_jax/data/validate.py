@@ -2,8 +2,12 @@
 
   python -m imseg_jax.data.validate ROOT [--splits train val] [--no-check-images]
 
-Prints per split the frames, objects per class (moving/static), negative frames (no moving
-object) and frames with flow, then every error and warning; exits with 1 on any error.
+Prints per split the frames, objects per class (moving/static; crowd/void ignore regions are
+counted apart), negative frames (no moving object) and frames with flow, then every error and
+warning, each naming its file (or the split JSON and the image or annotation id). A root with
+errors is bad input: the command exits with code 2 (as every command does for bad input), 0 when
+there are none. A root without any frame is an error, a single empty split a warning. The rules
+of image and annotation entries are `format`'s, the ones every loader applies.
 """
 
 from __future__ import annotations
@@ -12,16 +16,14 @@ import argparse
 import collections
 import concurrent.futures
 import dataclasses
-import math
 import os
 import sys
 
+from imseg_jax import errors as errors_lib
 from imseg_jax.data import files
 from imseg_jax.data import flow as flow_lib
 from imseg_jax.data import format as fmt
 from imseg_jax.errors import DataError
-
-_BBOX_TOLERANCE = 1e-3  # px: boxes may touch the border up to float rounding
 
 
 @dataclasses.dataclass
@@ -30,14 +32,6 @@ class Report:
   errors: list[str] = dataclasses.field(default_factory=list)
   warnings: list[str] = dataclasses.field(default_factory=list)
   summary: dict = dataclasses.field(default_factory=dict)
-
-
-def _is_int(value) -> bool:
-  return isinstance(value, int) and not isinstance(value, bool)
-
-
-def _is_number(value) -> bool:
-  return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def _size(array) -> str:
@@ -88,7 +82,7 @@ def _entries(data: dict, key: str, json_file: str, errors: list[str]) -> list:
 def _check_categories(categories: list[dict], json_file: str, report: Report) -> dict[int, str]:
   names, seen_names = {}, set()
   for cat in categories:
-    if not _is_int(cat.get('id')) or not isinstance(cat.get('name'), str):
+    if not fmt.is_int(cat.get('id')) or not isinstance(cat.get('name'), str):
       report.errors.append(f'{json_file}: category {cat!r} needs an integer id and a string name')
       continue
     if cat['id'] in names:
@@ -100,77 +94,42 @@ def _check_categories(categories: list[dict], json_file: str, report: Report) ->
   return names
 
 
-def _image_problem(image: dict) -> str | None:
-  missing = [k for k in fmt.IMAGE_KEYS if k not in image]
-  if missing:
-    return f'lacks required keys {missing}'
-  w, h = image['width'], image['height']
-  if not (_is_int(w) and _is_int(h) and w > 0 and h > 0):
-    return f'has bad width x height {w!r} x {h!r}'
-  names = [image['file_name'], image['pair_file_name'], image.get('flow_file_name', '')]
-  if not all(isinstance(n, str) for n in names):
-    return 'has file names that are not strings'
-  return None
-
-
 def _check_images(images: list[dict], json_file: str, report: Report) -> dict[int, dict | None]:
   """Checks image entries; returns them by id, None for a malformed entry with a valid id."""
   by_id = {}
   for image in images:
     ident = image.get('id')
-    if not _is_int(ident):
+    if not fmt.is_int(ident):
       report.errors.append(f'{json_file}: image id {ident!r} is not an integer')
       continue
     if ident in by_id:
       report.errors.append(f'{json_file}: duplicate image id {ident}')
       continue
-    problem = _image_problem(image)
+    problem = fmt.image_problem(image)
     if problem:
       report.errors.append(f'{json_file}: image {ident} {problem}')
     by_id[ident] = None if problem else image
   return by_id
 
 
-def _bbox_problem(bbox, w: int, h: int) -> str | None:
-  if not isinstance(bbox, (list, tuple)) or len(bbox) != 4 or not all(map(_is_number, bbox)):
-    return f'bbox {bbox!r} must be 4 finite numbers [x, y, w, h]'
-  x, y, bw, bh = bbox
-  if bw <= 0 or bh <= 0:
-    return f'bbox {list(bbox)} has a non-positive size'
-  tol = _BBOX_TOLERANCE
-  if x < -tol or y < -tol or x + bw > w + tol or y + bh > h + tol:
-    return f'bbox {list(bbox)} lies outside the {w}x{h} image'
-  return None
-
-
 def _check_annotation(ann: dict, images: dict, categories: dict) -> list[str]:
-  """Problems of one annotation entry (without the JSON file name)."""
+  """Problems of one annotation entry (without the JSON file name): its references, then
+  `format`'s rules of its fields and of its decoded mask."""
   where = f'annotation {ann.get("id")!r}'
-  problems = [f'{where} lacks required key {k!r}' for k in fmt.ANNOTATION_KEYS
-              if k not in ann and k != 'moving']
-  problems += [f'{where}: {k} {ann[k]!r} is not an integer'
-               for k in ('id', 'image_id', 'category_id') if k in ann and not _is_int(ann[k])]
-  moving = ann.get('moving')
-  if not _is_int(moving) or moving not in (0, 1):
-    problems.append(f'{where} has no valid moving flag (0 or 1), got {moving!r}')
-  if _is_int(ann.get('category_id')) and ann['category_id'] not in categories:
+  problems = []
+  if fmt.is_int(ann.get('category_id')) and ann['category_id'] not in categories:
     problems.append(f'{where} has unknown category {ann["category_id"]}')
   image_id = ann.get('image_id')
-  if _is_int(image_id) and image_id not in images:
+  if fmt.is_int(image_id) and image_id not in images:
     problems.append(f'{where} points to unknown image {image_id}')
-  image = images.get(image_id) if _is_int(image_id) else None
-  if image is not None:
-    w, h = image['width'], image['height']
-    if 'bbox' in ann:
-      bbox_problem = _bbox_problem(ann['bbox'], w, h)
-      if bbox_problem:
-        problems.append(f'{where}: {bbox_problem}')
-    if 'segmentation' in ann:
-      try:
-        fmt.check_segmentation(ann['segmentation'], h, w)
-      except DataError as e:
-        problems.append(f'{where}: malformed segmentation: {e}')
-  return problems
+  image = images.get(image_id) if fmt.is_int(image_id) else None
+  if image is None:              # unknown, or an image entry reported as malformed already
+    return problems
+  w, h = image['width'], image['height']
+  field_problems = fmt.annotation_problems(ann, w, h)
+  if field_problems:
+    return problems + field_problems
+  return problems + fmt.mask_problems(ann, fmt.decode_segmentation(ann['segmentation'], h, w))
 
 
 def _validate_split(root: str, split: str, check_images: bool, pool, checked: set,
@@ -191,7 +150,7 @@ def _validate_split(root: str, split: str, check_images: bool, pool, checked: se
   seen, good = set(), []
   for ann in annotations:
     ident = ann.get('id')
-    if _is_int(ident):
+    if fmt.is_int(ident):
       if ident in seen:
         errors.append(f'{json_file}: duplicate annotation id {ident}')
       seen.add(ident)
@@ -210,8 +169,11 @@ def _validate_split(root: str, split: str, check_images: bool, pool, checked: se
     errors.extend(file_errors)
 
   classes = {name: collections.Counter() for name in categories.values()}
-  moving_frames = set()
+  moving_frames, ignore_regions = set(), 0
   for ann in good:
+    if ann.get('iscrowd', 0):                   # a crowd/void ignore region is not an object
+      ignore_regions += 1
+      continue
     state = 'moving' if fmt.is_moving(ann) else 'static'
     classes[categories[ann['category_id']]].update(['objects', state])
     if state == 'moving':
@@ -220,6 +182,7 @@ def _validate_split(root: str, split: str, check_images: bool, pool, checked: se
   report.summary[split] = {
       'frames': len(images),
       'annotations': len(annotations),
+      'ignore_regions': ignore_regions,
       'negative_frames': len(images.keys() - moving_frames),
       'frames_with_flow': with_flow,
       'classes': {name: {k: c[k] for k in ('objects', 'moving', 'static')}
@@ -243,6 +206,10 @@ def validate_root(root, splits=None, check_images: bool = True) -> Report:
   with concurrent.futures.ThreadPoolExecutor(min(8, os.cpu_count() or 1)) as pool:
     for split in splits:
       _validate_split(root, split, check_images, pool, checked, report)
+  if splits and report.summary and not any(s['frames'] for s in report.summary.values()):
+    report.errors.append(f'{root}: no frames in any split ({", ".join(report.summary)}): an empty '
+                         'data set (did the conversion skip every frame? see its '
+                         'conversion_report.json)')
   return report
 
 
@@ -250,7 +217,9 @@ def format_summary(summary: dict) -> str:
   """The per-split counts as a readable table."""
   lines = []
   for split, s in summary.items():
-    lines.append(f'split {split}: {s["frames"]} frames, {s["annotations"]} objects, '
+    objects = s['annotations'] - s['ignore_regions']
+    lines.append(f'split {split}: {s["frames"]} frames, {objects} objects, '
+                 f'{s["ignore_regions"]} ignore regions (crowd/void), '
                  f'{s["negative_frames"]} negative frames (no moving object), '
                  f'{s["frames_with_flow"]} with flow')
     lines.append(f'  {"class":<16}{"objects":>9}{"moving":>9}{"static":>9}')
@@ -259,6 +228,7 @@ def format_summary(summary: dict) -> str:
   return '\n'.join(lines)
 
 
+@errors_lib.command
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(prog='python -m imseg_jax.data.validate',
                                    description='Validate a canonical dataset root.')
@@ -276,7 +246,7 @@ def main(argv=None) -> int:
   for error in report.errors:
     print(f'error: {error}')
   print(f'{len(report.errors)} errors, {len(report.warnings)} warnings')
-  return 1 if report.errors else 0
+  return errors_lib.EXIT_BAD_INPUT if report.errors else 0
 
 
 if __name__ == '__main__':
