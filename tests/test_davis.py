@@ -70,18 +70,63 @@ def make_davis(root, sequences=None, lists=None):
                       ''.join(f'{n}\n' for n in names).encode())
 
 
-def test_read_index_png_maps_colours_back_to_ids(tmp_path):
+def _repeating_palette() -> np.ndarray:
+  """A palette that repeats colours: every entry black but ids 1, 2 and void (as many DAVIS-like
+  tools write), and id 1's colour listed again at index 7."""
+  palette = np.zeros((256, 3), np.uint8)
+  palette[[1, 2, davis.VOID]] = _davis_palette()[[1, 2, davis.VOID]]
+  palette[7] = palette[1]
+  return palette
+
+
+def test_read_index_png_returns_the_palette_indices(tmp_path):
   ids = _ids(0)
   write_palette_png(tmp_path / 'a.png', ids, _davis_palette())
   assert cv2.imread(str(tmp_path / 'a.png'), cv2.IMREAD_UNCHANGED).ndim == 3  # OpenCV: colours
   np.testing.assert_array_equal(davis.read_index_png(tmp_path / 'a.png'), ids)
   cv2.imwrite(str(tmp_path / 'grey.png'), ids)
   np.testing.assert_array_equal(davis.read_index_png(tmp_path / 'grey.png'), ids)
-  palette = _davis_palette()
-  palette[7] = palette[1]                         # id 1's colour listed twice
-  write_palette_png(tmp_path / 'b.png', ids, palette)
-  with pytest.raises(DataError, match='palette indices'):
-    davis.read_index_png(tmp_path / 'b.png')
+  ids[0, 0] = 7                                    # same colour as id 1, still its own id
+  write_palette_png(tmp_path / 'b.png', ids, _repeating_palette())
+  np.testing.assert_array_equal(davis.read_index_png(tmp_path / 'b.png'), ids)
+  header = b'\x89PNG\r\n\x1a\n\0\0\0\x0dIHDR' + struct.pack('>IIBB', W, H, 8, 3)
+  for data, reason in ((b'', 'not a PNG file'), (header + b'\0' * 40, 'palette PNG without')):
+    files.write_bytes(tmp_path / 'bad.png', data)
+    with pytest.raises(DataError, match=f'bad.png: {reason}'):
+      davis.read_index_png(tmp_path / 'bad.png')
+
+
+def test_repeated_colour_palette_converts_every_frame(tmp_path, capsys):
+  make_davis(tmp_path / 'DAVIS', {'bear': 3}, {'train': ['bear'], 'val': []})
+  for frame in range(3):
+    write_palette_png(tmp_path / 'DAVIS' / 'Annotations' / '480p' / 'bear' / f'{frame:05d}.png',
+                      _ids(frame), _repeating_palette())
+  assert davis.main([str(tmp_path), str(tmp_path / 'out')]) == 0
+  report = json.loads((tmp_path / 'out' / 'conversion_report.json').read_text())
+  assert report['skipped_frames'] == [] and report['counts']['train']['frames'] == 3
+  split = fmt.read_split(tmp_path / 'out', 'train')
+  assert sorted(a['instance_id'] for a in split.anns_by_image[1]) == [1, 2, davis.VOID]
+
+
+def test_skipped_frames_are_listed_and_too_many_fail(tmp_path, capsys):
+  make_davis(tmp_path / 'DAVIS', {'bear': 3}, {'train': ['bear'], 'val': []})
+  labels = tmp_path / 'DAVIS' / 'Annotations' / '480p' / 'bear'
+  (labels / '00001.png').write_bytes(b'')
+  files.write_bytes(tmp_path / 'DAVIS' / 'JPEGImages' / '480p' / 'bear' / '00002.jpg', b'')
+  assert davis.main([str(tmp_path), str(tmp_path / 'out'), '--max-skipped', '0.5']) == 2
+  out, err = capsys.readouterr()
+  report = tmp_path / 'out' / 'conversion_report.json'
+  assert f'error: {report}: 2 of 3 frames skipped (67% > 50%' in err and 'Traceback' not in err
+  assert '2 skipped frames' in out
+  skipped = json.loads(report.read_text())['skipped_frames']
+  assert [(s['frame'], s['reason'].split(': ')[-1]) for s in skipped] == [
+      ('00001', 'not a PNG file'), ('00002', 'empty image file (0 bytes)')]
+  for png in labels.glob('*.png'):
+    png.write_bytes(b'')
+  assert davis.main([str(tmp_path), str(tmp_path / 'out2')]) == 2
+  err = capsys.readouterr().err
+  assert 'the conversion wrote no frame (3 skipped; first:' in err
+  assert (tmp_path / 'out2' / 'conversion_report.json').is_file()
 
 
 @pytest.fixture(scope='module')

@@ -18,6 +18,7 @@ import argparse
 import os
 import pathlib
 import sys
+import zlib
 
 import cv2
 import numpy as np
@@ -44,14 +45,25 @@ def find_root(src) -> pathlib.Path:
                   f'DAVIS-2017-trainval-<res>.zip here)')
 
 
-def _png_palette(data: bytes, path) -> np.ndarray:
-  """The PLTE chunk of PNG bytes as RGB uint8 [P, 3]."""
+def _with_index_palette(data: bytes, path) -> bytes:
+  """PNG bytes whose PLTE chunk is replaced by the grey ramp index i -> (i, i, i).
+
+  Decoding those bytes gives every pixel's palette index as its colour, so object ids never go
+  through the file's colours (which may repeat: DAVIS-like palettes often list unused entries
+  all black).
+  """
   offset = len(_PNG_SIGNATURE)
   while offset + 8 <= len(data):
     length = int.from_bytes(data[offset:offset + 4], 'big')
     kind = data[offset + 4:offset + 8]
     if kind == b'PLTE':
-      return np.frombuffer(data[offset + 8:offset + 8 + length], np.uint8).reshape(-1, 3)
+      if length % 3 or not 0 < length <= 3 * 256:
+        raise DataError(f'{path}: PNG palette of {length} bytes (expected 3 per entry, at most '
+                        '256 entries)')
+      ramp = np.repeat(np.arange(length // 3, dtype=np.uint8), 3).tobytes()
+      chunk = b'PLTE' + ramp
+      return (data[:offset] + length.to_bytes(4, 'big') + chunk +
+              zlib.crc32(chunk).to_bytes(4, 'big') + data[offset + 12 + length:])
     if kind in (b'IDAT', b'IEND'):
       break
     offset += length + 12
@@ -59,36 +71,22 @@ def _png_palette(data: bytes, path) -> np.ndarray:
 
 
 def read_index_png(path) -> np.ndarray:
-  """Object ids of a palette (or 8-bit grey) PNG, uint8 [H, W].
+  """Object ids of a palette (or 8-bit grey) PNG, uint8 [H, W]: each pixel's palette index.
 
-  OpenCV expands palettes to colours, so each colour is mapped back to its palette index; a
-  colour listed at two indices is ambiguous and a DataError.
+  OpenCV expands a palette to colours, so the palette is first replaced by one where index i has
+  colour (i, i, i) (`_with_index_palette`); the decoded grey level is then the index itself.
   """
   data = files.read_bytes(path)
   if data[:8] != _PNG_SIGNATURE or len(data) < 26:
     raise DataError(f'{path}: not a PNG file')
   bit_depth, color_type = data[24], data[25]
-  image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-  if image is None:
-    raise DataError(f'{path}: corrupt PNG file')
   if color_type == 0 and bit_depth == 8:
-    return image
+    return files.imdecode(data, cv2.IMREAD_UNCHANGED, path)
   if color_type != 3:
     raise DataError(f'{path}: expected a palette PNG of object ids, got PNG colour type '
                     f'{color_type}')
-  palette = _png_palette(data, path).astype(np.int64)
-  palette_codes = palette[:, 0] << 16 | palette[:, 1] << 8 | palette[:, 2]
-  bgr = image[..., :3].astype(np.int64)
-  codes, inverse = np.unique(bgr[..., 2] << 16 | bgr[..., 1] << 8 | bgr[..., 0],
-                             return_inverse=True)
-  lut = np.empty(len(codes), np.uint8)
-  for k, code in enumerate(codes):
-    indices = np.flatnonzero(palette_codes == code)
-    if len(indices) != 1:
-      raise DataError(f'{path}: colour #{code:06x} is at {len(indices)} palette indices '
-                      f'{indices.tolist()}; cannot tell the object id')
-    lut[k] = indices[0]
-  return lut[inverse].reshape(image.shape[:2])
+  image = files.imdecode(_with_index_palette(data, path), cv2.IMREAD_UNCHANGED, path)
+  return np.ascontiguousarray(image[..., 0]) if image.ndim == 3 else image
 
 
 def frame_annotations(ids: np.ndarray) -> list[dict]:
@@ -214,8 +212,13 @@ def main(argv=None) -> int:
   parser.add_argument('src', help='the extracted DAVIS folder (or the folder holding it)')
   parser.add_argument('dst', help='canonical root to write')
   parser.add_argument('--resolution', default='480p', help='480p or Full-Resolution')
+  parser.add_argument('--max-skipped', type=float, default=fmt.MAX_SKIPPED_SHARE,
+                      help='share of skipped frames above which the run fails (exit code 2)')
   args = parser.parse_args(argv)
-  print(fmt.format_conversion_report(convert(args.src, args.dst, args.resolution)))
+  report = convert(args.src, args.dst, args.resolution)
+  print(fmt.format_conversion_report(report))
+  fmt.check_conversion(report, os.path.join(args.dst, 'conversion_report.json'),
+                       args.max_skipped)
   return 0
 
 

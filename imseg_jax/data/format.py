@@ -439,3 +439,26 @@ def format_conversion_report(report: dict, max_lines: int = 10) -> str:
       lines.append(f'{len(items)} {key.replace("_", " ")} (all in conversion_report.json):')
       lines += [f'  {item}' for item in items[:max_lines]]
   return '\n'.join(lines)
+
+
+MAX_SKIPPED_SHARE = 0.05       # converters: default share of skipped frames that fails a run
+
+
+def check_conversion(report: dict, report_path, max_skipped_share: float = MAX_SKIPPED_SHARE
+                     ) -> None:
+  """DataError unless a converter's run wrote frames and skipped at most `max_skipped_share` of
+  the frames it tried (skips of whole sequences, e.g. a listed sequence without frames, are
+  reported but not counted). Called after the root and its report are written, so nothing is
+  lost: the message points at the report, which lists every skipped frame and its reason."""
+  written = sum(c['frames'] for c in report['counts'].values())
+  skipped = [s for s in report['skipped_frames'] if s.get('frame') is not None]
+  tried = written + len(skipped)
+  first = f'; first: {skipped[0]["reason"]}' if skipped else ''
+  if not written:
+    raise DataError(f'{report_path}: the conversion wrote no frame ({len(skipped)} skipped'
+                    f'{first})')
+  if len(skipped) > max_skipped_share * tried:
+    raise DataError(f'{report_path}: {len(skipped)} of {tried} frames skipped '
+                    f'({len(skipped) / tried:.0%} > {max_skipped_share:.0%}; allow more with '
+                    f'--max-skipped){first}')
+

@@ -577,11 +577,15 @@ def main(argv=None) -> int:
   parser.add_argument('--class-channels', default=','.join(map(str, DEFAULT_CLASS_CHANNELS)),
                       help='class id held by each channel of the class maps (0: background)')
   parser.add_argument('--workers', type=int, default=1, help='processes converting frames')
+  parser.add_argument('--max-skipped', type=float, default=fmt.MAX_SKIPPED_SHARE,
+                      help='share of skipped frames above which the run fails (exit code 2)')
   args = parser.parse_args(argv)
   report = convert(args.src, args.dst, args.kitti_raw, args.test_fraction, args.seed, args.scale,
                    args.image_format, [int(c) for c in args.class_channels.split(',')],
                    args.workers)
   print(fmt.format_conversion_report(report))
+  fmt.check_conversion(report, os.path.join(args.dst, 'conversion_report.json'),
+                       args.max_skipped)
   return 0
 
 
