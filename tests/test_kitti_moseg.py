@@ -20,6 +20,8 @@ PEDESTRIAN = (2, 1, 4, 64, 36, 76, 4)
 VAN = (3, 0, 8, 84, 28, 112, 2)
 TRAM = (4, 0, 30, 0, 40, 16, 7)
 MISC = (5, 0, 0, 100, 6, 124, 8)     # class 8 has no class-map channel -> crowd box region
+NEAR_CAR = (6, 0, 20, 10, 40, 50, 1)  # two static cars, no instance masks, boxes overlapping
+FAR_CAR = (7, 0, 10, 40, 30, 80, 1)
 
 
 def _frame_rgb(drive_number: int, frame: int, hw=(H, W)) -> np.ndarray:
@@ -71,6 +73,7 @@ def make_release(src):
                  [CAR, PEDESTRIAN, VAN, TRAM])
   _write_frame(d1, 3, 1, [VAN], [], [VAN])                   # only a static object: a negative
   _write_frame(d1, 4, 1, [], [], [])                         # no object at all: a negative
+  _write_frame(d1, 5, 1, [NEAR_CAR, FAR_CAR], [], [NEAR_CAR, FAR_CAR])   # same class, overlapping
 
   d70 = _drive_folder(src, '2011_09_26_drive_0070_syn_output_Data')
   raw = os.path.join(src, 'raw', '2011_09_26', '2011_09_26_drive_0070_sync', 'image_02', 'data')
@@ -84,6 +87,9 @@ def make_release(src):
   _write_frame(d2, 1, 2, [CAR[:6]], [_rect(10, 20, 30, 60)], [CAR])        # 6 fields
   _write_frame(d2, 2, 2, [CAR], [_rect(10, 20, 30, 60), _rect(0, 90, 10, 120)], [CAR])
   _write_frame(d2, 3, 2, [CAR], [_rect(10, 20, 30, 60)], [CAR], rgb=False)  # no image
+  for frame in (4, 5):                                       # 4: a 0-byte frame, 5's pair
+    _write_frame(d2, frame, 2, [CAR], [_rect(10, 20, 30, 60)], [CAR])
+  files.write_bytes(os.path.join(d2, 'rgb_img_Output', f'{4:010d}.jpg'), b'')
   return os.path.join(src, 'raw')
 
 
@@ -92,7 +98,8 @@ def converted(tmp_path_factory):
   src = tmp_path_factory.mktemp('release')
   dst = str(tmp_path_factory.mktemp('canonical'))
   raw = make_release(str(src))
-  assert kitti_moseg.main([str(src), dst, '--kitti-raw', raw, '--test-fraction', '0.3']) == 0
+  assert kitti_moseg.main([str(src), dst, '--kitti-raw', raw, '--test-fraction', '0.3',
+                           '--max-skipped', '0.5']) == 0
   with open(os.path.join(dst, 'conversion_report.json')) as f:
     report = json.load(f)
   splits = {s: fmt.read_split(dst, s) for s in ('train', 'val')}
@@ -118,7 +125,7 @@ def test_validates_and_splits_by_drive(converted):
   assert split_list['val'] and split_list['train']
   for split, data in splits.items():
     assert {im['sequence'] for im in data.images} <= set(split_list[split])
-  assert len(images) == 5 + 3 + 1
+  assert len(images) == 6 + 3 + 1
 
 
 def test_boxes_masks_classes_and_moving_flags(converted):
@@ -167,14 +174,38 @@ def test_malformed_frames_are_reported(converted):
   _, report, _, images = converted
   skipped = {s['frame']: s['reason'] for s in report['skipped_frames']
              if s['drive'] == '2011_09_26_drive_0002'}
-  assert set(skipped) == {1, 2, 3}
+  assert set(skipped) == {1, 2, 3, 4, 5}
+  assert skipped[4].endswith('0000000004.jpg: empty image file (0 bytes)')
+  assert skipped[5] == 'its pair frame 4 could not be converted'
   assert '6 fields, expected 7' in skipped[1] and '0000000001.txt:1' in skipped[1]
   assert 'instance mask 1' in skipped[2] and 'matches no text line' in skipped[2]
   assert 'no image of frame 3' in skipped[3]
-  assert not any(('2011_09_26_drive_0002', f) in images for f in (1, 2, 3))
+  assert not any(('2011_09_26_drive_0002', f) in images for f in (1, 2, 3, 4, 5))
   assert len(report['warnings']) == 2                # raw dirs of drives 0001 and 0002
   assert all('missing, drive' in w for w in report['warnings'])
   assert report['class_map_check']['car'][0] > 0.9
+
+
+def test_overlapping_same_class_boxes_are_noted_with_the_rule(converted):
+  _, report, splits, images = converted
+  notes = [n['note'] for n in report['notes'] if n['frame'] == 5
+           and n['drive'] == '2011_09_26_drive_0001']
+  assert len(notes) == 1 and '0000000005.txt:1 and :2: two car boxes' in notes[0]
+  assert 'go to line 1 (lower bottom edge' in notes[0]
+  _, anns = _anns(splits, images, '2011_09_26_drive_0001', 5)
+  near = fmt.decode_segmentation(anns[6]['segmentation'], 20, 62)
+  far = fmt.decode_segmentation(anns[7]['segmentation'], 20, 62)
+  assert near[10:15, 20:25].all() and not far[10:15, 20:25].any()   # the shared pixels
+  assert not (near & far).any()
+
+
+def test_too_many_skipped_frames_fail_after_writing_the_report(tmp_path, capsys):
+  make_release(str(tmp_path / 'src'))
+  assert kitti_moseg.main([str(tmp_path / 'src'), str(tmp_path / 'dst')]) == 2
+  err = capsys.readouterr().err
+  report = tmp_path / 'dst' / 'conversion_report.json'
+  assert f'error: {report}: ' in err and 'frames skipped' in err and 'Traceback' not in err
+  assert json.loads(report.read_text())['skipped_frames']
 
 
 def test_split_drives_is_deterministic_and_near_the_fraction():

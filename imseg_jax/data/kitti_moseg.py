@@ -268,6 +268,28 @@ def object_masks(objects: list[dict], hw: tuple[int, int], instance_masks, class
   return masks, sources, confusion
 
 
+def shared_class_pixel_notes(objects: list[dict], sources: list[str], text) -> list[str]:
+  """One note per pair of same-class objects whose boxes overlap and whose masks both come from
+  the class map (no instance mask): the class map cannot tell whose the shared pixels are, and
+  `object_masks` gives them to the object with the lower bottom edge (the nearer one)."""
+  notes = []
+  candidates = [i for i, source in enumerate(sources) if source != 'instance']
+  for a, i in enumerate(candidates):
+    for j in candidates[a + 1:]:
+      bi, bj = objects[i]['box'], objects[j]['box']
+      if objects[i]['class_id'] != objects[j]['class_id']:
+        continue
+      if min(bi[2], bj[2]) <= max(bi[0], bj[0]) or min(bi[3], bj[3]) <= max(bi[1], bj[1]):
+        continue
+      nearer = i if bi[3] >= bj[3] else j       # `object_masks`' order: bottom edge first
+      notes.append(
+          f'{text}:{objects[i]["line"]} and :{objects[j]["line"]}: two '
+          f'{RELEASE_CLASSES[objects[i]["class_id"]]} boxes without instance masks overlap; '
+          f'their shared class-map pixels go to line {objects[nearer]["line"]} (lower bottom '
+          f'edge, the nearer object)')
+  return notes
+
+
 def _resize_mask(mask: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
   """Area-resamples a bool mask to `hw` and thresholds at one half."""
   if mask.shape == hw:
@@ -354,6 +376,8 @@ def _frame_labels(job: dict, src_hw, out_hw, result: dict) -> None:
                                                        binary, channels)
   except DataError as e:
     raise DataError(f'{job["moving_npz"]}: {e} of {job["text"]}') from None
+  if class_map is not None:
+    result['notes'] += shared_class_pixel_notes(objects, sources, job['text'])
   if binary is not None and binary.any():
     covered = np.zeros(src_hw, bool)
     for obj, mask in zip(objects, masks):
