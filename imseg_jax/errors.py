@@ -8,13 +8,18 @@
   exit code 1.
 
 `command(main)` wraps a command's `main(argv) -> int` so that these end as one `error: ...` line
-on stderr with their exit code instead of a traceback.
+on stderr with their exit code instead of a traceback. `quiet_absl()` keeps the libraries' absl
+warnings that say nothing about the user's input (orbax's "read only" notes when evaluation and
+inference open a workdir) off the command's output.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import sys
+
+from absl import logging as absl_logging
 
 EXIT_RUN_FAILED = 1
 EXIT_BAD_INPUT = 2
@@ -62,3 +67,15 @@ def command(main):
       return exit_code(e)
 
   return wrapped
+
+
+@contextlib.contextmanager
+def quiet_absl():
+  """Shows only absl errors inside the block (e.g. orbax's warnings that a read-only checkpoint
+  manager changed its options), then restores the previous verbosity."""
+  previous = absl_logging.get_verbosity()
+  absl_logging.set_verbosity(absl_logging.ERROR)
+  try:
+    yield
+  finally:
+    absl_logging.set_verbosity(previous)

@@ -450,7 +450,8 @@ def parse_args(argv):
 @errors.command
 def main(argv=None) -> int:
   args = parse_args(sys.argv[1:] if argv is None else argv)
-  cfg, model, variables = checkpoints.load_for_inference(args.workdir, args.checkpoint)
+  with errors.quiet_absl():                    # orbax's "read only" notes
+    cfg, model, variables = checkpoints.load_for_inference(args.workdir, args.checkpoint)
   _, ds = config_lib.validation_task(cfg)
   root = args.data or ds.root
   split = args.split or ds.val_split

@@ -296,10 +296,25 @@ def parse_args(argv):
   return parser.parse_args(argv)
 
 
+def check_output(output: str, prototype_figure: bool) -> None:
+  """UserError unless OUTPUT's extension says what to write: a folder (no extension, or an
+  existing folder), a video (VIDEO_EXTENSIONS), or with --prototypes a .png; anything else would
+  silently become a folder of that name."""
+  ext = os.path.splitext(output)[1].lower()
+  if prototype_figure:
+    if ext != '.png':
+      raise UserError(f'{output}: --prototypes writes one PNG; give --output a .png file')
+  elif ext and ext not in VIDEO_EXTENSIONS and not os.path.isdir(output):
+    raise UserError(f'{output}: unknown output extension {ext!r}; give a folder (no extension) '
+                    f'or a video ({", ".join(VIDEO_EXTENSIONS)})')
+
+
 @errors.command
 def main(argv=None) -> int:
   args = parse_args(sys.argv[1:] if argv is None else argv)
-  cfg, model, variables = checkpoints.load_for_inference(args.workdir, args.checkpoint)
+  check_output(args.output, args.prototypes)
+  with errors.quiet_absl():                    # orbax's "read only" notes
+    cfg, model, variables = checkpoints.load_for_inference(args.workdir, args.checkpoint)
   predictor = Predictor(cfg, model, variables)
   if args.prototypes:
     path = prototypes(predictor, args.input, args.output, instance=args.instance,

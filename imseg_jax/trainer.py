@@ -14,6 +14,12 @@ head, each with its own optimiser state, and the other head's part is not touche
 `train_and_evaluate` is the loop: it resolves the data sets (`data/datasets.py`), resumes from the
 workdir's checkpoints (`checkpoints.py`), logs to `metrics.jsonl` and TensorBoard, validates every
 `train.eval_every` steps and at the end (`evaluate.validation_metrics`) and draws overlays.
+
+The final state is saved before the final evaluation, and `final_metrics.json` is written last,
+after the overlays: a run stopped during its final evaluation keeps every step, and running the
+same command again evaluates and draws without training. The best checkpoint (kept besides the
+latest ones) is the best by the periodic validations (`train.eval_every`); the final state is
+saved without a metric, is always the latest checkpoint, and its metrics are `final_metrics.json`.
 """
 
 from __future__ import annotations
@@ -36,6 +42,7 @@ from imseg_jax import config as config_lib
 from imseg_jax import evaluate
 from imseg_jax import losses
 from imseg_jax.data import datasets
+from imseg_jax.data import files
 from imseg_jax.data import pipeline
 from imseg_jax.errors import TrainingError
 from imseg_jax.train_state import init_state
@@ -214,6 +221,27 @@ class _StopFlag:
       signal.signal(sig, handler)
 
 
+class _InputWatch:
+  """A training iterator that records, per batch, whether its float inputs were all finite, so
+  a run stopped by non-finite losses can say whether the data or the optimisation was at fault.
+  Delegates `get_state`/`set_state` (checkpoints) to the wrapped iterator."""
+
+  def __init__(self, iterator, flags: list):
+    self._iterator, self._flags = iterator, flags
+
+  def __next__(self):
+    batch = next(self._iterator)
+    self._flags.append(all(np.isfinite(v).all() for v in batch.values()
+                           if np.issubdtype(np.asarray(v).dtype, np.floating)))
+    return batch
+
+  def get_state(self):
+    return self._iterator.get_state()
+
+  def set_state(self, state):
+    self._iterator.set_state(state)
+
+
 class MetricLogger:
   """Appends metrics to workdir/metrics.jsonl and writes TensorBoard events (no TensorFlow)."""
 
@@ -245,7 +273,9 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
   checkpoints.write_config(workdir, cfg)
   setup = make_setup(cfg)
   runner = Runner(setup)
-  iterators = make_train_iterators(cfg)
+  finite_inputs = []                           # per batch of this run: were its inputs finite?
+  iterators = {head: _InputWatch(it, finite_inputs)
+               for head, it in make_train_iterators(cfg).items()}
   manager = checkpoints.checkpoint_manager(workdir, cfg)
   if manager.latest_step() is not None:
     state, data_state = checkpoints.restore_checkpoint(manager, setup)
@@ -263,17 +293,25 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
   data_state = lambda: {h: it.get_state() for h, it in iterators.items()}
   best_key = config_lib.best_metric_key(cfg)
 
+  def check_streak(done_step: int, task: str):
+    """TrainingError once `max_nonfinite` consecutive steps up to `done_step` were non-finite."""
+    streak = int(jax.device_get(state.nonfinite_streak))
+    if streak < cfg.train.max_nonfinite:
+      return
+    bad_inputs = finite_inputs[-streak:].count(False)
+    cause = (f'{bad_inputs} of them had non-finite inputs (image or motion): check the data '
+             '(python -m imseg_jax.data.validate ROOT) and data.flow_scale' if bad_inputs else
+             'their inputs were finite: lower train.lr or enable train.grad_clip')
+    raise TrainingError(
+        f'{streak} consecutive steps had a non-finite loss (the last at step {done_step}, task '
+        f'{task!r}); {cause}. The last finite state is in {workdir}/checkpoints.')
+
   def finish_pending():
     nonlocal history, last_time, last_step
     if pending is None:
       return
     done_step, task, metrics = pending
     metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
-    if int(jax.device_get(state.nonfinite_streak)) >= cfg.train.max_nonfinite:
-      raise TrainingError(
-          f'{cfg.train.max_nonfinite} consecutive steps had a non-finite loss (last at step '
-          f'{done_step}, task {task!r}); the last finite state is in {workdir}/checkpoints. '
-          'Lower train.lr, enable train.grad_clip or check the data.')
     history.append({f'{task}/{k}': v for k, v in metrics.items()})
     if done_step % cfg.train.log_every == 0 or done_step == num_steps:
       now = time.time()
@@ -297,6 +335,7 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
     with _StopFlag() as stop:
       while step < num_steps and not stop.requested:
         task, state, metrics = runner.step_at(state, iterators, step)
+        check_streak(step + 1, task)
         finish_pending()
         pending = (step + 1, task, metrics)
         step += 1
@@ -321,18 +360,28 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
     checkpoints.save_checkpoint(manager, state, data_state())
     manager.wait_until_finished()
     return {}
-
-  results = evaluate.validation_metrics(setup.model, variables(state), cfg, progress=progress)
-  if step not in manager.all_steps():
-    checkpoints.save_checkpoint(manager, state, data_state(), {best_key: results.get(best_key, 0.0)})
+  if step not in manager.all_steps():          # before evaluating: a stop now loses no step
+    checkpoints.save_checkpoint(manager, state, data_state())
     manager.wait_until_finished()
+  return _final_evaluation(setup, state, cfg, workdir, logger, step, progress)
+
+
+def _final_evaluation(setup, state, cfg, workdir: str, logger, step: int, progress: bool) -> dict:
+  """Validates the trained state, draws the overlays and writes `final_metrics.json` last, so a
+  workdir without it (a run stopped while evaluating) is evaluated again by the next run; with
+  it, its metrics are returned as they are."""
+  final_path = os.path.join(workdir, 'final_metrics.json')
+  if os.path.isfile(final_path):
+    logger.close()
+    with open(final_path) as f:
+      return json.load(f)
+  results = evaluate.validation_metrics(setup.model, variables(state), cfg, progress=progress)
   logger.write(step, {f'val/{k}': v for k, v in results.items()})
   logger.close()
-  with open(os.path.join(workdir, 'final_metrics.json'), 'w') as f:
-    json.dump(results, f, indent=2, sort_keys=True)
   if cfg.train.num_overlays:
     paths = evaluate.write_overlays(setup.model, variables(state), cfg,
                                    os.path.join(workdir, 'overlays'), progress)
     print(f'wrote {len(paths)} overlays (prediction | GT moving mask | flow) to '
           f'{os.path.join(workdir, "overlays")}')
+  files.write_json(final_path, results)
   return results

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import helpers
+from imseg_jax import errors
 from imseg_jax import evaluate
 from imseg_jax import train
 from imseg_jax.data import files
@@ -261,7 +262,7 @@ def _single_error_line(capsys, rc, expected):
   assert rc == 2, (out, err)
   lines = [line for line in err.splitlines() if line.startswith('error: ')]
   assert len(lines) == 1 and expected in lines[0], err
-  assert 'Traceback' not in out + err
+  assert 'Traceback' not in out + err and 'read only' not in err
 
 
 @pytest.mark.parametrize('name', THROUGH_COMMANDS)
@@ -269,7 +270,7 @@ def test_evaluate_reports_each_corruption(good_root, tmp_path, workdir, capsys, 
   root = _corrupt(good_root, tmp_path, name)
   rc = evaluate.main(['--workdir', workdir, '--data', str(root), '--split', 'val', '--no-progress',
                       '--out', str(tmp_path / 'eval.json')])
-  _single_error_line(capsys, rc, CORRUPTIONS[name][1])
+  _single_error_line(capsys, rc, CORRUPTIONS[name][1])   # and no absl "read only" warnings
   assert not (tmp_path / 'eval.json').exists()
 
 
@@ -282,3 +283,67 @@ def test_train_reports_each_corruption(good_root, tmp_path, repo_root, capsys, n
                    '--config.train.num_steps=2'])
   _single_error_line(capsys, rc, CORRUPTIONS[name][1])
   assert json.loads((tmp_path / 'work' / 'config.json').read_text())  # written before the data
+
+
+def test_precompute_flow_on_a_root_without_frames(good_root, tmp_path, capsys):
+  from imseg_jax.data import precompute_flow  # pylint: disable=import-outside-toplevel
+  root = _corrupt(good_root, tmp_path, 'no frames at all')
+  _single_error_line(capsys, precompute_flow.main([str(root), '--workers', '1']),
+                     'no frames in any split')
+
+
+def test_infer_rejects_an_unknown_output_extension(tmp_path, capsys):
+  from imseg_jax import infer  # pylint: disable=import-outside-toplevel
+  out = tmp_path / 'o.xyz'
+  rc = infer.main(['--workdir', str(tmp_path), '--input', 'x.png', '--output', str(out)])
+  _single_error_line(capsys, rc, f"{out}: unknown output extension '.xyz'; give a folder")
+  assert not out.exists()
+  rc = infer.main(['--workdir', str(tmp_path), '--input', 'x.png', '--output', str(out),
+                   '--prototypes'])
+  _single_error_line(capsys, rc, '--prototypes writes one PNG')
+
+
+# Training: what non-finite inputs and a stop during the final evaluation leave behind.
+
+
+def _train_args(repo_root, root, workdir, *extra):
+  return ['--config', str(repo_root / 'configs/synthetic/tiny.py'), '--workdir', str(workdir),
+          '--no-progress', f'--config.datasets.main.root={root}',
+          '--config.datasets.main.train_split=val', *extra]
+
+
+def test_nonfinite_inputs_are_named_with_the_right_step(good_root, tmp_path, repo_root, capsys):
+  # flow / data.flow_scale with a scale of 0 makes every motion input infinite.
+  rc = train.main(_train_args(repo_root, good_root, tmp_path / 'work', '--config.train.num_steps=4',
+                              '--config.train.max_nonfinite=2', '--config.data.flow_scale=0.0'))
+  out, err = capsys.readouterr()
+  assert rc == 1 and 'Traceback' not in out + err
+  assert ('error: 2 consecutive steps had a non-finite loss (the last at step 2, task '
+          "'motion'); 2 of them had non-finite inputs") in err
+
+
+def test_a_stop_during_the_final_evaluation_loses_no_step(good_root, tmp_path, repo_root,
+                                                          monkeypatch, capsys):
+  from imseg_jax import trainer  # pylint: disable=import-outside-toplevel
+  work = tmp_path / 'work'
+  args = _train_args(repo_root, good_root, work, '--config.train.num_steps=2',
+                     '--config.train.ckpt_every=100', '--config.train.num_overlays=1')
+  real = trainer.evaluate.validation_metrics
+
+  def stopped(*a, **k):
+    raise errors.RunError('stopped during the final evaluation')
+
+  monkeypatch.setattr(trainer.evaluate, 'validation_metrics', stopped)
+  assert train.main(args) == 1
+  assert sorted(p.name for p in (work / 'checkpoints').iterdir()) == ['2']
+  assert not (work / 'final_metrics.json').exists()
+  trained_lines = (work / 'metrics.jsonl').read_text().splitlines()
+  monkeypatch.setattr(trainer.evaluate, 'validation_metrics', real)
+  capsys.readouterr()
+  assert train.main(args) == 0                 # evaluates and draws, without training
+  assert 'resumed' in capsys.readouterr().out
+  lines = (work / 'metrics.jsonl').read_text().splitlines()
+  assert lines[:len(trained_lines)] == trained_lines and len(lines) == len(trained_lines) + 1
+  assert all(key.startswith('val/') for key in json.loads(lines[-1]) if key != 'step')
+  assert json.loads((work / 'final_metrics.json').read_text())
+  assert list((work / 'overlays').iterdir())

@@ -53,7 +53,7 @@ def test_flow_cli_computes_resumes_and_records(tmp_path, capsys):
 def test_flow_cli_reports_missing_pairs(tmp_path, capsys):
   _make_root(tmp_path, frames=(('train', 2),))
   (tmp_path / 'pairs' / 'train' / 'seq' / '000.png').unlink()
-  assert precompute_flow.main([str(tmp_path), '--workers', '1']) == 1
+  assert precompute_flow.main([str(tmp_path), '--workers', '1']) == 2
   captured = capsys.readouterr()
   assert 'computed 1, skipped 0, failed 1' in captured.out
   assert 'pairs/train/seq/000.png' in captured.err

@@ -6,7 +6,8 @@ each frame's `flow_file_name` in its split JSON:
 
 Frames whose flow file already exists with the right size are kept, so an interrupted run resumes
 where it stopped. Frames that fail (an unreadable image, a size mismatch) are listed with their
-file and the command exits 1; bad input (no split JSON, a broken JSON) exits 2.
+file, the flow of the others is still recorded, and the command exits 2, as for any bad input
+(no split JSON, a broken JSON, a root without frames).
 """
 
 from __future__ import annotations
@@ -66,6 +67,8 @@ def precompute_flow(root, method: str = 'dis-medium', workers: int = 1, splits=N
   for split in splits:
     fmt.read_split(root, split)                 # fails early, naming the file, on a bad JSON
   data = {split: fmt.read_split_json(root, split) for split in splits}  # rewritten with all keys
+  if not any(data[split]['images'] for split in splits):
+    raise DataError(f'{root}: no frames in any split ({", ".join(splits)}): nothing to compute')
   jobs = {}                                     # flow file -> job; a frame in two splits once
   for split in splits:
     for i, image in enumerate(data[split]['images']):
@@ -114,7 +117,7 @@ def main(argv=None) -> int:
   print(f'computed {result["computed"]}, skipped {result["skipped"]}, failed {result["failed"]} '
         f'frames in {time.perf_counter() - start:.1f} s; '
         f'{1000 * result["seconds_per_frame"]:.1f} ms per computed frame ({args.method})')
-  return errors.EXIT_RUN_FAILED if result['failed'] else 0
+  return errors.EXIT_BAD_INPUT if result['failed'] else 0
 
 
 if __name__ == '__main__':
