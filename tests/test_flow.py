@@ -12,7 +12,8 @@ SHIFT = (3.0, -2.0)  # (dx, dy): frame pixel (x, y) is at (x + 3, y - 2) in the 
 
 
 def _random_flow(h=9, w=13, seed=0):
-  return np.random.default_rng(seed).uniform(-40, 40, (h, w, 2)).astype(np.float32)
+  """Random flow within `flow.check_flow_values`' limit (twice the larger side)."""
+  return np.random.default_rng(seed).uniform(-2 * w, 2 * w, (h, w, 2)).astype(np.float32)
 
 
 def _texture_pair(h=64, w=80, seed=0):
@@ -70,6 +71,18 @@ def test_kitti_round_trip_and_layout(tmp_path):
   np.testing.assert_allclose(raw[..., 2], np.rint(f[..., 0] * 64 + 2**15))
   np.testing.assert_allclose(raw[..., 1], np.rint(f[..., 1] * 64 + 2**15))
   np.testing.assert_array_equal(raw[..., 0], valid)
+
+
+@pytest.mark.parametrize('value, reason', [
+    (np.nan, '1 pixels with NaN or infinite'), (-np.inf, '1 pixels with NaN or infinite'),
+    (1e9, 'value 1e\\+09 px is beyond 2x the 13x9 image')])
+def test_read_flow_rejects_nonfinite_and_absurd_values(tmp_path, value, reason):
+  f = _random_flow()
+  f[2, 3, 1] = value
+  flow.write_flo(tmp_path / 'f.flo', f)
+  np.testing.assert_array_equal(flow.read_flo(tmp_path / 'f.flo'), f)   # the raw reader
+  with pytest.raises(DataError, match=f'f.flo: flow .*{reason}'):
+    flow.read_flow(tmp_path / 'f.flo')
 
 
 def test_write_flow_dispatches_by_extension(tmp_path):

@@ -122,6 +122,13 @@ def test_annotation_masks():
   assert fmt.annotation_masks([], 6, 8).shape == (0, 6, 8)
   with pytest.raises(DataError, match='annotation 9'):
     fmt.annotation_masks([{'id': 9, 'segmentation': {'size': [1, 1], 'counts': [1]}}], 6, 8)
+  # The mask rules of the validator hold for every reader too.
+  for ann, reason in (({'iscrowd': 0, 'bbox': [0, 0, 2, 2]}, 'annotation 3: empty mask'),
+                      ({'area': 60, 'bbox': [2, 1, 3, 2]}, 'area 60 is inconsistent'),
+                      ({'bbox': [5, 3, 3, 3]}, 'holds only 0 of')):
+    segmentation = fmt.mask_to_rle(np.zeros_like(mask) if 'iscrowd' in ann else mask)
+    with pytest.raises(DataError, match=reason):
+      fmt.annotation_masks([dict(ann, id=3, segmentation=segmentation)], 6, 8)
 
 
 def test_is_moving():

@@ -46,14 +46,14 @@ def test_good_root_passes_with_summary(root, capsys):
   report = validate.validate_root(root)
   assert report.errors == [] and report.warnings == []
   train = report.summary['train']
-  assert train['frames'] == 3 and train['annotations'] == 3
+  assert train['frames'] == 3 and train['annotations'] == 3 and train['ignore_regions'] == 0
   assert train['negative_frames'] == 2 and train['frames_with_flow'] == 3
   assert train['classes'] == {'car': {'objects': 2, 'moving': 1, 'static': 1},
                               'pedestrian': {'objects': 1, 'moving': 0, 'static': 1}}
   assert report.summary['val']['frames'] == 1
   assert validate.main([str(root)]) == 0
   out = capsys.readouterr().out
-  assert 'split train: 3 frames' in out and '0 errors' in out
+  assert 'split train: 3 frames, 3 objects, 0 ignore regions' in out and '0 errors' in out
   assert list(validate.validate_root(root, splits=['val']).summary) == ['val']
 
 
@@ -63,72 +63,28 @@ def _edit_json(root, edit, split='train'):
   fmt.write_split_json(root, split, data)
 
 
-def _set(kind, index, key, value):
-  return lambda data: data[kind][index].__setitem__(key, value)
-
-
 def _drop(kind, index, key):
   return lambda data: data[kind][index].pop(key)
-
-
-def _write_png(path, h, w):
-  return lambda root: files.write_image(root / path, np.zeros((h, w, 3), np.uint8))
 
 
 def _truncate(path):
   return lambda root: (root / path).write_bytes((root / path).read_bytes()[:50])
 
 
-BREAKS = {
-    'missing pair': (lambda root: (root / 'pairs/seq/001.png').unlink(),
-                     'pairs/seq/001.png: missing pair file'),
-    'missing flow': (lambda root: (root / 'flow/seq/002.flo').unlink(),
-                     'flow/seq/002.flo: missing flow file'),
-    'pair size': (_write_png('pairs/seq/000.png', H, W + 2), 'and its pair'),
-    'flow size': (lambda root: flow.write_flo(root / 'flow/seq/000.flo', np.zeros((H, 3, 2))),
-                  'and its flow'),
-    'json size': (lambda root: _edit_json(root, _set('images', 0, 'width', W + 1)),
-                  'differs from the JSON width x height'),
-    'corrupt png': (_truncate('images/seq/001.png'), 'images/seq/001.png: corrupt'),
-    'corrupt flo': (_truncate('flow/seq/001.flo'), 'flow/seq/001.flo: .flo of 32x24 needs'),
-    'rle size': (lambda root: _edit_json(
-        root, lambda d: d['annotations'][0]['segmentation'].__setitem__('size', [H, W + 1])),
-                 'annotation 10: malformed segmentation: RLE size'),
-    'rle counts': (lambda root: _edit_json(
-        root, lambda d: d['annotations'][1]['segmentation'].__setitem__('counts', 'zz')),
-                   'annotation 11: malformed segmentation'),
-    'bbox outside': (lambda root: _edit_json(root, _set('annotations', 0, 'bbox', [25, 4, 10, 8])),
-                     'lies outside the 32x24 image'),
-    'bbox size': (lambda root: _edit_json(root, _set('annotations', 0, 'bbox', [5, 4, 0, 8])),
-                  'non-positive size'),
-    'unknown category': (lambda root: _edit_json(root, _set('annotations', 1, 'category_id', 7)),
-                         'annotation 11 has unknown category 7'),
-    'duplicate image id': (lambda root: _edit_json(root, _set('images', 2, 'id', 1)),
-                           'duplicate image id 1'),
-    'duplicate annotation id': (lambda root: _edit_json(root, _set('annotations', 2, 'id', 10)),
-                                'duplicate annotation id 10'),
-    'moving missing': (lambda root: _edit_json(root, _drop('annotations', 0, 'moving')),
-                       'annotation 10 has no valid moving flag'),
-    'moving invalid': (lambda root: _edit_json(root, _set('annotations', 0, 'moving', 2)),
-                       'annotation 10 has no valid moving flag'),
-    'unknown image': (lambda root: _edit_json(root, _set('annotations', 0, 'image_id', 99)),
-                      'points to unknown image 99'),
-    'image key missing': (lambda root: _edit_json(root, _drop('images', 0, 'pair_file_name')),
-                          "lacks required keys ['pair_file_name']"),
-    'unparsable json': (lambda root: (root / 'annotations/train.json').write_text('{'),
-                        'train.json: not valid JSON'),
-}
-
-
-@pytest.mark.parametrize('name', list(BREAKS))
-def test_each_problem_is_reported(root, capsys, name):
-  damage, expected = BREAKS[name]
-  damage(root)
+def test_a_frame_in_two_splits_is_checked_once(root, capsys):
+  # Every other kind of damage is in the corruption corpus (tests/test_corruption.py).
+  (root / 'pairs/seq/000.png').unlink()
   report = validate.validate_root(root)
-  # Exactly once: frames shared by train and val are checked once.
-  assert sum(expected in e for e in report.errors) == 1, report.errors
-  assert validate.main([str(root)]) == 1
-  assert expected in capsys.readouterr().out
+  assert sum('pairs/seq/000.png: missing pair file (image 1)' in e for e in report.errors) == 1
+  assert validate.main([str(root)]) == 2
+  assert '1 errors, 0 warnings' in capsys.readouterr().out
+
+
+def test_crowd_regions_are_counted_apart_from_objects(root):
+  _edit_json(root, lambda d: d['annotations'][0].__setitem__('iscrowd', 1))
+  train = validate.validate_root(root).summary['train']
+  assert train['ignore_regions'] == 1 and train['negative_frames'] == 3
+  assert train['classes']['car'] == {'objects': 1, 'moving': 0, 'static': 1}
 
 
 def test_no_check_images_only_checks_existence(root):
@@ -137,7 +93,7 @@ def test_no_check_images_only_checks_existence(root):
   (root / 'pairs/seq/001.png').unlink()
   errors = validate.validate_root(root, check_images=False).errors
   assert len(errors) == 1 and 'missing pair file' in errors[0]
-  assert validate.main([str(root), '--no-check-images']) == 1
+  assert validate.main([str(root), '--no-check-images']) == 2
   # With image checks, the frame's other files are still decoded.
   errors = validate.validate_root(root).errors
   assert len(errors) == 2 and 'images/seq/001.png: corrupt' in errors[1]

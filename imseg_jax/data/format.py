@@ -141,6 +141,8 @@ def mask_problems(ann: dict, mask: np.ndarray) -> list[str]:
   area = ann.get('area')
   if area is not None and abs(area - pixels) > max(4.0, AREA_TOLERANCE * pixels):
     problems.append(f'{where}: area {area:g} is inconsistent with its mask of {pixels} pixels')
+  if 'bbox' not in ann:                         # reported by `annotation_problems`
+    return problems
   x, y, bw, bh = ann['bbox']
   x0, y0 = max(int(np.floor(x)), 0), max(int(np.floor(y)), 0)
   inside = int(np.count_nonzero(mask[y0:int(np.ceil(y + bh)), x0:int(np.ceil(x + bw))]))
