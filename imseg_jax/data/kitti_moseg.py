@@ -169,9 +169,7 @@ def _load_npz(path, hw: tuple[int, int], channels: int | None) -> np.ndarray:
 
 
 def _read_binary(path, hw: tuple[int, int]) -> np.ndarray:
-  image = cv2.imdecode(np.frombuffer(files.read_bytes(path), np.uint8), cv2.IMREAD_GRAYSCALE)
-  if image is None:
-    raise DataError(f'{path}: corrupt or unsupported image file')
+  image = files.imdecode(files.read_bytes(path), cv2.IMREAD_GRAYSCALE, path)
   if image.shape != hw:
     raise DataError(f'{path}: size {image.shape[1]}x{image.shape[0]} differs from the frame '
                     f'{hw[1]}x{hw[0]}')
@@ -270,6 +268,28 @@ def object_masks(objects: list[dict], hw: tuple[int, int], instance_masks, class
   return masks, sources, confusion
 
 
+def shared_class_pixel_notes(objects: list[dict], sources: list[str], text) -> list[str]:
+  """One note per pair of same-class objects whose boxes overlap and whose masks both come from
+  the class map (no instance mask): the class map cannot tell whose the shared pixels are, and
+  `object_masks` gives them to the object with the lower bottom edge (the nearer one)."""
+  notes = []
+  candidates = [i for i, source in enumerate(sources) if source != 'instance']
+  for a, i in enumerate(candidates):
+    for j in candidates[a + 1:]:
+      bi, bj = objects[i]['box'], objects[j]['box']
+      if objects[i]['class_id'] != objects[j]['class_id']:
+        continue
+      if min(bi[2], bj[2]) <= max(bi[0], bj[0]) or min(bi[3], bj[3]) <= max(bi[1], bj[1]):
+        continue
+      nearer = i if bi[3] >= bj[3] else j       # `object_masks`' order: bottom edge first
+      notes.append(
+          f'{text}:{objects[i]["line"]} and :{objects[j]["line"]}: two '
+          f'{RELEASE_CLASSES[objects[i]["class_id"]]} boxes without instance masks overlap; '
+          f'their shared class-map pixels go to line {objects[nearer]["line"]} (lower bottom '
+          f'edge, the nearer object)')
+  return notes
+
+
 def _resize_mask(mask: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
   """Area-resamples a bool mask to `hw` and thresholds at one half."""
   if mask.shape == hw:
@@ -356,6 +376,8 @@ def _frame_labels(job: dict, src_hw, out_hw, result: dict) -> None:
                                                        binary, channels)
   except DataError as e:
     raise DataError(f'{job["moving_npz"]}: {e} of {job["text"]}') from None
+  if class_map is not None:
+    result['notes'] += shared_class_pixel_notes(objects, sources, job['text'])
   if binary is not None and binary.any():
     covered = np.zeros(src_hw, bool)
     for obj, mask in zip(objects, masks):
@@ -579,11 +601,15 @@ def main(argv=None) -> int:
   parser.add_argument('--class-channels', default=','.join(map(str, DEFAULT_CLASS_CHANNELS)),
                       help='class id held by each channel of the class maps (0: background)')
   parser.add_argument('--workers', type=int, default=1, help='processes converting frames')
+  parser.add_argument('--max-skipped', type=float, default=fmt.MAX_SKIPPED_SHARE,
+                      help='share of skipped frames above which the run fails (exit code 2)')
   args = parser.parse_args(argv)
   report = convert(args.src, args.dst, args.kitti_raw, args.test_fraction, args.seed, args.scale,
                    args.image_format, [int(c) for c in args.class_channels.split(',')],
                    args.workers)
   print(fmt.format_conversion_report(report))
+  fmt.check_conversion(report, os.path.join(args.dst, 'conversion_report.json'),
+                       args.max_skipped)
   return 0
 
 
