@@ -9,11 +9,19 @@ the median and minimum over `--repeats` runs after compilation, on randomly init
 post-processing (Fast NMS and mask crops of every head) and end to end (the compiled network,
 then the compiled post-processing) are timed the same way. Optical flow is an input, so its
 computation is not included, as in the paper's FPS. `--config.a.b=value` overrides a config key.
+
+  python -m imseg_jax.benchmark --config configs/synthetic/default.py --train --batch 8
+
+`--train` times training instead (`run_train_benchmark`): on one fixed synthetic batch of the
+config's shapes (`--size` overrides data.height x data.width), the train-mode forward of the
+network, its forward + backward (backward = the difference), the loss of the first task alone and
+with its gradient, the optimiser update and the whole jitted train step.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import statistics
 import sys
@@ -21,10 +29,13 @@ import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from imseg_jax import anchors as anchors_lib
 from imseg_jax import config as config_lib
+from imseg_jax import losses
 from imseg_jax import postprocess
+from imseg_jax import trainer
 from imseg_jax.models import yolact
 
 
@@ -110,6 +121,124 @@ def run_benchmark(cfg, height: int, width: int, batch: int, repeats: int) -> dic
   }
 
 
+def synthetic_train_batch(cfg, batch: int, seed: int = 0) -> dict:
+  """A fixed pipeline-like batch of the config's shapes: random normal image (and motion), and
+  frame i with i % 4 moving instances (frame 0 has none, so the false-positive term runs too),
+  each a random box with a filled ellipse as its full-resolution mask."""
+  rng = np.random.default_rng(seed)
+  height, width, slots = cfg.data.height, cfg.data.width, cfg.data.max_instances
+  channels = yolact.motion_channels(cfg.model)
+  out = {'image': rng.standard_normal((batch, height, width, 3), np.float32),
+         'boxes': np.zeros((batch, slots, 4), np.float32),
+         'masks': np.zeros((batch, slots, height, width), np.uint8),
+         'classes': np.zeros((batch, slots), np.int32), 'moving': np.zeros((batch, slots), np.int32),
+         'crowd': np.zeros((batch, slots), bool), 'valid': np.zeros((batch, slots), bool)}
+  if channels:
+    out['motion'] = rng.standard_normal((batch, height, width, channels), np.float32)
+  rows, cols = (np.arange(height)[:, None] + 0.5) / height, (np.arange(width)[None] + 0.5) / width
+  for f in range(batch):
+    for n in range(min(f % 4, slots)):
+      low = rng.uniform(0.0, 0.6, 2)
+      box = np.concatenate([low, low + rng.uniform(0.1, 0.4, 2)]).clip(0, 1).astype(np.float32)
+      centre, half = (box[:2] + box[2:]) / 2, (box[2:] - box[:2]) / 2
+      out['masks'][f, n] = (((cols - centre[0]) / half[0]) ** 2 +
+                            ((rows - centre[1]) / half[1]) ** 2 <= 1)
+      out['boxes'][f, n] = box
+      out['classes'][f, n] = 1 + n % len(cfg.data.categories)
+      out['moving'][f, n] = 1
+      out['valid'][f, n] = True
+  return out
+
+
+def run_train_benchmark(cfg, batch: int, repeats: int) -> dict:
+  """Training times in ms (median and min over `repeats`) of config `cfg` on one fixed batch of
+  `batch` frames at data.height x data.width (`synthetic_train_batch`), first task of the schedule:
+
+  forward: the network in train mode (batch statistics updated when BatchNorm is trainable);
+  forward_backward: the network's VJP of a fixed cotangent w.r.t. the trained parameters (no loss);
+  backward: their difference; loss: `losses.head_loss` on fixed network outputs; loss_grad: its
+  value and gradient w.r.t. those outputs; optimizer: the update of the trained parts from fixed
+  gradients (as in `trainer.train_step`); step: the jitted `trainer.train_step` itself.
+  """
+  setup = trainer.make_setup(cfg)
+  task = trainer.task_schedule(cfg)[0]
+  trained = ('trunk', trainer.HEAD_PARTS[task])
+  state = trainer.init_state(setup, jax.random.key(cfg.seed), load_pretrained=False)
+  data = jax.device_put(synthetic_train_batch(cfg, batch))
+  mutable = [] if cfg.model.frozen_bn else ['batch_stats']
+  rng = jax.random.key(1)
+
+  def network(trained_params):
+    params = trainer.merge_params({**state.params, **trained_params})
+    outputs, _ = setup.model.apply({'params': params, 'batch_stats': state.batch_stats},
+                                   data['image'], data.get('motion'), train=True, mutable=mutable)
+    return {'prototypes': outputs['prototypes'], **outputs[task]}
+
+  trained_params = {k: state.params[k] for k in trained}
+  outputs = jax.jit(network)(trained_params)
+  cotangent = jax.tree.map(lambda x: jnp.cos(jnp.arange(x.size, dtype=x.dtype)).reshape(x.shape),
+                           outputs)
+
+  def forward_backward(trained_params):
+    return jax.vjp(network, trained_params)[1](cotangent)
+
+  def loss(outputs):
+    head_out = {k: v for k, v in outputs.items() if k != 'prototypes'}
+    return losses.head_loss(head_out, outputs['prototypes'], losses.task_targets(data, task),
+                            setup.anchors, cfg.loss, rng)
+
+  grads = jax.jit(forward_backward)(trained_params)[0]
+
+  def optimizer(grads):
+    lr = setup.schedule(state.step)
+    new = {}
+    for part in trained:
+      updates, _ = setup.txs[part].update(grads[part], state.opt_state[part], state.params[part])
+      new[part] = jax.tree.map(lambda p, u: p - lr * u, state.params[part], updates)
+    return new
+
+  step = jax.jit(functools.partial(trainer.train_step, setup, task=task))
+  times = {
+      'forward': time_calls(jax.jit(network), (trained_params,), repeats),
+      'forward_backward': time_calls(jax.jit(forward_backward), (trained_params,), repeats),
+      'loss': time_calls(jax.jit(loss), (outputs,), repeats),
+      'loss_grad': time_calls(jax.jit(jax.value_and_grad(loss, has_aux=True)), (outputs,),
+                              repeats),
+      'optimizer': time_calls(jax.jit(optimizer), (grads,), repeats),
+      'step': time_calls(step, (state, data, rng), repeats),
+  }
+  ms = {k: v['median_ms'] for k, v in times.items()}
+  ms['backward'] = ms['forward_backward'] - ms['forward']
+  device = jax.devices()[0]
+  return {
+      'task': task,
+      'input': {'batch': batch, 'height': cfg.data.height, 'width': cfg.data.width,
+                'motion_channels': yolact.motion_channels(cfg.model)},
+      'device': f'{device.platform}:{device.device_kind}',
+      'times': times,
+      'median_ms': ms,
+      'backward_over_forward': ms['backward'] / ms['forward'],
+      'loss_optimizer_share': (ms['loss_grad'] + ms['optimizer']) / ms['step'],
+      'images_per_s': batch * 1e3 / ms['step'],
+  }
+
+
+def format_train_report(spec: str, r: dict) -> str:
+  """The human-readable table of `run_train_benchmark`'s result."""
+  i, ms = r['input'], r['median_ms']
+  lines = [f'config            {spec} (task {r["task"]})',
+           f'input             {i["batch"]} x {i["height"]} x {i["width"]} (motion channels '
+           f'{i["motion_channels"]}) on {r["device"]}']
+  for key in ('forward', 'forward_backward', 'backward', 'loss', 'loss_grad', 'optimizer',
+              'step'):
+    extra = f', min {r["times"][key]["min_ms"]:.1f} ms' if key in r['times'] else ''
+    lines.append(f'{key:<17} median {ms[key]:.1f} ms{extra}')
+  lines += [f'backward/forward  {r["backward_over_forward"]:.2f}',
+            f'loss+optimizer    {100 * r["loss_optimizer_share"]:.1f}% of the step',
+            f'throughput        {r["images_per_s"]:.1f} images/s (batch / step median)']
+  return '\n'.join(lines)
+
+
 def _flatten_shapes(tree, prefix='') -> list[str]:
   if isinstance(tree, dict):
     return [s for k in sorted(tree) for s in _flatten_shapes(tree[k], f'{prefix}{k}.')]
@@ -151,6 +280,8 @@ def main(argv=None) -> int:
   parser.add_argument('--batch', type=int, default=1)
   parser.add_argument('--repeats', type=int, default=10)
   parser.add_argument('--json', action='store_true', help='print one JSON object')
+  parser.add_argument('--train', action='store_true',
+                      help='time the train step and its parts (`run_train_benchmark`) instead')
   args, overrides = parser.parse_known_args(argv)
   if args.batch < 1 or args.repeats < 1:
     parser.error('--batch and --repeats must be >= 1')
@@ -164,6 +295,14 @@ def main(argv=None) -> int:
   except (FileNotFoundError, KeyError, ValueError) as e:
     print(f'error: {e.args[0] if e.args else e}', file=sys.stderr)
     return 2
+  if args.train:
+    if args.size:
+      with cfg.unlocked():
+        cfg.data.height, cfg.data.width = args.size
+    result = run_train_benchmark(cfg, args.batch, args.repeats)
+    print(json.dumps({'config': args.config, **result}) if args.json
+          else format_train_report(args.config, result))
+    return 0
   height, width = args.size or (cfg.data.height, cfg.data.width)
   result = run_benchmark(cfg, height, width, args.batch, args.repeats)
   if args.json:
