@@ -71,15 +71,42 @@ def task_targets(batch, head: str) -> dict:
               masks=jnp.asarray(batch['masks']), valid=valid, crowd=crowd)
 
 
-def hard_negatives(scores: jax.Array, candidates: jax.Array, num_keep) -> jax.Array:
-  """The `num_keep` candidates of highest score (ties: lower index first) of one image.
+# Static bound of the OHEM selection's top-k (per frame): a batch whose frames all keep at most this
+# many negatives ranks them with `jax.lax.top_k` of this size; otherwise with a full top-k (a sort).
+_OHEM_TOP_K = 512
 
-  scores [A] float, candidates [A] bool, num_keep int scalar (may be traced) -> bool [A].
+
+def hard_negatives(scores: jax.Array, candidates: jax.Array, num_keep,
+                   max_keep: int | None = None) -> jax.Array:
+  """The `num_keep` candidates of highest score of one image.
+
+  scores [A] float (not NaN), candidates [A] bool, num_keep int scalar (may be traced) -> bool [A].
+  Ties go to the lower index (+0 and -0 are equal), as in a stable descending sort. max_keep, a
+  static bound num_keep never exceeds (default A), sets the size of the `jax.lax.top_k` that ranks
+  the candidates: top_k orders equal values by index, so its first num_keep entries are exactly
+  the stable sort's first num_keep, at a fraction of a sort's cost when max_keep << A.
   """
-  ranked = jnp.where(candidates, jax.lax.stop_gradient(scores), -jnp.inf)
-  order = jnp.argsort(-ranked, stable=True)                            # [A]
-  rank = jnp.zeros_like(order).at[order].set(jnp.arange(order.shape[0]))
-  return candidates & (rank < num_keep)
+  ranked = jax.lax.stop_gradient(scores)
+  ranked = jnp.where(candidates, jnp.where(ranked == 0, 0.0, ranked), -jnp.inf)
+  k = ranked.shape[0] if max_keep is None else min(max_keep, ranked.shape[0])
+  _, top = jax.lax.top_k(ranked, k)                                   # [k]
+  kept = jnp.zeros(ranked.shape, bool).at[top].set(jnp.arange(k) < num_keep)
+  return candidates & kept
+
+
+def _batch_hard_negatives(scores, candidates, num_keep, max_keep: int | None = None):
+  """`hard_negatives` of every frame: scores, candidates [B, A], num_keep [B] or a scalar.
+
+  Without a static `max_keep` the top-k is `_OHEM_TOP_K` when every frame keeps at most that many
+  (one `lax.cond` for the whole batch, so only one branch runs) and the whole row otherwise.
+  """
+  num_keep = jnp.broadcast_to(num_keep, scores.shape[:1])
+  select = lambda k: jax.vmap(functools.partial(hard_negatives, max_keep=k))(
+      scores, candidates, num_keep)
+  if max_keep is not None or scores.shape[1] <= _OHEM_TOP_K:
+    return select(max_keep)
+  return jax.lax.cond(jnp.max(num_keep) <= _OHEM_TOP_K, lambda: select(_OHEM_TOP_K),
+                      lambda: select(None))
 
 
 def _log_probs(class_logits):
@@ -97,8 +124,8 @@ def confidence_loss(class_logits, labels, state, loss_cfg):
   log_probs = _log_probs(class_logits)
   positive = state == 1
   num_pos = positive.sum(axis=1)                                       # [B]
-  kept = jax.vmap(hard_negatives)(-log_probs[..., 0], state == 0,
-                                  loss_cfg.neg_pos_ratio * num_pos)    # [B, A]
+  kept = _batch_hard_negatives(-log_probs[..., 0], state == 0,
+                               loss_cfg.neg_pos_ratio * num_pos)       # [B, A]
   target = jnp.where(positive, labels, 0).astype(jnp.int32)
   ce = -jnp.take_along_axis(log_probs, target[..., None], axis=-1)[..., 0]  # [B, A]
   total = loss_cfg.conf_weight * jnp.where(positive | kept, ce, 0.0).sum()
@@ -113,8 +140,8 @@ def negative_frame_loss(class_logits, state, loss_cfg):
   """
   bg_nll = -_log_probs(class_logits)[..., 0]                           # [B, A]
   negative_frame = ~(state == 1).any(axis=1)                           # [B]
-  kept = jax.vmap(hard_negatives, in_axes=(0, 0, None))(
-      bg_nll, state == 0, loss_cfg.fp_num_negatives) & negative_frame[:, None]
+  kept = _batch_hard_negatives(bg_nll, state == 0, loss_cfg.fp_num_negatives,
+                               max_keep=loss_cfg.fp_num_negatives) & negative_frame[:, None]
   per_frame = jnp.where(kept, bg_nll, 0.0).sum(axis=1) / jnp.maximum(kept.sum(axis=1), 1)
   return loss_cfg.conf_weight * per_frame.sum(), negative_frame.sum()
 

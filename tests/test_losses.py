@@ -44,7 +44,7 @@ MASK = jax.jit(functools.partial(losses.mask_loss, loss_cfg=_loss_cfg(max_masks=
 SEGM = jax.jit(functools.partial(losses.segm_loss, loss_cfg=CFG))
 MATCH = jax.jit(functools.partial(losses.match_batch, ANCHORS, loss_cfg=CFG))
 TARGETS = jax.jit(losses.task_targets, static_argnums=1)
-HARD_NEGATIVES = jax.jit(losses.hard_negatives)
+HARD_NEGATIVES = jax.jit(losses.hard_negatives, static_argnums=3)
 DOWNSAMPLE = jax.jit(lambda masks, out_hw: mask_lib.image_masks(masks > 0, out_hw),
                      static_argnums=1)
 
@@ -206,6 +206,46 @@ def test_hard_negatives_skips_non_candidates():
                                 [False, True, False, True, False])
   assert not HARD_NEGATIVES(scores, candidates, 0).any()
   assert int(HARD_NEGATIVES(scores, candidates, 10).sum()) == 4
+
+
+def _sorted_hard_negatives(scores, candidates, num_keep):
+  """The sort-based reference: rank of each candidate in a stable descending sort of the scores."""
+  ranked = np.where(candidates, scores, -np.inf)
+  order = np.argsort(-ranked, kind='stable')
+  rank = np.empty_like(order)
+  rank[order] = np.arange(order.size)
+  return candidates & (rank < num_keep)
+
+
+@pytest.mark.parametrize('max_keep', [None, 7, 40])
+def test_hard_negatives_top_k_equals_stable_sort(max_keep):
+  rng = np.random.default_rng(3)
+  for trial in range(20):
+    size = int(rng.integers(5, 60))
+    # Scores on a coarse grid (many ties), with +0 and -0 among them.
+    scores = (rng.integers(-2, 4, size) * 0.5).astype(np.float32)
+    scores[rng.random(size) < 0.2] = -0.0
+    candidates = rng.random(size) < 0.7
+    for num_keep in range(0, size + 2):
+      if max_keep is not None and num_keep > max_keep:
+        continue
+      got = HARD_NEGATIVES(scores, candidates, num_keep, max_keep)
+      np.testing.assert_array_equal(got, _sorted_hard_negatives(scores + 0.0, candidates,
+                                                                num_keep), err_msg=f'{trial}')
+
+
+@pytest.mark.parametrize('top_k', [4, 64])
+def test_batch_hard_negatives_either_branch_equals_stable_sort(top_k, monkeypatch):
+  # With a small _OHEM_TOP_K, frames keeping more than it take the full-sort branch.
+  monkeypatch.setattr(losses, '_OHEM_TOP_K', top_k)
+  rng = np.random.default_rng(4)
+  scores = rng.integers(0, 6, (3, 50)).astype(np.float32)
+  candidates = rng.random((3, 50)) < 0.8
+  for num_keep in ([0, 2, 3], [1, 4, 9], [30, 0, 50]):
+    got = jax.jit(losses._batch_hard_negatives)(scores, candidates, np.array(num_keep))
+    for f in range(3):
+      np.testing.assert_array_equal(got[f], _sorted_hard_negatives(scores[f], candidates[f],
+                                                                   num_keep[f]))
 
 
 def test_ohem_picks_the_hardest_negatives():
