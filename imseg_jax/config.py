@@ -67,6 +67,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.model.segm_aux = True                  # semantic-segmentation auxiliary conv on P3 (training only)
   c.model.frozen_bn = True                 # BatchNorm uses running statistics, never updates them
   c.model.freeze_stages = 0                # backbone stages (from the stem) excluded from training
+  c.model.layer_impl = 'auto'              # 'slices' (shifted slices, 1x1 as matmul: XLA:CPU) | 'xla' (lax convs) | 'auto' (slices on CPU)
   c.model.pretrained = ''                  # torchvision ImageNet weights (.pth/.npz) for every backbone; '' = random
   c.model.anchors = ml_collections.ConfigDict()
   c.model.anchors.scales = (24, 48, 96, 192, 384)   # px at the reference size, P3..P7

@@ -103,6 +103,32 @@ def test_max_pool_matches_flax():
   np.testing.assert_array_equal(out, ref)
 
 
+def _under(impl, fn):
+  """fn traced with layer formulation `impl`."""
+  def wrapped(*args):
+    with layers.layer_impl(impl):
+      return fn(*args)
+  return wrapped
+
+
+@pytest.mark.parametrize('op, kernel_shape', [
+    (lambda x, k: layers.depthwise_conv(x, k, 1), (3, 3, 1, 4)),
+    (lambda x, k: layers.depthwise_conv(x, k, 2), (5, 5, 1, 4)),
+    (lambda x, k: layers.conv(x, k, 2), (1, 1, 4, 6)),
+    (lambda x, k: layers.conv(x, k, 1), (3, 3, 4, 6)),
+    (lambda x, k: layers.max_pool(x * k.sum(), 3, 2), (1, 1, 1, 1)),
+])
+def test_layer_impls_agree_in_values_and_gradients(op, kernel_shape):
+  x = _normal((2, 9, 7, 4))
+  kernel = _normal(kernel_shape, seed=1)
+  _assert_same(_under('slices', op), _under('xla', op), x, kernel)
+  with layers.layer_impl('auto'):
+    assert layers._use_slices() == (jax.default_backend() == 'cpu')
+  with pytest.raises(ValueError, match='layer_impl'):
+    with layers.layer_impl('cudnn'):
+      pass
+
+
 def _batchnorm_train_step(frozen, x):
   """Init, set running statistics (mean 1, var 4), apply once in training mode."""
   bn = layers.BatchNorm(frozen=frozen)

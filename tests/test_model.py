@@ -3,6 +3,7 @@
 Shapes and counts use jax.eval_shape (no compile); one tiny model is compiled and run for real.
 """
 
+import functools
 import json
 import pathlib
 
@@ -218,6 +219,33 @@ def test_bad_inputs_and_configs_are_rejected():
       jax.eval_shape(lambda m=motion: model.init(jax.random.key(0), image, m))
 
 
+def test_layer_impls_share_parameters_and_agree():
+  """'slices' and 'xla' models: one parameter tree, the same outputs and gradients."""
+  cfg = _tiny_model_cfg(backbone='shufflenet_v2')   # depthwise, 1x1, dense and max pooling
+  models = {impl: yolact.build_model(_tiny_model_cfg(backbone='shufflenet_v2', layer_impl=impl), 5)
+            for impl in ('slices', 'xla')}
+  variables = yolact.init_variables(models['xla'], jax.random.key(0), 32, 32, 2)
+  assert jax.tree.structure(yolact.init_variables(models['slices'], jax.random.key(0), 32, 32, 2)
+                            ) == jax.tree.structure(variables)
+  rng = np.random.default_rng(0)
+  image = jnp.asarray(rng.normal(size=(2, 32, 32, 3)), jnp.float32)
+  motion = jnp.asarray(rng.normal(size=(2, 32, 32, 2)), jnp.float32)
+
+  def loss(model, params):
+    out = model.apply({**variables, 'params': params}, image, motion)
+    return sum(jnp.sum(jnp.sin(x)) for x in jax.tree.leaves(out)), out
+
+  results = {impl: jax.jit(jax.value_and_grad(functools.partial(loss, m), has_aux=True))(
+      variables['params']) for impl, m in models.items()}
+  (_, out_a), grad_a = results['slices']
+  (_, out_b), grad_b = results['xla']
+  for a, b in zip(jax.tree.leaves((out_a, grad_a)), jax.tree.leaves((out_b, grad_b))):
+    np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-4)
+  assert cfg.layer_impl == 'auto'
+  with pytest.raises(ValueError, match='layer_impl'):
+    yolact.build_model(_tiny_model_cfg(layer_impl='cudnn'), 5)
+
+
 @pytest.fixture(scope='module')
 def tiny_multitask():
   """A real init and a compiled inference forward of the tiny multi-task model, with shared
@@ -276,6 +304,27 @@ def test_benchmark_cli_prints_json(tiny_multitask, capsys):
   for key in ('network', 'postprocess', 'end_to_end'):
     assert result[key]['median_ms'] > 0 and result[key]['min_ms'] <= result[key]['median_ms']
   assert result['fps'] > 0
+
+
+def test_train_benchmark_cli_prints_json(capsys):
+  assert benchmark.main(['--config', TINY, '--train', '--size', '32x32', '--batch', '4',
+                         '--repeats', '1', '--json']) == 0
+  result = json.loads(capsys.readouterr().out)
+  ms = result['median_ms']
+  assert result['task'] == 'motion' and result['input']['height'] == 32
+  for key in ('forward', 'forward_backward', 'loss', 'loss_grad', 'optimizer', 'step'):
+    assert ms[key] > 0 and result['times'][key]['min_ms'] <= ms[key]
+  assert ms['backward'] == pytest.approx(ms['forward_backward'] - ms['forward'])
+  assert result['backward_over_forward'] == pytest.approx(ms['backward'] / ms['forward'])
+  assert 0 < result['loss_optimizer_share']
+
+
+def test_synthetic_train_batch_has_positive_and_negative_frames():
+  cfg = config_lib.load_config(TINY)
+  batch = benchmark.synthetic_train_batch(cfg, 5)
+  assert batch['masks'].shape == (5, cfg.data.max_instances, 64, 64)
+  np.testing.assert_array_equal(batch['valid'].sum(axis=1), [0, 1, 2, 3, 0])
+  assert (batch['masks'].sum(axis=(2, 3)) > 0).sum() == 6 and batch['moving'].sum() == 6
 
 
 def test_benchmark_cli_config_errors(tmp_path, capsys):

@@ -8,6 +8,13 @@ stay on `conv_general_dilated`, which runs near the machine's peak. The depthwis
 have custom gradients (`jax.custom_vjp`, so reverse mode only) for the kernel: autodiff's
 formulations of those are 3-10x slower on XLA:CPU than the forward pass warrants.
 
+Those formulations pay off on XLA:CPU only; on GPU/TPU the library convolutions are faster. The
+formulation is chosen at trace time by `layer_impl` (`model.layer_impl`, which `Yolact` sets
+around its whole forward): 'slices' (the above), 'xla' (depthwise as a grouped
+`conv_general_dilated`, 1x1 as a plain convolution, max pooling as `reduce_window`) or 'auto'
+(the default: 'slices' on the CPU backend, 'xla' elsewhere). Both compute the same function from
+the same parameters, so checkpoints and pretrained weights serve either.
+
 Padding is always explicit and symmetric like PyTorch (k // 2 on each side by default, never flax
 'SAME', which pads stride-2 layers bottom/right), so an odd kernel with stride 2 maps n pixels to
 ceil(n / 2) and PyTorch weights give PyTorch's outputs. Parameters have flax `nn.Conv` shapes
@@ -17,6 +24,8 @@ batch_stats `mean`, `var`), so one init and one weight-import path serve every b
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import functools
 from typing import Callable, Iterator
 
@@ -28,6 +37,32 @@ import jax.numpy as jnp
 KERNEL_INIT = nn.initializers.variance_scaling(2.0, 'fan_out', 'normal')
 # Size of the row blocks of g in the depthwise kernel gradient (fastest of 64 KiB..4 MiB measured).
 _GRAD_BLOCK_BYTES = 1 << 16
+LAYER_IMPLS = ('auto', 'slices', 'xla')
+_LAYER_IMPL = contextvars.ContextVar('layer_impl', default='auto')
+
+
+def check_layer_impl(name: str) -> str:
+  """`name` if it is one of LAYER_IMPLS, else a ValueError naming the valid ones."""
+  if name not in LAYER_IMPLS:
+    raise ValueError(f'imseg_jax/models/layers.py: unknown model.layer_impl {name!r}; '
+                     f'valid: {", ".join(LAYER_IMPLS)}')
+  return name
+
+
+@contextlib.contextmanager
+def layer_impl(name: str):
+  """Layers traced inside this context use formulation `name` (one of LAYER_IMPLS)."""
+  token = _LAYER_IMPL.set(check_layer_impl(name))
+  try:
+    yield
+  finally:
+    _LAYER_IMPL.reset(token)
+
+
+def _use_slices() -> bool:
+  """Whether the current `layer_impl` means the shifted-slice / matmul formulations."""
+  name = _LAYER_IMPL.get()
+  return jax.default_backend() == 'cpu' if name == 'auto' else name == 'slices'
 
 
 def make_divisible(value: float, divisor: int = 8) -> int:
@@ -124,17 +159,32 @@ def _depthwise_bwd(strides, padding, residuals, g):
 _depthwise.defvjp(_depthwise_fwd, _depthwise_bwd)
 
 
+def _lax_conv(x: jax.Array, kernel: jax.Array, strides: int, padding: int,
+              groups: int = 1) -> jax.Array:
+  return jax.lax.conv_general_dilated(
+      x, kernel, (strides, strides), ((padding, padding), (padding, padding)),
+      dimension_numbers=('NHWC', 'HWIO', 'NHWC'), feature_group_count=groups)
+
+
 def depthwise_conv(x: jax.Array, kernel: jax.Array, strides: int = 1,
                    padding: int | None = None) -> jax.Array:
-  """[B, H, W, C] depthwise-convolved with kernel [k, k, 1, C]: k*k shifted multiply-adds."""
+  """[B, H, W, C] depthwise-convolved with kernel [k, k, 1, C]: k*k shifted multiply-adds, or a
+  grouped convolution under layer_impl 'xla'."""
   padding = kernel.shape[0] // 2 if padding is None else padding
+  if not _use_slices():
+    return _lax_conv(x, kernel, strides, padding, groups=x.shape[-1])
   return _depthwise(x, kernel, strides, padding)
 
 
 def max_pool(x: jax.Array, kernel_size: int = 3, strides: int = 2,
              padding: int | None = None) -> jax.Array:
-  """PyTorch MaxPool2d (padding with -inf, k // 2 by default) as a max over shifted slices."""
+  """PyTorch MaxPool2d (padding with -inf, k // 2 by default) as a max over shifted slices, or
+  `reduce_window` under layer_impl 'xla'."""
   padding = kernel_size // 2 if padding is None else padding
+  if not _use_slices():
+    return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, kernel_size, kernel_size, 1),
+                                 (1, strides, strides, 1),
+                                 ((0, 0), (padding, padding), (padding, padding), (0, 0)))
   out = None
   for _, _, window in _shifted_windows(x, kernel_size, strides, padding, -jnp.inf):
     out = window if out is None else jnp.maximum(out, window)
@@ -165,15 +215,14 @@ _matmul.defvjp(_matmul_fwd, _matmul_bwd)
 
 def conv(x: jax.Array, kernel: jax.Array, strides: int = 1,
          padding: int | None = None) -> jax.Array:
-  """Dense convolution of [B, H, W, Cin] with kernel [k, k, Cin, Cout]; 1x1 runs as a matmul."""
+  """Dense convolution of [B, H, W, Cin] with kernel [k, k, Cin, Cout]; 1x1 runs as a matmul
+  (a plain convolution under layer_impl 'xla')."""
   kernel_size = kernel.shape[0]
   padding = kernel_size // 2 if padding is None else padding
-  if kernel_size == 1:
+  if kernel_size == 1 and _use_slices():
     x = _pad_hw(x, padding)[:, ::strides, ::strides]
     return _matmul(x, kernel[0, 0])
-  return jax.lax.conv_general_dilated(
-      x, kernel, (strides, strides), ((padding, padding), (padding, padding)),
-      dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
+  return _lax_conv(x, kernel, strides, padding)
 
 
 class Conv(nn.Module):

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 
 from imseg_jax import anchors
 from imseg_jax.models import backbones
+from imseg_jax.models import layers
 from imseg_jax.models import two_stream
 from imseg_jax.models.fpn import FPN
 from imseg_jax.models.heads import SEGM_AUX_NAME
@@ -67,6 +68,7 @@ class Yolact(nn.Module):
   head_channels: int
   num_anchors: int
   segm_aux: bool
+  layer_impl: str = 'auto'   # `layers.layer_impl` of every layer (same parameters either way)
 
   def setup(self):
     make_backbone = functools.partial(backbones.get_backbone, self.backbone_name,
@@ -121,12 +123,13 @@ class Yolact(nn.Module):
   def __call__(self, image: jax.Array, motion: jax.Array | None = None,
                train: bool = False) -> dict:
     self._check_inputs(image, motion)
-    pyramid = self._pyramid(image, motion, train)                   # P3..P7
-    out = {'prototypes': self.protonet(pyramid['P3'])}              # [B, Hp, Wp, K]
-    if 'motion' in self.heads:
-      out['motion'] = self.motion_head(pyramid, train)
-    if 'semantic' in self.heads:
-      out['semantic'] = self.semantic_head(pyramid, train)
+    with layers.layer_impl(self.layer_impl):
+      pyramid = self._pyramid(image, motion, train)                 # P3..P7
+      out = {'prototypes': self.protonet(pyramid['P3'])}            # [B, Hp, Wp, K]
+      if 'motion' in self.heads:
+        out['motion'] = self.motion_head(pyramid, train)
+      if 'semantic' in self.heads:
+        out['semantic'] = self.semantic_head(pyramid, train)
     return out
 
 
@@ -155,7 +158,9 @@ def build_model(model_cfg, num_semantic_classes: int) -> Yolact:
       protonet_channels=int(model_cfg.protonet_channels),
       head_channels=int(model_cfg.head_channels),
       num_anchors=len(model_cfg.anchors.aspect_ratios),
-      segm_aux=bool(model_cfg.segm_aux))
+      segm_aux=bool(model_cfg.segm_aux),
+      # Configs written before the key existed (a workdir's config.json) mean the default.
+      layer_impl=layers.check_layer_impl(model_cfg.get('layer_impl', 'auto')))
 
 
 def backbone_keys(model_cfg) -> tuple[str, ...]:
