@@ -77,6 +77,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.model.frozen_bn = True                 # BatchNorm keeps its pretrained statistics and affine
   c.model.freeze_stages = 0                # backbone stages (from the stem) excluded from training
   c.model.drop_path_rate = 0.0             # EfficientNet stochastic depth (torchvision: 0.2)
+  c.model.layer_impl = 'auto'              # 'slices' (XLA:CPU: shifted slices, 1x1 matmuls) | 'xla' | 'auto'
   c.model.pretrained = ''                  # torchvision ImageNet weights (.pth/.npz) for every backbone; '' = random
   c.model.anchors = ml_collections.ConfigDict()
   c.model.anchors.scales = (24, 48, 96, 192, 384)   # px at the reference size, P3..P7

@@ -57,6 +57,19 @@ from imseg_jax.train_state import variables
 # ----------------------------------------------------------------------------- train step
 
 
+def update_parts(setup: Setup, state: TrainState, grads: dict,
+                 parts) -> tuple[dict, dict, jax.Array]:
+  """The optimiser step of the parameter parts `parts` from their `grads`, at the learning rate of
+  the state's step: (new params, new optimiser states, lr); the other parts are passed through."""
+  lr = setup.schedule(state.step)
+  new_params, new_opt_state = dict(state.params), dict(state.opt_state)
+  for part in parts:
+    updates, new_opt_state[part] = setup.txs[part].update(grads[part], state.opt_state[part],
+                                                          state.params[part])
+    new_params[part] = jax.tree_util.tree_map(lambda p, u: p - lr * u, state.params[part], updates)
+  return new_params, new_opt_state, lr
+
+
 def train_step(setup: Setup, state: TrainState, batch: dict, rng: jax.Array, task: str,
                axis_name: str | None = None) -> tuple[TrainState, dict]:
   """One SGD step of `task` on `batch`: updates the trunk and `task`'s head, nothing else.
@@ -98,13 +111,7 @@ def train_step(setup: Setup, state: TrainState, batch: dict, rng: jax.Array, tas
                       cfg.train.grad_clip / (grad_norm + 1e-12), 1.0)
     grads = jax.tree_util.tree_map(lambda g: g * scale, grads)
 
-  lr = setup.schedule(state.step)
-  new_params = dict(state.params)
-  new_opt_state = dict(state.opt_state)
-  for part in trained:
-    updates, new_opt_state[part] = setup.txs[part].update(grads[part], state.opt_state[part],
-                                                          state.params[part])
-    new_params[part] = jax.tree_util.tree_map(lambda p, u: p - lr * u, state.params[part], updates)
+  new_params, new_opt_state, lr = update_parts(setup, state, grads, trained)
 
   finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
   keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, old)
