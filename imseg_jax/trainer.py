@@ -365,12 +365,14 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
           results = evaluate.validation_metrics(setup.model, variables(state), cfg,
                                                 progress=False)
           logger.write(step, {f'val/{k}': v for k, v in results.items()})
-          checkpoints.save_checkpoint(manager, state, data_state(), {best_key: results.get(best_key, 0.0)})
+          checkpoints.save_checkpoint(manager, state, data_state(),
+                                      {best_key: results.get(best_key, 0.0)})
         elif step % cfg.train.ckpt_every == 0:
           checkpoints.save_checkpoint(manager, state, data_state())
       finish_pending()
   except TrainingError:
-    checkpoints.save_checkpoint(manager, state, data_state())   # non-finite steps never changed the state
+    # Non-finite steps never changed the state: it is the last finite one.
+    checkpoints.save_checkpoint(manager, state, data_state())
     raise
   finally:
     bar.close()
