@@ -130,7 +130,8 @@ def synthetic_train_batch(cfg, batch: int, seed: int = 0) -> dict:
   out = {'image': rng.standard_normal((batch, height, width, 3), np.float32),
          'boxes': np.zeros((batch, slots, 4), np.float32),
          'masks': np.zeros((batch, slots, height, width), np.uint8),
-         'classes': np.zeros((batch, slots), np.int32), 'moving': np.zeros((batch, slots), np.int32),
+         'classes': np.zeros((batch, slots), np.int32),
+         'moving': np.zeros((batch, slots), np.int32),
          'crowd': np.zeros((batch, slots), bool), 'valid': np.zeros((batch, slots), bool)}
   if channels:
     out['motion'] = rng.standard_normal((batch, height, width, channels), np.float32)

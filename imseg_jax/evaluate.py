@@ -216,7 +216,8 @@ class _Accumulator:
       return
     motion = dets['motion']
     rles = predict_lib.encode_masks(motion['masks'])
-    self.results['motion'] += predict_lib.coco_results(motion, image_id, [MOVING_CATEGORY['id']], rles)
+    self.results['motion'] += predict_lib.coco_results(motion, image_id,
+                                                       [MOVING_CATEGORY['id']], rles)
     fired = motion['scores'] >= self.moving_score
     gt_union, counted = moving_ground_truth(anns, gt_masks)
     pred_union = motion['masks'][fired].any(0) if fired.any() else np.zeros((h, w), bool)

@@ -8,9 +8,9 @@ Trains one short run per ablation of the paper (`RUNS`): RGB-only vs RGB+RGB(t-1
 EfficientNet-B0, ResNet50) at small widths, false-positive suppression on and off, and the
 single-task (motion only, semantic only) vs multi-task models, each in `DIR/<run>` with
 `trainer.train_and_evaluate` from the base config `configs/synthetic/default.py` (`--tiny`:
-`configs/synthetic/tiny.py`, for smoke tests; both from `imseg_jax.presets`). Then it writes `DIR/results.md` (one table per
-ablation: mask/box AP, AP50, AP75 and moving IoU of the motion head, semantic AP, parameters,
-latency) and two plots drawn with OpenCV, `DIR/ap_vs_latency.png` and `DIR/training_curves.png`
+`configs/synthetic/tiny.py`, for smoke tests; both from `imseg_jax.presets`). Then it writes
+`DIR/results.md` (one table per ablation: mask/box AP, AP50, AP75 and moving IoU of the motion
+head, semantic AP, parameters, latency) and two plots drawn with OpenCV, `DIR/ap_vs_latency.png` and `DIR/training_curves.png`
 (each run's training losses from its `metrics.jsonl`).
 
 Every run trains the same number of steps, with the base config's learning-rate schedule scaled

@@ -147,8 +147,8 @@ def test_expand_and_crop_keep_boxes_on_masks_and_a_centre():
 def test_crop_and_mirror_keep_flow_on_the_pair():
   s = make_sample()
   for seed in range(20):
-    out = augment_lib.augment(s, np.random.default_rng(seed), aug_cfg(crop_prob=1.0, mirror_prob=0.5),
-                      (H, W))
+    out = augment_lib.augment(s, np.random.default_rng(seed),
+                              aug_cfg(crop_prob=1.0, mirror_prob=0.5), (H, W))
     assert warp_error(out) < 3
 
 
@@ -164,8 +164,8 @@ def test_crop_drops_instances_whose_centre_leaves():
 
 def test_negative_frame_crops_to_zero_instances():
   s = make_sample(rects=())
-  outputs = [augment_lib.augment(s, np.random.default_rng(seed), aug_cfg(crop_prob=1.0, expand_prob=0.5),
-                         (H, W)) for seed in range(10)]
+  cfg = aug_cfg(crop_prob=1.0, expand_prob=0.5)
+  outputs = [augment_lib.augment(s, np.random.default_rng(seed), cfg, (H, W)) for seed in range(10)]
   for out in outputs:
     assert out['boxes'].shape == (0, 4) and out['masks'].shape == (0, H, W)
     assert out['image'].shape == (H, W, 3)
@@ -190,7 +190,8 @@ def test_small_and_empty_instances_are_dropped():
   # 4 px: a box must be wider and taller than 4 px (the 4 px wide one goes too).
   out = augment_lib.augment(s, np.random.default_rng(0), aug_cfg(min_box_px=4.0), (H, W))
   np.testing.assert_array_equal(out['classes'], [1, 4])
-  kept = augment_lib.augment(s, np.random.default_rng(0), aug_cfg(enabled=False, min_box_px=4.0), (H, W))
+  kept = augment_lib.augment(s, np.random.default_rng(0), aug_cfg(enabled=False, min_box_px=4.0),
+                             (H, W))
   np.testing.assert_array_equal(kept['classes'], [1, 2, 3, 4, 5])
 
 
@@ -221,8 +222,9 @@ def test_crop_rate_on_a_small_box():
   rates = {}
   for rule in augment_lib.CROP_IOU_RULES:
     cfg = aug_cfg(crop_prob=1.0, crop_iou_rule=rule)
-    cropped = [not np.array_equal(augment_lib.augment(s, np.random.default_rng(seed), cfg, (H, W))['image'],
-                                  s['image']) for seed in range(120)]
+    cropped = [not np.array_equal(
+        augment_lib.augment(s, np.random.default_rng(seed), cfg, (H, W))['image'], s['image'])
+               for seed in range(120)]
     rates[rule] = np.mean(cropped)
   assert 0.72 < rates['yolact'] < 0.94 and 0.38 < rates['ssd'] < 0.62, rates
   with pytest.raises(ValueError, match='data.augment.crop_iou_rule'):
@@ -231,7 +233,8 @@ def test_crop_rate_on_a_small_box():
 
 def test_disabled_is_resize_only_and_seeded_is_deterministic():
   s = make_sample()
-  off = augment_lib.augment(s, np.random.default_rng(0), aug_cfg(enabled=False, mirror_prob=1.0), (24, 32))
+  off = augment_lib.augment(s, np.random.default_rng(0), aug_cfg(enabled=False, mirror_prob=1.0),
+                            (24, 32))
   assert_samples_equal(off, augment_lib.resize_sample(s, (24, 32)))
   cfg = aug_cfg(photometric_prob=0.5, expand_prob=0.5, crop_prob=0.5, mirror_prob=0.5)
   a = augment_lib.augment(s, np.random.default_rng(5), cfg, (24, 32))

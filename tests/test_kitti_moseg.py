@@ -78,7 +78,8 @@ def make_release(src):
   d70 = _drive_folder(src, '2011_09_26_drive_0070_syn_output_Data')
   raw = os.path.join(src, 'raw', '2011_09_26', '2011_09_26_drive_0070_sync', 'image_02', 'data')
   for frame in range(4, 8):
-    files.write_image(os.path.join(raw, f'{frame:010d}.png'), _frame_rgb(70, frame, (H // 2, W // 2)))
+    files.write_image(os.path.join(raw, f'{frame:010d}.png'),
+                      _frame_rgb(70, frame, (H // 2, W // 2)))
   for frame in range(5, 8):
     _write_frame(d70, frame, 70, [CAR], [_rect(10, 20, 30, 60)], [CAR])
 

@@ -1,4 +1,5 @@
-"""Tests of `python -m imseg_jax.data.precompute_flow`: computing, resuming, recording, bad roots."""
+"""Tests of `python -m imseg_jax.data.precompute_flow`: computing, resuming, recording, bad
+roots."""
 
 import numpy as np
 
@@ -45,7 +46,8 @@ def test_flow_cli_computes_resumes_and_records(tmp_path, capsys):
   assert 'computed 1, skipped 2, failed 0' in capsys.readouterr().out
   assert flow_lib.read_flo(damaged).shape == (32, 40, 2)
 
-  assert precompute_flow.main([str(tmp_path), '--workers', '1', '--splits', 'val', '--format', 'png']) == 0
+  assert precompute_flow.main([str(tmp_path), '--workers', '1', '--splits', 'val',
+                               '--format', 'png']) == 0
   assert 'computed 1, skipped 0' in capsys.readouterr().out
   assert fmt.read_split(tmp_path, 'val').images[0]['flow_file_name'] == 'val/seq/000.png'
 

@@ -1,7 +1,7 @@
 """Optical flow: Middlebury .flo and KITTI 16-bit PNG I/O, OpenCV flow, warping, colour coding.
 
-Convention (docs/datasets.md): `flow[y, x] = (dx, dy)` means pixel (x, y) of the annotated frame is found
-at (x + dx, y + dy) in the paired frame, so `warp(pair, flow)` reproduces the annotated frame.
+Convention (docs/datasets.md): `flow[y, x] = (dx, dy)` means pixel (x, y) of the annotated frame is
+found at (x + dx, y + dy) in the paired frame, so `warp(pair, flow)` reproduces the annotated frame.
 
 `python -m imseg_jax.data.precompute_flow` computes flow files for a whole canonical root.
 """

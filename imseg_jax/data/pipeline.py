@@ -140,8 +140,8 @@ class TfdsFrameSource:
     if need_flow and flow_source == 'file' and 'flow' not in builder.info.features:
       raise DataError(
           f'{builder.data_dir}: built without flow (some frames had no flow file); compute flow '
-          f'with `python -m imseg_jax.data.precompute_flow ROOT`, rebuild, or set data.flow_source to a '
-          f'method such as dis-medium')
+          f'with `python -m imseg_jax.data.precompute_flow ROOT`, rebuild, or set '
+          f'data.flow_source to a method such as dis-medium')
     self._need_flow, self._flow_source = need_flow, flow_source
     self._label_of = {name: i + 1 for i, name in enumerate(categories)}
 
