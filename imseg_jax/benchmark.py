@@ -2,6 +2,7 @@
 
   python -m imseg_jax.benchmark --config configs/kitti/rgbof_mobilenet_v2.py
   python -m imseg_jax.benchmark --config configs/synthetic/tiny.py:multitask --size 64x96 --json
+  python -m imseg_jax.benchmark --exported model.onnx model.stablehlo [--repeats 20]
 
 Parameters exclude the auxiliary segmentation convs (training only, as in the paper's counts).
 FLOPs come from XLA's cost analysis of the jitted inference forward (network only). Latency is
@@ -9,6 +10,11 @@ the median and minimum over `--repeats` runs after compilation, on randomly init
 post-processing (Fast NMS and mask crops of every head) and end to end (the compiled network,
 then the compiled post-processing) are timed the same way. Optical flow is an input, so its
 computation is not included, as in the paper's FPS. `--config.a.b=value` overrides a config key.
+
+`--exported` times files of `python -m imseg_jax.export` under every runtime of their format
+(XLA for .stablehlo; onnxruntime and OpenVINO for .onnx) beside the project's own jitted predict
+function (`predict.make_predict_fn`, random weights) of the config inside the first file, at its
+input size and batch, on the same random inputs, in interleaved rounds (`time_rounds`).
 """
 
 from __future__ import annotations
@@ -22,10 +28,13 @@ import time
 
 import jax
 import jax.numpy as jnp
+import ml_collections
+import numpy as np
 
 from imseg_jax import anchors as anchors_lib
 from imseg_jax import config as config_lib
 from imseg_jax import errors
+from imseg_jax import exported as exported_lib
 from imseg_jax import predict
 from imseg_jax.models import yolact
 
@@ -51,6 +60,61 @@ def time_calls(fn, args, repeats: int) -> dict:
     jax.block_until_ready(fn(*args))
     times.append((time.perf_counter() - start) * 1e3)
   return {'median_ms': statistics.median(times), 'min_ms': min(times), 'repeats': repeats}
+
+
+def time_rounds(calls: dict, repeats: int) -> dict:
+  """`time_calls` of several functions in interleaved rounds (one call of each per round, after
+  one warm-up call each), so a shared machine's changing load weighs on all of them alike."""
+  for fn in calls.values():
+    jax.block_until_ready(fn())
+  times = {name: [] for name in calls}
+  for _ in range(repeats):
+    for name, fn in calls.items():
+      start = time.perf_counter()
+      jax.block_until_ready(fn())
+      times[name].append((time.perf_counter() - start) * 1e3)
+  return {name: {'median_ms': statistics.median(t), 'min_ms': min(t), 'repeats': repeats}
+          for name, t in times.items()}
+
+
+def run_exported_benchmark(paths: list[str], repeats: int) -> dict:
+  """Latency of exported files under each runtime of their format and of the project's XLA predict
+  function (random weights) for the config and input shapes of the first file."""
+  models = {}
+  for path in paths:
+    for runtime in exported_lib.RUNTIMES[exported_lib.file_format(path)]:
+      models[f'{runtime} ({path})'] = exported_lib.load(path, runtime)
+  meta = next(iter(models.values())).metadata
+  shapes = [spec['shape'] for spec in meta['inputs']]
+  for name, model in models.items():
+    if [spec['shape'] for spec in model.inputs] != shapes:
+      raise ValueError(f'{name}: inputs {[s["shape"] for s in model.inputs]} differ from the '
+                       f'first file\'s {shapes}; benchmark files of one size and batch')
+  rng = np.random.default_rng(0)
+  arrays = [rng.normal(size=shape).astype(np.float32) for shape in shapes]
+  cfg = ml_collections.ConfigDict(meta['config'])
+  model = yolact.build_model(cfg.model, len(cfg.data.categories))
+  variables = yolact.init_variables(model, jax.random.key(cfg.seed), cfg.data.height,
+                                    cfg.data.width, yolact.motion_channels(cfg.model))
+  predict_fn = predict.make_predict_fn(model, cfg)
+  motion = arrays[1] if len(arrays) > 1 else None
+  calls = {'xla (imseg_jax.predict)': lambda: predict_fn(variables, arrays[0], motion)}
+  calls.update({name: functools.partial(m, *arrays) for name, m in models.items()})
+  device = jax.devices()[0]
+  return {'input': shapes, 'device': f'{device.platform}:{device.device_kind}',
+          'latency': time_rounds(calls, repeats)}
+
+
+def format_exported_report(r: dict) -> str:
+  """The table of `run_exported_benchmark`'s result, with each runtime's time relative to XLA."""
+  base = r['latency']['xla (imseg_jax.predict)']['median_ms']
+  width = max(map(len, r['latency']))
+  lines = [f'inputs {r["input"]} on {r["device"]}',
+           f'{"runtime":{width}}  median ms  min ms  vs XLA']
+  for name, t in r['latency'].items():
+    lines.append(f'{name:{width}}  {t["median_ms"]:9.1f}  {t["min_ms"]:6.1f}  '
+                 f'{t["median_ms"] / base:5.2f}x')
+  return '\n'.join(lines)
 
 
 def param_counts(params) -> dict:
@@ -145,7 +209,10 @@ def format_report(spec: str, r: dict) -> str:
 @errors.command
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  parser.add_argument('--config', required=True, help='path/to/config.py[:arg]')
+  source = parser.add_mutually_exclusive_group(required=True)
+  source.add_argument('--config', help='path/to/config.py[:arg]')
+  source.add_argument('--exported', nargs='+', metavar='PATH',
+                      help='files of imseg_jax.export: time them under each runtime beside XLA')
   parser.add_argument('--size', type=parse_size, default=None,
                       help='input HxW (default: the config\'s data.height x data.width)')
   parser.add_argument('--batch', type=int, default=1)
@@ -158,6 +225,12 @@ def main(argv=None) -> int:
     overrides = config_lib.split_overrides(rest)
   except ValueError as e:
     parser.error(str(e))
+  if args.exported:
+    if overrides or args.size or args.batch != 1:
+      parser.error('--exported takes the size, batch and config inside the files')
+    result = run_exported_benchmark(args.exported, args.repeats)
+    print(json.dumps(result) if args.json else format_exported_report(result))
+    return 0
   cfg = config_lib.load_config(args.config)
   config_lib.apply_overrides(cfg, overrides)
   height, width = args.size or (cfg.data.height, cfg.data.width)

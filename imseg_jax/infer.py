@@ -2,6 +2,7 @@
 
   python -m imseg_jax.infer --workdir DIR --input INPUT --output OUTPUT [--flow dis-medium]
       [--flow-dir DIR] [--score 0.3] [--show-flow] [--checkpoint STEP] [--prototypes --instance I]
+  python -m imseg_jax.infer --model PATH.onnx|PATH.stablehlo [--runtime openvino] --input ...
 
 INPUT is an image pair `frame.png,previous.png` (or the two paths as two arguments), a directory
 of frames (sorted by name; each frame is paired with the previous one, the first with the next)
@@ -10,8 +11,9 @@ or a video file. OUTPUT is a directory of overlay PNGs, or a video if it ends in
 (or OUTPUT.json beside a video) in COCO results format with RLE masks. With `--prototypes` the
 output is one PNG: the paper's prototype figure for detection `--instance` of the motion head.
 
-The model runs through `predict.Predictor` (the same predict function as evaluation); this module
-reads the inputs, computes flow, draws and writes the outputs.
+The model runs through `predict.Predictor` (the same predict function as evaluation), or with
+`--model` through `export.ExportedPredictor` (a file of `python -m imseg_jax.export`, no workdir);
+this module reads the inputs, computes flow, draws and writes the outputs.
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ import tqdm
 
 from imseg_jax import checkpoints
 from imseg_jax import errors
+from imseg_jax import export
+from imseg_jax import exported
 from imseg_jax import head_fusion
 from imseg_jax import viz
 from imseg_jax.data import files
@@ -274,8 +278,12 @@ def prototypes(predictor: Predictor, inputs: list[str], output: str, *, instance
 
 def parse_args(argv):
   parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-  parser.add_argument('--workdir', required=True,
-                      help='training workdir (config.json, checkpoints)')
+  source = parser.add_mutually_exclusive_group(required=True)
+  source.add_argument('--workdir', help='training workdir (config.json, checkpoints)')
+  source.add_argument('--model', help='exported model file (.onnx or .stablehlo; imseg_jax.export)')
+  parser.add_argument('--runtime', default=None, choices=exported.RUNTIME_NAMES,
+                      help='with --model: the runtime (default: xla for .stablehlo, onnxruntime '
+                      'for .onnx)')
   parser.add_argument('--input', required=True, nargs='+',
                       help='video, directory of frames, image, or frame,previous image pair')
   parser.add_argument('--output', required=True,
@@ -299,8 +307,14 @@ def parse_args(argv):
 @errors.command
 def main(argv=None) -> int:
   args = parse_args(sys.argv[1:] if argv is None else argv)
-  cfg, model, variables = checkpoints.load_for_inference(args.workdir, args.checkpoint)
-  predictor = Predictor(cfg, model, variables)
+  if args.model:
+    if args.checkpoint is not None:
+      raise UserError('--checkpoint needs --workdir (an exported model has its weights inside)')
+    predictor = export.ExportedPredictor(args.model, args.runtime)
+  elif args.runtime:
+    raise UserError('--runtime needs --model')
+  else:
+    predictor = Predictor(*checkpoints.load_for_inference(args.workdir, args.checkpoint))
   if args.prototypes:
     path = prototypes(predictor, args.input, args.output, instance=args.instance,
                       flow=args.flow, flow_dir=args.flow_dir, score=args.score)

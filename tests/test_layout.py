@@ -13,12 +13,12 @@ PACKAGE = ROOT / 'imseg_jax'
 
 # Layers, lowest first (docs/architecture.md): a module may import its own layer and those below.
 LAYERS = (
-    ('imseg_jax.errors', 'imseg_jax.config'),
+    ('imseg_jax.errors', 'imseg_jax.config', 'imseg_jax.exported'),
     ('imseg_jax.data', 'imseg_jax.models', 'imseg_jax.boxes', 'imseg_jax.anchors',
      'imseg_jax.masks', 'imseg_jax.losses', 'imseg_jax.postprocess', 'imseg_jax.head_fusion',
      'imseg_jax.viz', 'imseg_jax.charts'),
     ('imseg_jax.presets', 'imseg_jax.train_state', 'imseg_jax.checkpoints', 'imseg_jax.predict'),
-    ('imseg_jax.evaluate', 'imseg_jax.infer', 'imseg_jax.benchmark'),
+    ('imseg_jax.evaluate', 'imseg_jax.infer', 'imseg_jax.benchmark', 'imseg_jax.export'),
     ('imseg_jax.trainer',),
     ('imseg_jax.train', 'imseg_jax.reproduce'),
 )

@@ -1,0 +1,364 @@
+"""python -m imseg_jax.export: a trained model as one file that runs without the training code.
+
+  python -m imseg_jax.export --workdir W [--checkpoint STEP] --format stablehlo|onnx \
+      --size HxW [--batch N] --out PATH [--config.eval.max_detections=50]
+  python -m imseg_jax.export --config configs/kitti/rgbof_mobilenet_v2.py --format onnx \
+      --size 550x550 --out rgbof_mobilenet_v2.onnx          # random weights (benchmarks)
+
+The file holds the network and the post-processing of `predict.make_predict_fn` (boxes, scores,
+classes, coefficients and masks of every head at `eval.max_detections` detections) for a fixed
+input size and batch, its input/output signature and the config it came from
+(`imseg_jax/exported.py` documents the contents and runs it):
+- `stablehlo`: `jax.export` of the jitted function, lowered for the CPU and CUDA (`--platforms`);
+  it runs with only jax installed (`exported.load(path)`), on any lowered platform.
+- `onnx`: the same function converted by jax2onnx (onnxruntime and OpenVINO run it on the CPU).
+  The network is traced with XLA's own convolutions (`onnx_layers`): a depthwise convolution
+  becomes one grouped `Conv` instead of the k*k shifted slices of `models/layers.py`.
+
+After writing, the command runs the file and the Flax model on the same random inputs and prints
+their largest difference relative to the largest activation and whether the detections match
+(`--no-verify` skips it). `infer --model PATH` and `benchmark --exported PATH` use the file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import os
+import sys
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from imseg_jax import checkpoints
+from imseg_jax import config as config_lib
+from imseg_jax import errors
+from imseg_jax import exported
+from imseg_jax import head_fusion
+from imseg_jax import predict
+from imseg_jax.benchmark import parse_size
+from imseg_jax.data import inputs as inputs_lib
+from imseg_jax.errors import UserError
+from imseg_jax.models import fpn
+from imseg_jax.models import layers
+from imseg_jax.models import protonet
+from imseg_jax.models import yolact
+
+DEFAULT_PLATFORMS = ('cpu', 'cuda')
+ONNX_OPSET = 23  # jax2onnx's default; onnxruntime 1.32 and OpenVINO 2026 read it
+
+
+# ----------------------------------------------------------------------------- the function
+
+
+def at_size(cfg, height: int, width: int) -> ml_collections.ConfigDict:
+  """A copy of `cfg` whose network input (`data.height`, `data.width`) is height x width."""
+  cfg = ml_collections.ConfigDict(cfg.to_dict())
+  cfg.data.height, cfg.data.width = int(height), int(width)
+  return cfg
+
+
+def model_function(cfg, model, variables):
+  """`fn(image[, motion]) -> {'prototypes': ..., 'motion/boxes': ..., ...}`: the predict function
+  of `predict.make_predict_fn` with the weights inside, its outputs flattened to '/'-joined names
+  (the motion argument only for two-stream models)."""
+  predict_fn = predict.make_predict_fn(model, cfg)
+
+  def fn(image, *motion):
+    out = predict_fn(variables, image, motion[0] if motion else None)
+    return {'/'.join(k.key for k in path): value
+            for path, value in jax.tree_util.tree_leaves_with_path(out)}
+  return fn
+
+
+def input_specs(cfg, batch: int) -> list[jax.ShapeDtypeStruct]:
+  """The exported inputs: image [B, H, W, 3] and, for two-stream models, motion [B, H, W, c]."""
+  hw = (batch, int(cfg.data.height), int(cfg.data.width))
+  specs = [jax.ShapeDtypeStruct(hw + (3,), jnp.float32)]
+  channels = yolact.motion_channels(cfg.model)
+  if channels:
+    specs.append(jax.ShapeDtypeStruct(hw + (channels,), jnp.float32))
+  return specs
+
+
+def metadata(cfg, fmt: str, specs, fn, source: dict, **extra) -> dict:
+  """The file's metadata: config, signature (outputs in jax's flattening order, the order of both
+  formats' outputs), preprocessing and where the weights came from."""
+  outputs = jax.eval_shape(fn, *specs)
+  names = ['image', 'motion'][:len(specs)]
+  return {
+      'format_version': exported.FORMAT_VERSION,
+      'format': fmt,
+      'config': cfg.to_dict(),
+      'inputs': [{'name': n, 'shape': list(s.shape), 'dtype': str(s.dtype)}
+                 for n, s in zip(names, specs)],
+      'outputs': [{'name': k, 'shape': list(outputs[k].shape), 'dtype': str(outputs[k].dtype)}
+                  for k in sorted(outputs)],
+      'preprocessing': {'motion_mode': cfg.model.motion_mode,
+                        'mean_rgb': inputs_lib.MEAN_RGB.tolist(),
+                        'std_rgb': inputs_lib.STD_RGB.tolist(),
+                        'flow_scale': float(cfg.data.flow_scale)},
+      'source': source,
+      'jax_version': jax.__version__,
+      **extra,
+  }
+
+
+# ----------------------------------------------------------------------------- formats
+
+
+def export_stablehlo(cfg, model, variables, batch: int, path: str, source: dict,
+                     platforms=DEFAULT_PLATFORMS) -> dict:
+  """Writes `path` (.stablehlo): `jax.export` of the model function lowered for `platforms`."""
+  fn = model_function(cfg, model, variables)
+  specs = input_specs(cfg, batch)
+  try:
+    exp = jax.export.export(jax.jit(fn), platforms=tuple(platforms))(*specs)
+  except ValueError as e:
+    raise UserError(f'jax.export cannot lower the model for {",".join(platforms)}: {e}') from e
+  meta = metadata(cfg, 'stablehlo', specs, fn, source, platforms=list(exp.platforms))
+  exported.write_stablehlo(path, meta, exp.serialize())
+  return meta
+
+
+@contextlib.contextmanager
+def onnx_layers():
+  """Traces the model with XLA's plain operators instead of the XLA:CPU formulations, for ONNX.
+
+  Within the block, `layers.depthwise_conv` is one `lax.conv_general_dilated` with
+  `feature_group_count=C` (ONNX: a grouped `Conv`, not k*k Slice/Mul/Add), `layers.conv` of a
+  1x1 kernel is a convolution too (ONNX `Conv`, so runtimes keep one layout instead of moving
+  between `Conv` and `MatMul`), and the FPN/protonet upsampling (`fpn.resize_to`) says
+  `antialias=False`, which jax2onnx needs and which changes no value of an upsampling. Parameters,
+  padding and outputs are those of the model (equal up to float rounding). To be replaced by the
+  config's layer switch (`model.layer_impl='xla'`) once models/layers.py has it.
+  """
+  def depthwise_conv(x, kernel, strides=1, padding=None):
+    padding = kernel.shape[0] // 2 if padding is None else padding
+    return jax.lax.conv_general_dilated(
+        x, kernel, (strides, strides), ((padding, padding), (padding, padding)),
+        dimension_numbers=('NHWC', 'HWIO', 'NHWC'), feature_group_count=x.shape[-1])
+
+  def conv(x, kernel, strides=1, padding=None):
+    padding = kernel.shape[0] // 2 if padding is None else padding
+    return jax.lax.conv_general_dilated(
+        x, kernel, (strides, strides), ((padding, padding), (padding, padding)),
+        dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
+
+  def resize_to(x, height, width):
+    if height < x.shape[1] or width < x.shape[2]:
+      raise ValueError(f'onnx_layers: resize_to upsamples only, got {x.shape[1:3]} -> '
+                       f'{(height, width)}')
+    return jax.image.resize(x, (x.shape[0], height, width, x.shape[-1]), 'bilinear',
+                            antialias=False)
+
+  patches = [(layers, 'depthwise_conv', depthwise_conv), (layers, 'conv', conv),
+             (fpn, 'resize_to', resize_to), (protonet, 'resize_to', resize_to)]
+  saved = [(module, name, getattr(module, name)) for module, name, _ in patches]
+  try:
+    for module, name, value in patches:
+      setattr(module, name, value)
+    yield
+  finally:
+    for module, name, value in saved:
+      setattr(module, name, value)
+
+
+def export_onnx(cfg, model, variables, batch: int, path: str, source: dict,
+                opset: int = ONNX_OPSET) -> dict:
+  """Writes `path` (.onnx): the model function converted by jax2onnx under `onnx_layers`, the
+  metadata in `metadata_props`."""
+  try:
+    import jax2onnx  # pylint: disable=import-outside-toplevel
+  except ImportError as e:
+    raise UserError('--format onnx needs jax2onnx: pip install "imseg-jax[export]"') from e
+  # jax2onnx imports every plugin and warns about those of libraries this jax does not match.
+  for name in ('jax2onnx', 'onnx_ir'):
+    logging.getLogger(name).setLevel(logging.ERROR)
+  specs = input_specs(cfg, batch)
+  with onnx_layers():
+    fn = model_function(cfg, model, variables)
+    meta = metadata(cfg, 'onnx', specs, fn, source, opset=opset)
+    proto = jax2onnx.to_onnx(fn, specs, model_name='imseg_jax', opset=opset,
+                             input_names=[i['name'] for i in meta['inputs']],
+                             output_names=[o['name'] for o in meta['outputs']])
+  entry = proto.metadata_props.add()
+  entry.key, entry.value = exported.METADATA_KEY, json.dumps(meta, sort_keys=True)
+  with open(path, 'wb') as f:
+    f.write(proto.SerializeToString())
+  return meta
+
+
+EXPORTERS = {'stablehlo': export_stablehlo, 'onnx': export_onnx}
+
+
+# ----------------------------------------------------------------------------- parity
+
+
+def compare(reference: dict, candidate: dict, heads) -> dict:
+  """How far exported outputs are from the Flax model's (both nested dicts of one batch).
+
+  `relative_diff`: the largest |candidate - reference| over every float output divided by the
+  largest |reference| of that output (the worst output's); per head, `detections_equal` (the same
+  valid detections with the same classes), `box_diff` (largest corner difference, normalised) and
+  `mask_iou` (the smallest mask IoU of two corresponding valid detections with a non-empty mask, 1.0
+  without any).
+  """
+  worst = 0.0
+  flat_ref = {k: v for k, v in _flat(reference)}
+  for name, cand in _flat(candidate):
+    ref = np.asarray(flat_ref[name])
+    if np.issubdtype(ref.dtype, np.floating):
+      scale = max(float(np.abs(ref).max(initial=0.0)), np.finfo(np.float32).tiny)
+      worst = max(worst, float(np.abs(np.asarray(cand, np.float32) - ref).max(initial=0.0))
+                  / scale)
+  result = {'relative_diff': worst}
+  for head in heads:
+    ref, cand = reference[head], candidate[head]
+    valid = np.asarray(ref['valid'], bool)
+    equal = bool(np.array_equal(valid, np.asarray(cand['valid'], bool)) and np.array_equal(
+        np.asarray(ref['classes'])[valid], np.asarray(cand['classes'])[valid]))
+    box_diff = float(np.abs(np.asarray(ref['boxes']) - np.asarray(cand['boxes'])).max())
+    pairs = zip(np.asarray(ref['masks'], bool)[valid], np.asarray(cand['masks'], bool)[valid])
+    ious = [float(head_fusion.mask_iou(r[None], c[None])[0, 0]) for r, c in pairs
+            if r.any() or c.any()]
+    result[head] = {'detections_equal': equal, 'detections': int(valid.sum()),
+                    'box_diff': box_diff, 'mask_iou': min(ious, default=1.0)}
+  return result
+
+
+def _flat(tree, prefix=''):
+  for key, value in tree.items():
+    if isinstance(value, dict):
+      yield from _flat(value, f'{prefix}{key}/')
+    else:
+      yield f'{prefix}{key}', value
+
+
+def verify(path: str, cfg, model, variables, runtime: str | None = None, seed: int = 0) -> dict:
+  """`compare` of the file at `path` (under `runtime`) and the Flax model on random inputs of the
+  exported shapes (normal images; flow of a few pixels)."""
+  model_file = exported.load(path, runtime)
+  rng = np.random.default_rng(seed)
+  arrays = [rng.normal(size=spec['shape']).astype(np.float32) for spec in model_file.inputs]
+  fn = model_function(cfg, model, variables)
+  reference = exported.unflatten(jax.device_get(jax.jit(fn)(*arrays)))
+  return compare(reference, model_file(*arrays), tuple(cfg.model.heads))
+
+
+def format_parity(runtime: str, result: dict, heads) -> str:
+  """One line of `verify`'s result."""
+  parts = [f'{runtime}: max |diff| / max |activation| {result["relative_diff"]:.2e}']
+  for head in heads:
+    r = result[head]
+    parts.append(f'{head} {r["detections"]} detections '
+                 f'{"equal" if r["detections_equal"] else "DIFFER"}, box diff '
+                 f'{r["box_diff"]:.1e}, min mask IoU {r["mask_iou"]:.4f}')
+  return '; '.join(parts)
+
+
+# ----------------------------------------------------------------------------- the predictor
+
+
+class ExportedPredictor(predict.Predictor):
+  """`predict.Predictor` over an exported file: the same call, inputs and outputs, no workdir.
+
+  The config inside the file gives the input size, motion mode, heads and class names; frames are
+  prepared and detections mapped back by `Predictor`'s own methods. A file exported with batch N
+  gets each frame in the first batch slot (the rest zeros).
+  """
+
+  def __init__(self, path: str, runtime: str | None = None):  # pylint: disable=super-init-not-called
+    self.model_file = exported.load(path, runtime)
+    cfg = ml_collections.ConfigDict(self.model_file.metadata['config'])
+    self.cfg = cfg
+    self.model = None
+    self.variables = None
+    self.heads = tuple(cfg.model.heads)
+    self.input_hw = (int(cfg.data.height), int(cfg.data.width))
+    self.motion_mode = cfg.model.motion_mode
+    self.class_names = tuple(cfg.data.categories)
+    self.predict_fn = self._run
+
+  def _run(self, variables, image, motion):
+    del variables
+    arrays = [image] if motion is None else [image, motion]
+    padded = [np.concatenate([a, np.zeros([spec['shape'][0] - len(a)] + list(a.shape[1:]),
+                                          a.dtype)])
+              for a, spec in zip(arrays, self.model_file.inputs)]
+    return self.model_file(*padded)
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def parse_args(argv):
+  parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+  source = parser.add_mutually_exclusive_group(required=True)
+  source.add_argument('--workdir', help='training workdir (config.json, checkpoints)')
+  source.add_argument('--config', help='path/to/config.py[:arg]: random weights (benchmarks)')
+  parser.add_argument('--checkpoint', type=int, default=None, help='step (default: the latest)')
+  parser.add_argument('--format', required=True, choices=tuple(EXPORTERS))
+  parser.add_argument('--size', type=parse_size, default=None,
+                      help='input HxW (default: the config\'s data.height x data.width)')
+  parser.add_argument('--batch', type=int, default=1)
+  parser.add_argument('--out', required=True, help='the file: PATH.stablehlo or PATH.onnx')
+  parser.add_argument('--platforms', default=','.join(DEFAULT_PLATFORMS),
+                      help='stablehlo: platforms to lower for (default: cpu,cuda)')
+  parser.add_argument('--opset', type=int, default=ONNX_OPSET, help='onnx: the opset')
+  parser.add_argument('--no-verify', action='store_true',
+                      help='do not compare the file with the Flax model after writing it')
+  args, rest = parser.parse_known_args(argv)
+  if args.batch < 1:
+    parser.error('--batch must be >= 1')
+  if args.config and args.checkpoint is not None:
+    parser.error('--checkpoint needs --workdir')
+  try:
+    args.overrides = config_lib.split_overrides(rest)
+  except ValueError as e:
+    parser.error(str(e))
+  return args
+
+
+@errors.command
+def main(argv=None) -> int:
+  args = parse_args(sys.argv[1:] if argv is None else argv)
+  if exported.file_format(args.out) != args.format:
+    raise UserError(f'--out {args.out}: a {args.format} file ends in '
+                    f'.{args.format}')
+  if args.workdir:
+    cfg, model, variables = checkpoints.load_for_inference(args.workdir, args.checkpoint)
+    source = {'workdir': os.path.abspath(args.workdir), 'checkpoint': args.checkpoint}
+  else:
+    cfg = config_lib.load_config(args.config)
+    source = {'config': args.config, 'weights': 'random init (seed from the config)'}
+  config_lib.apply_overrides(cfg, args.overrides)
+  height, width = args.size or (cfg.data.height, cfg.data.width)
+  cfg = at_size(cfg, height, width)
+  if args.workdir is None:
+    model = yolact.build_model(cfg.model, len(cfg.data.categories))
+    variables = yolact.init_variables(model, jax.random.key(cfg.seed), height, width,
+                                      yolact.motion_channels(cfg.model))
+  options = ({'platforms': [p for p in args.platforms.split(',') if p]}
+             if args.format == 'stablehlo' else {'opset': args.opset})
+  os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+  EXPORTERS[args.format](cfg, model, variables, args.batch, args.out, source, **options)
+  print(f'wrote {args.out} ({os.path.getsize(args.out) / 2**20:.1f} MiB, {args.format}, '
+        f'{args.batch}x{height}x{width})')
+  if not args.no_verify:
+    for runtime in exported.RUNTIMES[args.format]:
+      try:
+        result = verify(args.out, cfg, model, variables, runtime)
+      except ImportError as e:
+        print(f'{runtime}: not installed ({e.name}), not verified')
+        continue
+      print(format_parity(runtime, result, cfg.model.heads))
+  return 0
+
+
+if __name__ == '__main__':
+  sys.exit(main())

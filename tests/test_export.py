@@ -1,0 +1,163 @@
+"""Export: StableHLO and ONNX files of a tiny random-weight multi-task workdir, their parity with
+the Flax model under every runtime, the standalone loader, inference and benchmarks on the files,
+and the command's errors."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from helpers import make_workdir
+from imseg_jax import benchmark
+from imseg_jax import checkpoints
+from imseg_jax import export
+from imseg_jax import exported
+from imseg_jax import infer
+from imseg_jax import predict
+from imseg_jax.data import format as fmt
+
+TOLERANCE = 1e-4  # largest difference relative to the largest activation (docs/export.md)
+
+
+@pytest.fixture(scope='module')
+def tiny(tmp_path_factory, repo_root):
+  """(workdir, root, (cfg, model, variables)) of a random-weight tiny multi-task checkpoint."""
+  workdir, root = make_workdir(tmp_path_factory.mktemp('export'), repo_root)
+  return workdir, root, checkpoints.load_for_inference(workdir)
+
+
+@pytest.fixture(scope='module')
+def files(tiny, tmp_path_factory):
+  """{'stablehlo': path, 'onnx': path}: the workdir exported by the command at 64x64, batch 1."""
+  workdir, _, _ = tiny
+  out = tmp_path_factory.mktemp('files')
+  paths = {}
+  for fmt_name in export.EXPORTERS:
+    paths[fmt_name] = str(out / f'tiny.{fmt_name}')
+    assert export.main(['--workdir', workdir, '--format', fmt_name, '--size', '64x64',
+                        '--out', paths[fmt_name], '--no-verify']) == 0
+  return paths
+
+
+@pytest.mark.parametrize('fmt_name,runtime', [('stablehlo', 'xla'), ('onnx', 'onnxruntime'),
+                                              ('onnx', 'openvino')])
+def test_exported_outputs_match_the_flax_model(tiny, files, fmt_name, runtime):
+  _, _, (cfg, model, variables) = tiny
+  result = export.verify(files[fmt_name], export.at_size(cfg, 64, 64), model, variables, runtime)
+  assert result['relative_diff'] < TOLERANCE
+  for head in cfg.model.heads:
+    assert result[head]['detections_equal'], result
+    assert result[head]['detections'] > 0
+    assert result[head]['box_diff'] < 1e-4 and result[head]['mask_iou'] > 0.98
+
+
+def test_metadata_and_signature(tiny, files):
+  _, _, (cfg, _, _) = tiny
+  for fmt_name, path in files.items():
+    model = exported.load(path)
+    meta = model.metadata
+    assert meta['format'] == fmt_name and meta['config']['model'] == cfg.model.to_dict()
+    assert [(i['name'], i['shape']) for i in meta['inputs']] == [
+        ('image', [1, 64, 64, 3]), ('motion', [1, 64, 64, 2])]
+    d = cfg.eval.max_detections
+    shapes = {o['name']: o['shape'] for o in meta['outputs']}
+    assert shapes['motion/masks'] == [1, d, 64, 64] and shapes['semantic/boxes'] == [1, d, 4]
+    assert meta['preprocessing']['flow_scale'] == cfg.data.flow_scale
+  assert exported.read_stablehlo(files['stablehlo'])[0]['platforms'] == ['cpu', 'cuda']
+
+
+def test_onnx_depthwise_convolutions_are_grouped_convs(files):
+  import onnx  # pylint: disable=import-outside-toplevel
+  graph = onnx.load(files['onnx']).graph
+  groups = [a.i for n in graph.node if n.op_type == 'Conv' for a in n.attribute
+            if a.name == 'group']
+  assert max(groups) > 1, 'no grouped Conv: depthwise convolutions were not exported as Conv'
+  # The XLA:CPU formulation would be k*k Slice nodes per depthwise layer.
+  assert sum(n.op_type == 'Slice' for n in graph.node) < len(groups)
+
+
+def test_loader_runs_stablehlo_without_flax_or_the_package(files):
+  """The loader file on its own, with flax and every other package module unimportable."""
+  script = (
+      'import importlib.util, sys\n'
+      'sys.modules["flax"] = None\n'
+      f'spec = importlib.util.spec_from_file_location("loader", {exported.__file__!r})\n'
+      'loader = importlib.util.module_from_spec(spec); spec.loader.exec_module(loader)\n'
+      'import numpy as np\n'
+      f'model = loader.load({files["stablehlo"]!r})\n'
+      'out = model(*[np.zeros(i["shape"], np.float32) for i in model.inputs])\n'
+      'assert out["motion"]["masks"].shape == (1, 20, 64, 64)\n'
+      'bad = sorted(m for m in sys.modules if m.startswith(("imseg_jax", "flax")) and '
+      'sys.modules[m] is not None)\n'
+      'print("loaded", bad)\n')
+  env = {**os.environ, 'PYTHONPATH': ''}
+  done = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True, env=env,
+                        cwd='/', check=False)
+  assert done.returncode == 0, done.stderr[-2000:]
+  assert 'loaded []' in done.stdout
+
+
+def test_exported_predictor_gives_the_workdir_predictors_detections(tiny, files):
+  _, root, loaded = tiny
+  image = fmt.read_split(root, 'val').images[0]
+  frame = fmt.read_frame(root, image, need_flow=True)
+  reference = predict.Predictor(*loaded)(frame['image'], frame['flow'])
+  for path in files.values():
+    dets = export.ExportedPredictor(path)(frame['image'], frame['flow'])
+    for head in loaded[0].model.heads:
+      assert dets[head]['masks'].shape[1:] == frame['image'].shape[:2]
+      np.testing.assert_array_equal(dets[head]['classes'], reference[head]['classes'])
+      np.testing.assert_allclose(dets[head]['boxes'], reference[head]['boxes'], atol=1e-2)
+      assert (dets[head]['masks'] != reference[head]['masks']).mean() < 1e-3
+
+
+def test_infer_command_with_an_exported_model(tiny, files, tmp_path):
+  workdir, root, _ = tiny
+  split = fmt.read_split(root, 'val')
+  pair = ','.join(fmt.image_path(root, image) for image in split.images[:2])
+  counts = {}
+  for name, source in [('workdir', ['--workdir', workdir]),
+                       ('onnx', ['--model', files['onnx'], '--runtime', 'openvino'])]:
+    out = str(tmp_path / name)
+    assert infer.main(source + ['--input', pair, '--output', out, '--score', '0.0',
+                                '--flow', 'dis-ultrafast', '--no-progress']) == 0
+    with open(os.path.join(out, 'detections.json')) as f:
+      record = json.load(f)
+    counts[name] = (len(record['motion']), len(record['semantic']))
+    assert os.path.isfile(os.path.join(out, os.path.splitext(os.path.basename(
+        split.images[0]['file_name']))[0] + '.png'))
+  assert counts['onnx'] == counts['workdir'] and counts['onnx'][0] > 0
+
+
+def test_benchmark_times_every_runtime(files, capsys):
+  assert benchmark.main(['--exported', files['stablehlo'], files['onnx'], '--repeats', '1']) == 0
+  table = capsys.readouterr().out
+  for runtime in ('xla (imseg_jax.predict)', 'xla (', 'onnxruntime (', 'openvino ('):
+    assert runtime in table
+
+
+def test_command_errors(tiny, files, tmp_path, capsys):
+  workdir, _, _ = tiny
+  cases = [
+      (export.main, ['--workdir', workdir, '--format', 'onnx', '--out', str(tmp_path / 'm.bin')],
+       'ends in'),
+      (infer.main, ['--model', str(tmp_path / 'none.onnx'), '--input', 'x', '--output', 'y'],
+       'no such model file'),
+      (infer.main, ['--model', files['stablehlo'], '--runtime', 'openvino', '--input', 'x',
+                    '--output', 'y'], 'runs under xla'),
+      (infer.main, ['--model', files['onnx'], '--checkpoint', '1', '--input', 'x', '--output',
+                    'y'], '--checkpoint needs --workdir'),
+  ]
+  for main, argv, message in cases:
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
+  not_a_model = tmp_path / 'bad.stablehlo'
+  not_a_model.write_bytes(b'not a zip')
+  with pytest.raises(ValueError, match='not a model file'):
+    exported.load(str(not_a_model))
+  model = exported.load(files['onnx'])
+  with pytest.raises(ValueError, match=r'input image must be \[1, 64, 64, 3\]'):
+    model(np.zeros((1, 32, 32, 3), np.float32), np.zeros((1, 32, 32, 2), np.float32))
