@@ -23,6 +23,7 @@ their largest difference relative to the largest activation and whether the dete
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
 import json
 import logging
@@ -65,8 +66,13 @@ def at_size(cfg, height: int, width: int) -> ml_collections.ConfigDict:
 def model_function(cfg, model, variables):
   """`fn(image[, motion]) -> {'prototypes': ..., 'motion/boxes': ..., ...}`: the predict function
   of `predict.make_predict_fn` with the weights inside, its outputs flattened to '/'-joined names
-  (the motion argument only for two-stream models)."""
-  predict_fn = predict.make_predict_fn(model, cfg)
+  (the motion argument only for two-stream models).
+
+  `fn` is the Python function under the cached `jax.jit` (`__wrapped__`), so each trace sees the
+  layers as they are at that time: a trace cached outside `onnx_layers` would give ONNX the
+  XLA:CPU formulations, one cached inside would give later XLA calls the ONNX ones.
+  """
+  predict_fn = predict.make_predict_fn(model, cfg).__wrapped__
 
   def fn(image, *motion):
     out = predict_fn(variables, image, motion[0] if motion else None)
@@ -168,6 +174,38 @@ def onnx_layers():
       setattr(module, name, value)
 
 
+def fuse_clips(graph) -> int:
+  """Rewrites each `Min(Max(x, a), b)` of scalar constants a <= b (ReLU6 as jax2onnx writes it)
+  as `Clip(x, a, b)` in place; returns how many.
+
+  onnxruntime fuses a `Clip` into the convolution before it and keeps the blocked NCHWc layout
+  across it, where a `Max`/`Min` pair costs two layout reorders per MobileNetV2 activation; the
+  values are the same.
+  """
+  from onnx import numpy_helper  # pylint: disable=import-outside-toplevel
+  scalars = {i.name: float(numpy_helper.to_array(i)) for i in graph.initializer if not i.dims}
+  producer = {out: node for node in graph.node for out in node.output}
+  uses = collections.Counter(name for node in graph.node for name in node.input)
+  uses.update(out.name for out in graph.output)
+  fused = set()
+  for node in graph.node:
+    inner = producer.get(node.input[0]) if node.op_type == 'Min' else None
+    if (inner is None or inner.op_type != 'Max' or uses[node.input[0]] != 1
+        or len(node.input) != 2 or len(inner.input) != 2
+        or node.input[1] not in scalars or inner.input[1] not in scalars
+        or scalars[inner.input[1]] > scalars[node.input[1]]):
+      continue
+    clip_inputs = [inner.input[0], inner.input[1], node.input[1]]
+    node.op_type = 'Clip'
+    del node.input[:]
+    node.input.extend(clip_inputs)
+    fused.add(id(inner))
+  kept = [node for node in graph.node if id(node) not in fused]
+  del graph.node[:]
+  graph.node.extend(kept)
+  return len(fused)
+
+
 def export_onnx(cfg, model, variables, batch: int, path: str, source: dict,
                 opset: int = ONNX_OPSET) -> dict:
   """Writes `path` (.onnx): the model function converted by jax2onnx under `onnx_layers`, the
@@ -183,9 +221,12 @@ def export_onnx(cfg, model, variables, batch: int, path: str, source: dict,
   with onnx_layers():
     fn = model_function(cfg, model, variables)
     meta = metadata(cfg, 'onnx', specs, fn, source, opset=opset)
-    proto = jax2onnx.to_onnx(fn, specs, model_name='imseg_jax', opset=opset,
+    # A fresh jit, so jax traces the function now, inside `onnx_layers`, and jax2onnx gets the
+    # vmapped post-processing as jax's own jaxpr.
+    proto = jax2onnx.to_onnx(jax.jit(fn), specs, model_name='imseg_jax', opset=opset,
                              input_names=[i['name'] for i in meta['inputs']],
                              output_names=[o['name'] for o in meta['outputs']])
+  fuse_clips(proto.graph)
   entry = proto.metadata_props.add()
   entry.key, entry.value = exported.METADATA_KEY, json.dumps(meta, sort_keys=True)
   with open(path, 'wb') as f:

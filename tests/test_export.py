@@ -69,14 +69,18 @@ def test_metadata_and_signature(tiny, files):
   assert exported.read_stablehlo(files['stablehlo'])[0]['platforms'] == ['cpu', 'cuda']
 
 
-def test_onnx_depthwise_convolutions_are_grouped_convs(files):
+def test_onnx_depthwise_convolutions_are_grouped_convs(tiny, files):
+  import jax  # pylint: disable=import-outside-toplevel
   import onnx  # pylint: disable=import-outside-toplevel
+  _, _, (_, _, variables) = tiny
+  depthwise = [leaf.shape[-1] for leaf in jax.tree.leaves(variables['params'])
+               if leaf.ndim == 4 and leaf.shape[0] > 1 and leaf.shape[2] == 1]
   graph = onnx.load(files['onnx']).graph
   groups = [a.i for n in graph.node if n.op_type == 'Conv' for a in n.attribute
-            if a.name == 'group']
-  assert max(groups) > 1, 'no grouped Conv: depthwise convolutions were not exported as Conv'
-  # The XLA:CPU formulation would be k*k Slice nodes per depthwise layer.
-  assert sum(n.op_type == 'Slice' for n in graph.node) < len(groups)
+            if a.name == 'group' and a.i > 1]
+  assert sorted(groups) == sorted(depthwise) and depthwise
+  # ReLU6 is one Clip (export.fuse_clips), not a Max/Min pair.
+  assert any(n.op_type == 'Clip' for n in graph.node)
 
 
 def test_loader_runs_stablehlo_without_flax_or_the_package(files):
