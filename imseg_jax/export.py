@@ -372,6 +372,10 @@ def main(argv=None) -> int:
     raise UserError(f'--out {args.out}: a {args.format} file ends in '
                     f'.{args.format}')
   if args.workdir:
+    not_eval = [o for o in args.overrides if not o.startswith('eval.')]
+    if not_eval:
+      raise UserError(f'--config.{not_eval[0]}: a workdir\'s model is fixed by its checkpoint; '
+                      'only --config.eval.* overrides apply')
     cfg, model, variables = checkpoints.load_for_inference(args.workdir, args.checkpoint)
     source = {'workdir': os.path.abspath(args.workdir), 'checkpoint': args.checkpoint}
   else:

@@ -148,6 +148,8 @@ def test_command_errors(tiny, files, tmp_path, capsys):
   cases = [
       (export.main, ['--workdir', workdir, '--format', 'onnx', '--out', str(tmp_path / 'm.bin')],
        'ends in'),
+      (export.main, ['--workdir', workdir, '--format', 'onnx', '--out', str(tmp_path / 'm.onnx'),
+                     '--config.model.fpn_channels=8'], 'only --config.eval.* overrides'),
       (infer.main, ['--model', str(tmp_path / 'none.onnx'), '--input', 'x', '--output', 'y'],
        'no such model file'),
       (infer.main, ['--model', files['stablehlo'], '--runtime', 'openvino', '--input', 'x',
