@@ -35,8 +35,13 @@ class XavierConv(nn.Module):
 
 
 def resize_to(x: jax.Array, height: int, width: int) -> jax.Array:
-  """Bilinear resize of [B, h, w, C] to [B, height, width, C] with half-pixel centres."""
-  return jax.image.resize(x, (x.shape[0], height, width, x.shape[-1]), 'bilinear')
+  """Bilinear resize of [B, h, w, C] to [B, height, width, C] with half-pixel centres.
+
+  The network only upsamples with it (top-down FPN, protonet), where antialiasing changes nothing;
+  `antialias=False` says so, which ONNX export (jax2onnx) needs.
+  """
+  return jax.image.resize(x, (x.shape[0], height, width, x.shape[-1]), 'bilinear',
+                          antialias=False)
 
 
 class FPN(nn.Module):
