@@ -49,18 +49,6 @@ from imseg_jax import trainer
 from imseg_jax.models import yolact
 
 
-def parse_size(text: str) -> tuple[int, int]:
-  """'550x550' or '550' -> (height, width)."""
-  parts = text.lower().split('x')
-  try:
-    sizes = [int(p) for p in parts]
-  except ValueError:
-    sizes = []
-  if len(sizes) not in (1, 2) or min(sizes) < 1:
-    raise argparse.ArgumentTypeError(f'--size must be HxW or N, got {text!r}')
-  return (sizes[0], sizes[-1])
-
-
 def time_calls(fn, args, repeats: int) -> dict:
   """Median and minimum wall time in ms of `fn(*args)` (one untimed warm-up call first)."""
   jax.block_until_ready(fn(*args))
@@ -337,7 +325,7 @@ def main(argv=None) -> int:
   source.add_argument('--config', help='path/to/config.py[:arg]')
   source.add_argument('--exported', nargs='+', metavar='PATH',
                       help='files of imseg_jax.export: time them under each runtime beside XLA')
-  parser.add_argument('--size', type=parse_size, default=None,
+  parser.add_argument('--size', type=config_lib.parse_size, default=None,
                       help='input HxW (default: the config\'s data.height x data.width)')
   parser.add_argument('--batch', type=int, default=1)
   parser.add_argument('--repeats', type=int, default=10)

@@ -7,6 +7,7 @@ mistyped override fails with the list of valid keys.
 
 from __future__ import annotations
 
+import argparse
 import ast
 import importlib.util
 import os
@@ -295,3 +296,15 @@ def apply_overrides(cfg: ml_collections.ConfigDict, overrides: list[str]) -> Non
   """Applies every `key=value` of `overrides` in order (`apply_override`)."""
   for override in overrides:
     apply_override(cfg, override)
+
+
+def parse_size(text: str) -> tuple[int, int]:
+  """'550x550' or '550' -> (height, width)."""
+  parts = text.lower().split('x')
+  try:
+    sizes = [int(p) for p in parts]
+  except ValueError:
+    sizes = []
+  if len(sizes) not in (1, 2) or min(sizes) < 1:
+    raise argparse.ArgumentTypeError(f'--size must be HxW or N, got {text!r}')
+  return (sizes[0], sizes[-1])

@@ -40,7 +40,6 @@ from imseg_jax import errors
 from imseg_jax import exported
 from imseg_jax import head_fusion
 from imseg_jax import predict
-from imseg_jax.benchmark import parse_size
 from imseg_jax.data import inputs as inputs_lib
 from imseg_jax.errors import UserError
 from imseg_jax.models import yolact
@@ -173,11 +172,11 @@ def export_onnx(cfg, model, variables, batch: int, path: str, source: dict,
   # XLA's plain operators instead of the XLA:CPU formulations (`model.layer_impl='xla'`): a
   # depthwise convolution becomes one grouped `Conv`, not k*k Slice/Mul/Add, and a 1x1 one a
   # `Conv` too, so runtimes keep one layout. Same parameters, same values up to rounding.
-  cfg = ml_collections.ConfigDict(cfg.to_dict())
-  cfg.model.layer_impl = 'xla'
-  model = yolact.build_model(cfg.model, len(cfg.data.categories))
-  fn = model_function(cfg, model, variables)
-  meta = metadata(cfg, 'onnx', specs, fn, source, opset=opset)
+  traced = ml_collections.ConfigDict(cfg.to_dict())
+  traced.model.layer_impl = 'xla'
+  model = yolact.build_model(traced.model, len(traced.data.categories))
+  fn = model_function(traced, model, variables)
+  meta = metadata(cfg, 'onnx', specs, fn, source, opset=opset, layer_impl='xla')
   # A fresh jit, so jax2onnx gets the vmapped post-processing as jax's own jaxpr.
   proto = jax2onnx.to_onnx(jax.jit(fn), specs, model_name='imseg_jax', opset=opset,
                            input_names=[i['name'] for i in meta['inputs']],
@@ -300,7 +299,7 @@ def parse_args(argv):
   source.add_argument('--config', help='path/to/config.py[:arg]: random weights (benchmarks)')
   parser.add_argument('--checkpoint', type=int, default=None, help='step (default: the latest)')
   parser.add_argument('--format', required=True, choices=tuple(EXPORTERS))
-  parser.add_argument('--size', type=parse_size, default=None,
+  parser.add_argument('--size', type=config_lib.parse_size, default=None,
                       help='input HxW (default: the config\'s data.height x data.width)')
   parser.add_argument('--batch', type=int, default=1)
   parser.add_argument('--out', required=True, help='the file: PATH.stablehlo or PATH.onnx')

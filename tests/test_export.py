@@ -18,6 +18,7 @@ from imseg_jax import exported
 from imseg_jax import infer
 from imseg_jax import predict
 from imseg_jax.data import format as fmt
+from imseg_jax.models import yolact
 
 TOLERANCE = 1e-4  # largest difference relative to the largest activation (docs/export.md)
 
@@ -59,12 +60,14 @@ def test_metadata_and_signature(tiny, files):
   for fmt_name, path in files.items():
     model = exported.load(path)
     meta = model.metadata
-    assert meta['format'] == fmt_name and meta['config']['model'] == cfg.model.to_dict()
+    assert meta['format'] == fmt_name
+    assert meta['config']['model'] == json.loads(json.dumps(cfg.model.to_dict()))
     assert [(i['name'], i['shape']) for i in meta['inputs']] == [
         ('image', [1, 64, 64, 3]), ('motion', [1, 64, 64, 2])]
     d = cfg.eval.max_detections
     shapes = {o['name']: o['shape'] for o in meta['outputs']}
-    assert shapes['motion/masks'] == [1, d, 64, 64] and shapes['semantic/boxes'] == [1, d, 4]
+    proto_hw = list(yolact.prototype_shape(64, 64))       # soft masks at prototype resolution
+    assert shapes['motion/masks'] == [1, d, *proto_hw] and shapes['semantic/boxes'] == [1, d, 4]
     assert meta['preprocessing']['flow_scale'] == cfg.data.flow_scale
   assert exported.read_stablehlo(files['stablehlo'])[0]['platforms'] == ['cpu', 'cuda']
 
@@ -93,7 +96,7 @@ def test_loader_runs_stablehlo_without_flax_or_the_package(files):
       'import numpy as np\n'
       f'model = loader.load({files["stablehlo"]!r})\n'
       'out = model(*[np.zeros(i["shape"], np.float32) for i in model.inputs])\n'
-      'assert out["motion"]["masks"].shape == (1, 20, 64, 64)\n'
+      'assert out["motion"]["masks"].shape == (1, 20, 16, 16)\n'   # prototype resolution
       'bad = sorted(m for m in sys.modules if m.startswith(("imseg_jax", "flax")) and '
       'sys.modules[m] is not None)\n'
       'print("loaded", bad)\n')
