@@ -187,7 +187,7 @@ class OverlayWriter:
       self.video.release()
 
 
-def _motion_input(predictor: Predictor, frame, pair, is_next, name, flow_method, flow_dir):
+def motion_input(predictor: Predictor, frame, pair, is_next, name, flow_method, flow_dir):
   """(the predictor's motion input, the flow when the model uses it)."""
   if predictor.motion_mode == 'rgb_of':
     flow = frame_flow(frame, pair, is_next, name, flow_method, flow_dir)
@@ -219,7 +219,7 @@ def run(predictor: Predictor, inputs: list[str], output: str, *, flow: str = 'di
   try:
     for image_id, (name, frame, pair, is_next) in enumerate(
         tqdm.tqdm(frames, total=count, desc='infer', disable=not progress, dynamic_ncols=True)):
-      motion, used_flow = _motion_input(predictor, frame, pair, is_next, name, flow, flow_dir)
+      motion, used_flow = motion_input(predictor, frame, pair, is_next, name, flow, flow_dir)
       dets = predictor(frame, motion, min_score=score)
       fused = (head_fusion.fuse(dets['semantic'], dets['motion'], fuse_iou)
                if 'semantic' in dets and 'motion' in dets else None)
@@ -254,7 +254,7 @@ def prototypes(predictor: Predictor, inputs: list[str], output: str, *, instance
     raise UserError('--prototypes shows motion-head instances; this model has no motion head')
   frames, _, _ = open_input(inputs)
   name, frame, pair, is_next = next(iter(frames))
-  motion, _ = _motion_input(predictor, frame, pair, is_next, name, flow, flow_dir)
+  motion, _ = motion_input(predictor, frame, pair, is_next, name, flow, flow_dir)
   dets = predictor(frame, motion, min_score=score)
   found = len(dets['motion']['scores'])
   if not 0 <= instance < found:
