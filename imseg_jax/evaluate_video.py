@@ -1,8 +1,10 @@
 """A real-footage check without labels: moving-object masks on a fixed-camera video scored against
 a pseudo ground truth from background subtraction, beside a thresholded-flow baseline.
 
-  python -m imseg_jax.evaluate_video VIDEO (--workdir DIR [--checkpoint STEP] | --model FILE)
-      [--start K] [--frames N] [--score S] [--out DIR] [--flow dis-medium] [--no-progress]
+  python -m imseg_jax.evaluate_video VIDEO (--workdir DIR [--checkpoint STEP] | --model FILE
+      [--runtime R]) [--start K] [--frames N] [--score S] [--out DIR] [--flow dis-medium]
+      [--diff-threshold 30] [--flow-threshold 1.0] [--min-area 0.001] [--overlays 4]
+      [--no-progress]
 
 The pseudo ground truth ASSUMES A FIXED CAMERA (a moving camera makes the whole frame differ from
 the median background; nothing here detects that, the numbers are then meaningless):
@@ -16,7 +18,7 @@ the median background; nothing here detects that, the numbers are then meaningle
   least `--min-area` (a share of the frame) are the pseudo instances, their union the moving
   pixels.
 
-Three predictors are scored against it on the same frames:
+Two predictors are scored against it on the same frames:
 
 - the flow baseline: OpenCV flow (`--flow`, the default of `imseg_jax.infer`) of each frame towards
   its previous one, computed as inference computes it (`infer.frame_flow`), its magnitude above
@@ -37,7 +39,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import os
 import sys
 
@@ -48,6 +49,7 @@ import tqdm
 from imseg_jax import checkpoints
 from imseg_jax import errors
 from imseg_jax import export
+from imseg_jax import exported
 from imseg_jax import head_fusion
 from imseg_jax import infer
 from imseg_jax import viz
@@ -240,7 +242,8 @@ def evaluate_video(predictor: Predictor, video: str, out: str | None = None, *, 
   names, rgb, pairs = read_frames(video, start, frames, progress)
   background = median_background(rgb)
   scores = {m: Score() for m in METHODS}
-  shown = set(np.linspace(0, len(rgb) - 1, num_overlays).round().astype(int)) if num_overlays else ()
+  shown = (set(np.linspace(0, len(rgb) - 1, num_overlays).round().astype(int)) if num_overlays
+           else set())
   overlays = []
   if out:
     os.makedirs(out, exist_ok=True)
@@ -299,6 +302,8 @@ def parse_args(argv):
   source = parser.add_mutually_exclusive_group(required=True)
   source.add_argument('--workdir', help='training workdir (config.json, checkpoints)')
   source.add_argument('--model', help='exported model file (.onnx or .stablehlo; imseg_jax.export)')
+  parser.add_argument('--runtime', default=None, choices=exported.RUNTIME_NAMES,
+                      help='with --model: the runtime (default: by the file, as infer)')
   parser.add_argument('--checkpoint', type=int, default=None, help='step (default: the latest)')
   parser.add_argument('--start', type=int, default=0, help='first frame (0-based)')
   parser.add_argument('--frames', type=int, default=DEFAULT_FRAMES,
@@ -312,7 +317,8 @@ def parse_args(argv):
                       help=f'pseudo GT: |frame - median| above this (0..255, default '
                       f'{DIFF_THRESHOLD})')
   parser.add_argument('--flow-threshold', type=float, default=FLOW_THRESHOLD,
-                      help=f'baseline: flow magnitude above this (pixels, default {FLOW_THRESHOLD})')
+                      help=f'baseline: flow magnitude above this (pixels, default '
+                      f'{FLOW_THRESHOLD})')
   parser.add_argument('--min-area', type=float, default=MIN_AREA,
                       help=f'smallest instance, a share of the frame (default {MIN_AREA})')
   parser.add_argument('--overlays', type=int, default=NUM_OVERLAYS,
@@ -327,7 +333,9 @@ def main(argv=None) -> int:
   if args.model:
     if args.checkpoint is not None:
       raise UserError('--checkpoint needs --workdir (an exported model has its weights inside)')
-    predictor = export.ExportedPredictor(args.model)
+    predictor = export.ExportedPredictor(args.model, args.runtime)
+  elif args.runtime:
+    raise UserError('--runtime needs --model')
   else:
     with errors.quiet_absl():
       predictor = Predictor(*checkpoints.load_for_inference(args.workdir, args.checkpoint))
