@@ -46,7 +46,6 @@ import cv2
 import numpy as np
 import tqdm
 
-from imseg_jax import checkpoints
 from imseg_jax import errors
 from imseg_jax import export
 from imseg_jax import exported
@@ -330,15 +329,7 @@ def parse_args(argv):
 @errors.command
 def main(argv=None) -> int:
   args = parse_args(sys.argv[1:] if argv is None else argv)
-  if args.model:
-    if args.checkpoint is not None:
-      raise UserError('--checkpoint needs --workdir (an exported model has its weights inside)')
-    predictor = export.ExportedPredictor(args.model, args.runtime)
-  elif args.runtime:
-    raise UserError('--runtime needs --model')
-  else:
-    with errors.quiet_absl():
-      predictor = Predictor(*checkpoints.load_for_inference(args.workdir, args.checkpoint))
+  predictor = export.load_predictor(args.workdir, args.checkpoint, args.model, args.runtime)
   result = evaluate_video(predictor, args.video, args.out, start=args.start, frames=args.frames,
                           score=args.score, flow=args.flow, diff_threshold=args.diff_threshold,
                           flow_threshold=args.flow_threshold, min_area=args.min_area,

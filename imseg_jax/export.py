@@ -268,17 +268,10 @@ class ExportedPredictor(predict.Predictor):
   gets each frame in the first batch slot (the rest zeros).
   """
 
-  def __init__(self, path: str, runtime: str | None = None):  # pylint: disable=super-init-not-called
+  def __init__(self, path: str, runtime: str | None = None):
     self.model_file = exported.load(path, runtime)
     cfg = ml_collections.ConfigDict(self.model_file.metadata['config'])
-    self.cfg = cfg
-    self.model = None
-    self.variables = None
-    self.heads = tuple(cfg.model.heads)
-    self.input_hw = (int(cfg.data.height), int(cfg.data.width))
-    self.motion_mode = cfg.model.motion_mode
-    self.class_names = tuple(cfg.data.categories)
-    self.predict_fn = self._run
+    super().__init__(cfg, None, None, predict_fn=self._run)
 
   def _run(self, variables, image, motion):
     del variables
@@ -287,6 +280,20 @@ class ExportedPredictor(predict.Predictor):
                                           a.dtype)])
               for a, spec in zip(arrays, self.model_file.inputs)]
     return self.model_file(*padded)
+
+
+def load_predictor(workdir: str | None = None, checkpoint: int | None = None,
+                   model: str | None = None, runtime: str | None = None) -> predict.Predictor:
+  """The predictor a command's options name: a training `workdir` (at `checkpoint`, default the
+  latest) or an exported `model` file (run under `runtime`); UserError for a mixed choice."""
+  if model:
+    if checkpoint is not None:
+      raise UserError('--checkpoint needs --workdir (an exported model has its weights inside)')
+    return ExportedPredictor(model, runtime)
+  if runtime:
+    raise UserError('--runtime needs --model')
+  with errors.quiet_absl():                      # orbax's "read only" notes
+    return predict.Predictor(*checkpoints.load_for_inference(workdir, checkpoint))
 
 
 # ----------------------------------------------------------------------------- command line

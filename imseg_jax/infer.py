@@ -27,7 +27,6 @@ import cv2
 import numpy as np
 import tqdm
 
-from imseg_jax import checkpoints
 from imseg_jax import errors
 from imseg_jax import export
 from imseg_jax import exported
@@ -321,15 +320,7 @@ def check_output(output: str, prototype_figure: bool) -> None:
 def main(argv=None) -> int:
   args = parse_args(sys.argv[1:] if argv is None else argv)
   check_output(args.output, args.prototypes)
-  if args.model:
-    if args.checkpoint is not None:
-      raise UserError('--checkpoint needs --workdir (an exported model has its weights inside)')
-    predictor = export.ExportedPredictor(args.model, args.runtime)
-  elif args.runtime:
-    raise UserError('--runtime needs --model')
-  else:
-    with errors.quiet_absl():                  # orbax's "read only" notes
-      predictor = Predictor(*checkpoints.load_for_inference(args.workdir, args.checkpoint))
+  predictor = export.load_predictor(args.workdir, args.checkpoint, args.model, args.runtime)
   if args.prototypes:
     path = prototypes(predictor, args.input, args.output, instance=args.instance,
                       flow=args.flow, flow_dir=args.flow_dir, score=args.score)

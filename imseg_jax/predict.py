@@ -117,7 +117,9 @@ class Predictor:
   the model's input size and the detections mapped back to the frame's size.
   """
 
-  def __init__(self, cfg, model, variables):
+  def __init__(self, cfg, model, variables, predict_fn=None):
+    """`predict_fn(variables, image, motion)` defaults to `make_predict_fn(model, cfg)`; an
+    exported file's runner (`export.ExportedPredictor`) takes its place."""
     self.cfg = cfg
     self.model = model
     self.variables = variables
@@ -125,7 +127,7 @@ class Predictor:
     self.input_hw = (int(cfg.data.height), int(cfg.data.width))
     self.motion_mode = cfg.model.motion_mode
     self.class_names = tuple(cfg.data.categories)
-    self.predict_fn = make_predict_fn(model, cfg)
+    self.predict_fn = predict_fn or make_predict_fn(model, cfg)
 
   def prepare(self, frame_rgb: np.ndarray, motion_input=None):
     """Model inputs of one frame, resized as the evaluation pipeline resizes them.
