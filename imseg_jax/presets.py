@@ -74,6 +74,13 @@ def synthetic_default(motion_mode: str | None = None) -> ml_collections.ConfigDi
   c.data.max_instances = 16
   c.data.flow_scale = 2.0
   c.data.augment.expand_prob = 0.0          # objects are already small at 128x160
+  # The SSD crop rule, tried on half the samples, and the 4 px box discard, not YOLACT's
+  # always-crop with its inert IoU check and keep-every-box rule (the base defaults): with movers
+  # of a few pixels at 128x160, YOLACT's rules took this run from motion mask AP 30.3 to 10.5 and
+  # its moving IoU from 29.0 to 0 (same 2,400 steps; README).
+  c.data.augment.crop_prob = 0.5
+  c.data.augment.crop_iou_rule = 'ssd'
+  c.data.augment.min_box_px = 4.0
   c.datasets.main.synthetic.num_train = 1000
   c.datasets.main.synthetic.num_val = 200
   c.datasets.main.synthetic.height = 128
