@@ -76,8 +76,8 @@ def synthetic_default(motion_mode: str | None = None) -> ml_collections.ConfigDi
   c.data.augment.expand_prob = 0.0          # objects are already small at 128x160
   # The SSD crop rule, tried on half the samples, and the 4 px box discard, not YOLACT's
   # always-crop with its inert IoU check and keep-every-box rule (the base defaults): with movers
-  # of a few pixels at 128x160, YOLACT's rules took this run from motion mask AP 30.3 to 10.5 and
-  # its moving IoU from 29.0 to 0 (same 2,400 steps; README).
+  # of a few pixels at 128x160, YOLACT's rules gave this run motion mask AP 10.5 and moving IoU 0,
+  # against 29.7 and 42.1 with these (same code and 2,400 steps; README).
   c.data.augment.crop_prob = 0.5
   c.data.augment.crop_iou_rule = 'ssd'
   c.data.augment.min_box_px = 4.0
