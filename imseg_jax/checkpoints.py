@@ -1,10 +1,11 @@
 """A training workdir on disk: orbax checkpoints, its config.json, and loading it for inference.
 
 A workdir holds `config.json` (the resolved config of the run) and `checkpoints/<step>/` with two
-items: `state` (the `TrainState`) and `data` (the input pipelines' JSON states, so a resumed run
-continues the same data stream). The manager keeps the last `train.keep_checkpoints` steps and the
-best one by the validated head's mask AP50. Evaluation and inference load a workdir through
-`load_for_inference` and never import the training loop.
+items: `state` (the `TrainState`) and `data` (every process's input pipeline states as JSON,
+`{'processes': [...]}` in process order, so a resumed run continues the same data streams). The
+manager keeps the last `train.keep_checkpoints` steps and the best one by the validated head's mask
+AP50. Evaluation and inference load a workdir through `load_for_inference` and never import the
+training loop.
 """
 
 from __future__ import annotations

@@ -46,6 +46,7 @@ from imseg_jax import checkpoints
 from imseg_jax import config as config_lib
 from imseg_jax import errors
 from imseg_jax import head_fusion
+from imseg_jax import hosts
 from imseg_jax import predict as predict_lib
 from imseg_jax import viz
 from imseg_jax.data import datasets
@@ -242,6 +243,20 @@ class _Accumulator:
         counts['static'] += 1
         counts['static_fired'] += hit
 
+  def gather(self) -> None:
+    """Adds every other process's frames (each evaluated its shard of the split), so the metrics
+    cover the whole split on every process; a no-op on one process."""
+    mine = {'results': self.results, 'confusion': self.confusion.tolist(),
+            'breakdown': self.breakdown, 'image_ids': self.image_ids}
+    states = hosts.allgather_json(mine)
+    if len(states) == 1:
+      return
+    self.results = {h: [r for s in states for r in s['results'][h]] for h in self.heads}
+    self.confusion = np.sum([s['confusion'] for s in states], axis=0).astype(np.int64)
+    self.breakdown = {name: {k: sum(s['breakdown'][name][k] for s in states) for k in counts}
+                      for name, counts in self.breakdown.items()}
+    self.image_ids = [i for s in states for i in s['image_ids']]
+
   def metrics(self) -> dict:
     out = {}
     if 'motion' in self.heads:
@@ -284,10 +299,13 @@ def evaluate_model(model, variables, cfg, root: str, split: str, *, max_images: 
   returns every metric (module docstring).
 
   `max_images` > 0 evaluates only the first that many frames (the metrics then cover those).
+  Under several processes each evaluates its shard of the frames on its own devices and the
+  detections are gathered before scoring: every process returns the metrics of the whole split.
   """
   data = datasets.load_split(root, split)
   total = len(data.images) if max_images <= 0 else min(max_images, len(data.images))
-  images = {im['id']: im for im in data.images}
+  images = {im['id']: (index, im) for index, im in enumerate(data.images)}
+  variables = hosts.local_copy(variables)
   predict = predict_lib.make_predict_fn(model, cfg)
   loader = pipeline.make_loader(root, split, cfg.data, cfg.model.motion_mode,
                                 int(cfg.eval.batch_size), train=False, seed=0)
@@ -297,7 +315,9 @@ def evaluate_model(model, variables, cfg, root: str, split: str, *, max_images: 
   with tqdm.tqdm(total=total, desc=f'evaluate {split}', disable=not progress,
                  dynamic_ncols=True) as bar:
     for batch in loader:
-      if len(acc.image_ids) >= total:
+      wanted = [(b, images[int(i)][1]) for b, i in enumerate(np.asarray(batch['image_id']))
+                if i >= 0 and images[int(i)][0] < total]
+      if not wanted:               # the shard's frames come in split order: the rest are past
         break
       image, motion = batch['image'], batch.get('motion')
       if not compiled:
@@ -308,15 +328,13 @@ def evaluate_model(model, variables, cfg, root: str, split: str, *, max_images: 
       seconds += time.perf_counter() - start
       timed_frames += len(image)
       out = jax.device_get(out)
-      for b, image_id in enumerate(np.asarray(batch['image_id'])):
-        if image_id < 0 or len(acc.image_ids) >= total:
-          continue
-        im = images[int(image_id)]
+      for b, im in wanted:
         hw = (im['height'], im['width'])
         acc.add(im, {head: predict_lib.to_original(out[head], b, hw,
                                                   mask_threshold=threshold)
                      for head in cfg.model.heads})
-        bar.update(1)
+      bar.update(len(wanted) * jax.process_count())
+  acc.gather()
   results = acc.metrics()
   ms = seconds / max(timed_frames, 1) * 1000.0
   results['latency'] = {'ms_per_frame': ms, 'fps': 1000.0 / ms if ms > 0 else 0.0,
@@ -365,7 +383,7 @@ def write_overlays(model, variables, cfg, out_dir: str, progress: bool) -> list:
   mode = cfg.model.motion_mode
   source = pipeline.open_source(ds.root, ds.val_split, cfg.data.categories, mode == 'rgb_of',
                                 cfg.data.flow_source)
-  predictor = predict_lib.Predictor(cfg, model, variables)
+  predictor = predict_lib.Predictor(cfg, model, hosts.local_copy(variables))
   os.makedirs(out_dir, exist_ok=True)
   paths = []
   for i in tqdm.tqdm(range(min(int(cfg.train.num_overlays), len(source))), desc='overlays',

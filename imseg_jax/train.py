@@ -6,8 +6,11 @@ With no `--config` it runs the embedded default (`imseg_jax.presets.synthetic_de
 `configs/synthetic/default.py`): it makes the synthetic road-scene data set (cached), trains a
 small RGB+OF model on the CPU, evaluates it and writes sample overlays. With no `--workdir` it uses
 `workdirs/<config folder>_<config name>[-<arg>]` (`workdirs/synthetic_default` for the default).
-Running again with the same workdir resumes from its latest checkpoint. Bad input (a config key,
-a data file) ends with one error line and exit code 2, a run that cannot go on with exit code 1.
+Running again with the same workdir resumes from its latest checkpoint. With the
+JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID variables (or in a multi-task SLURM
+step) it is one of several processes training one model (`imseg_jax.hosts`, docs/multihost.md).
+Bad input (a config key, a data file) ends with one error line and exit code 2, a run that cannot
+go on with exit code 1.
 """
 
 from __future__ import annotations
@@ -65,11 +68,17 @@ def main(argv=None) -> int:
   args, overrides = parse_args(sys.argv[1:] if argv is None else argv)
   cfg = load(args.config, overrides)
   workdir = args.workdir or default_workdir(args.config)
-  print(f'config: {args.config or "the embedded default (configs/synthetic/default.py)"}\n'
-        f'workdir: {os.path.abspath(workdir)}')
-  from imseg_jax import trainer  # pylint: disable=import-outside-toplevel  (JAX starts here)
+  # pylint: disable=import-outside-toplevel  (JAX starts here, after the arguments are checked)
+  import jax
+  from imseg_jax import hosts
+  from imseg_jax import trainer
+  hosts.initialize_from_env()
+  if hosts.is_primary():
+    print(f'config: {args.config or "the embedded default (configs/synthetic/default.py)"}\n'
+          f'workdir: {os.path.abspath(workdir)}\n'
+          f'devices: {jax.device_count()} over {jax.process_count()} process(es)')
   results = trainer.train_and_evaluate(cfg, workdir, progress=not args.no_progress)
-  if results:
+  if results and hosts.is_primary():
     print('final validation metrics:')
     for key in sorted(results):
       print(f'  {key}: {results[key]:.4g}')

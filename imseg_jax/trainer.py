@@ -40,10 +40,12 @@ import tqdm
 from imseg_jax import checkpoints
 from imseg_jax import config as config_lib
 from imseg_jax import evaluate
+from imseg_jax import hosts
 from imseg_jax import losses
 from imseg_jax.data import datasets
 from imseg_jax.data import files
 from imseg_jax.data import pipeline
+from imseg_jax.errors import RunError
 from imseg_jax.errors import TrainingError
 from imseg_jax.train_state import init_state
 from imseg_jax.train_state import make_setup
@@ -151,7 +153,11 @@ class Runner:
             for k, v in local_batch.items()}
 
   def replicate(self, state: TrainState) -> TrainState:
-    return jax.device_put(state, self.replicated)
+    """The state (the same values on every process) replicated over the mesh's devices; built
+    from each process's copy, since no process can place arrays on another's devices."""
+    return jax.tree_util.tree_map(
+        lambda x: jax.make_array_from_callback(x.shape, self.replicated, lambda index: x[index]),
+        state)
 
   def step(self, state, batch, rng, task):
     if task not in self._steps:
@@ -219,11 +225,23 @@ def make_train_iterators(cfg) -> dict:
 
 
 class _StopFlag:
-  """Turns SIGINT/SIGTERM into a request to checkpoint and stop after the current step."""
+  """Turns SIGINT/SIGTERM into a request to checkpoint and stop.
 
-  def __init__(self):
+  One process stops after the current step. Several stop together: every `every` steps they
+  agree (one small collective) whether any of them got a signal, so a signal on one host stops
+  all of them at the same step, within `every` steps, with one checkpoint.
+  """
+
+  def __init__(self, every: int):
     self.requested = False
+    self.every = max(int(every), 1)
     self._previous = {}
+
+  def agreed(self, step: int) -> bool:
+    """Whether the run stops before step `step` (the same answer on every process)."""
+    if jax.process_count() == 1:
+      return self.requested
+    return step % self.every == 0 and hosts.any_process(self.requested)
 
   def __enter__(self):
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -261,13 +279,17 @@ class _InputWatch:
 
 
 class MetricLogger:
-  """Appends metrics to workdir/metrics.jsonl and writes TensorBoard events (no TensorFlow)."""
+  """Appends metrics to workdir/metrics.jsonl and writes TensorBoard events (no TensorFlow); on
+  the primary process only (the others' metrics are the same replicated values)."""
 
   def __init__(self, workdir: str):
     self.path = os.path.join(workdir, 'metrics.jsonl')
-    self.tb = tensorboardX.SummaryWriter(os.path.join(workdir, 'tensorboard'))
+    self.tb = (tensorboardX.SummaryWriter(os.path.join(workdir, 'tensorboard'))
+               if hosts.is_primary() else None)
 
   def write(self, step: int, metrics: dict):
+    if self.tb is None:
+      return
     scalars = {k: float(v) for k, v in metrics.items()}
     with open(self.path, 'a') as f:
       f.write(json.dumps({'step': step, **scalars}) + '\n')
@@ -276,19 +298,40 @@ class MetricLogger:
     self.tb.flush()
 
   def close(self):
-    self.tb.close()
+    if self.tb is not None:
+      self.tb.close()
+
+
+def _gathered_data_state(iterators: dict) -> dict:
+  """The checkpoint's `data` item: every process's pipeline states, in process order."""
+  return {'processes': hosts.allgather_json({h: it.get_state() for h, it in iterators.items()})}
+
+
+def _own_data_state(saved: dict, workdir: str) -> dict:
+  """This process's pipeline states from a checkpoint's `data` item; RunError if the checkpoint
+  was written by another number of processes (their shards of the data differ)."""
+  states = saved['processes'] if 'processes' in saved else [saved]   # older one-process format
+  if len(states) != jax.process_count():
+    raise RunError(f'{workdir}: its latest checkpoint was written by {len(states)} processes; '
+                   f'resume it with {len(states)} (now {jax.process_count()}), or train in a new '
+                   'workdir')
+  return states[jax.process_index()]
 
 
 def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
   """Trains `cfg` in `workdir` (resuming if it holds checkpoints), then evaluates it.
 
-  SIGINT/SIGTERM stop the run after the current step with a checkpoint. Returns the final
-  validation metrics, or {} when the run was stopped early.
+  SIGINT/SIGTERM stop the run with a checkpoint (`_StopFlag`). Returns the final validation
+  metrics, or {} when the run was stopped early. Under several processes (`hosts`) every process
+  calls this with the same arguments; the primary alone prints, logs and writes the files.
   """
   config_lib.check_config(cfg)
+  primary = hosts.is_primary()
+  progress = progress and primary
   os.makedirs(workdir, exist_ok=True)
-  cfg = datasets.resolve_datasets(cfg, progress)
-  checkpoints.write_config(workdir, cfg)
+  cfg = hosts.primary_first(lambda: datasets.resolve_datasets(cfg, progress))
+  if primary:
+    checkpoints.write_config(workdir, cfg)
   setup = make_setup(cfg)
   runner = Runner(setup)
   finite_inputs = []                           # per batch of this run: were its inputs finite?
@@ -296,41 +339,43 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
                for head, it in make_train_iterators(cfg).items()}
   manager = checkpoints.checkpoint_manager(workdir, cfg)
   if manager.latest_step() is not None:
-    state, data_state = checkpoints.restore_checkpoint(manager, setup,
+    state, saved_data = checkpoints.restore_checkpoint(manager, setup,
                                                        sharding=runner.replicated)
-    for head, it in iterators.items():
-      it.set_state(data_state[head])
-    print(f'resumed from {workdir} at step {int(state.step)}')
+    for head, state_of_head in _own_data_state(saved_data, workdir).items():
+      iterators[head].set_state(state_of_head)
+    if primary:
+      print(f'resumed from {workdir} at step {int(state.step)}')
   else:
     state = init_state(setup, jax.random.key(cfg.seed))
   state = runner.replicate(state)
   logger = MetricLogger(workdir)
-  step = int(jax.device_get(state.step))
+  step = first_step = int(jax.device_get(state.step))
+  streak = int(jax.device_get(state.nonfinite_streak))
   num_steps = int(cfg.train.num_steps)
   history, pending = [], None
   last_time, last_step = time.time(), step
-  data_state = lambda: {h: it.get_state() for h, it in iterators.items()}
+  save = lambda metrics=None: checkpoints.save_checkpoint(
+      manager, state, _gathered_data_state(iterators), metrics)
   best_key = config_lib.best_metric_key(cfg)
 
-  def check_streak(done_step: int, task: str):
-    """TrainingError once `max_nonfinite` consecutive steps up to `done_step` were non-finite."""
-    streak = int(jax.device_get(state.nonfinite_streak))
-    if streak < cfg.train.max_nonfinite:
-      return
-    bad_inputs = finite_inputs[-streak:].count(False)
-    cause = (f'{bad_inputs} of them had non-finite inputs (image or motion): check the data '
-             '(python -m imseg_jax.data.validate ROOT) and data.flow_scale' if bad_inputs else
-             'their inputs were finite: lower train.lr or enable train.grad_clip')
-    raise TrainingError(
-        f'{streak} consecutive steps had a non-finite loss (the last at step {done_step}, task '
-        f'{task!r}); {cause}. The last finite state is in {workdir}/checkpoints.')
-
   def finish_pending():
-    nonlocal history, last_time, last_step
+    """Reads the metrics of the step dispatched before the last one (so the device is never
+    idle waiting for the host), tracks the non-finite streak and logs every `log_every` steps."""
+    nonlocal history, last_time, last_step, streak
     if pending is None:
       return
     done_step, task, metrics = pending
     metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
+    streak = streak + 1 if metrics['nonfinite'] else 0
+    if streak >= cfg.train.max_nonfinite:
+      known = finite_inputs[max(done_step - first_step - streak, 0):done_step - first_step]
+      bad_inputs = known.count(False)
+      cause = (f'{bad_inputs} of them had non-finite inputs (image or motion): check the data '
+               '(python -m imseg_jax.data.validate ROOT) and data.flow_scale' if bad_inputs else
+               'their inputs were finite: lower train.lr or enable train.grad_clip')
+      raise TrainingError(
+          f'{streak} consecutive steps had a non-finite loss (the last at step {done_step}, task '
+          f'{task!r}); {cause}. The last finite state is in {workdir}/checkpoints.')
     history.append({f'{task}/{k}': v for k, v in metrics.items()})
     if done_step % cfg.train.log_every == 0 or done_step == num_steps:
       now = time.time()
@@ -342,19 +387,17 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
       logged['images_per_s'] = (done_step - last_step) * cfg.train.batch_size / max(now - last_time,
                                                                                      1e-9)
       logger.write(done_step, logged)
-      if bar is not None:
-        bar.set_postfix({k.split('/')[-1]: f'{v:.3g}' for k, v in logged.items()
-                         if k.split('/')[-1] in ('loss', 'conf', 'box', 'mask', 'fp', 'lr',
-                                                 'images_per_s')})
+      bar.set_postfix({k.split('/')[-1]: f'{v:.3g}' for k, v in logged.items()
+                       if k.split('/')[-1] in ('loss', 'conf', 'box', 'mask', 'fp', 'lr',
+                                               'images_per_s')})
       history, last_time, last_step = [], now, done_step
 
   bar = tqdm.tqdm(total=num_steps, initial=step, desc='train', disable=not progress,
                   dynamic_ncols=True)
   try:
-    with _StopFlag() as stop:
-      while step < num_steps and not stop.requested:
+    with _StopFlag(cfg.train.log_every) as stop:
+      while step < num_steps and not stop.agreed(step):
         task, state, metrics = runner.step_at(state, iterators, step)
-        check_streak(step + 1, task)
         finish_pending()
         pending = (step + 1, task, metrics)
         step += 1
@@ -365,40 +408,44 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
           results = evaluate.validation_metrics(setup.model, variables(state), cfg,
                                                 progress=False)
           logger.write(step, {f'val/{k}': v for k, v in results.items()})
-          checkpoints.save_checkpoint(manager, state, data_state(),
-                                      {best_key: results.get(best_key, 0.0)})
+          save({best_key: results.get(best_key, 0.0)})
         elif step % cfg.train.ckpt_every == 0:
-          checkpoints.save_checkpoint(manager, state, data_state())
+          save()
       finish_pending()
   except TrainingError:
     # Non-finite steps never changed the state: it is the last finite one.
-    checkpoints.save_checkpoint(manager, state, data_state())
+    save()
     raise
   finally:
     bar.close()
     manager.wait_until_finished()
   if step < num_steps:
-    checkpoints.save_checkpoint(manager, state, data_state())
+    save()
     manager.wait_until_finished()
     return {}
   if step not in manager.all_steps():          # before evaluating: a stop now loses no step
-    checkpoints.save_checkpoint(manager, state, data_state())
+    save()
     manager.wait_until_finished()
-  return _final_evaluation(setup, state, cfg, workdir, logger, step, progress)
+  results = _final_evaluation(setup, state, cfg, workdir, logger, step, progress)
+  hosts.barrier('imseg_jax.trainer.done')      # the primary's files are written
+  return results
 
 
 def _final_evaluation(setup, state, cfg, workdir: str, logger, step: int, progress: bool) -> dict:
   """Validates the trained state, draws the overlays and writes `final_metrics.json` last, so a
   workdir without it (a run stopped while evaluating) is evaluated again by the next run; with
-  it, its metrics are returned as they are."""
+  it, its metrics are returned as they are. Every process validates its shard (the metrics are
+  gathered); the primary draws and writes."""
   final_path = os.path.join(workdir, 'final_metrics.json')
-  if os.path.isfile(final_path):
+  if hosts.any_process(os.path.isfile(final_path)):
     logger.close()
     with open(final_path) as f:
       return json.load(f)
   results = evaluate.validation_metrics(setup.model, variables(state), cfg, progress=progress)
   logger.write(step, {f'val/{k}': v for k, v in results.items()})
   logger.close()
+  if not hosts.is_primary():
+    return results
   if cfg.train.num_overlays:
     paths = evaluate.write_overlays(setup.model, variables(state), cfg,
                                    os.path.join(workdir, 'overlays'), progress)

@@ -13,7 +13,7 @@ PACKAGE = ROOT / 'imseg_jax'
 
 # Layers, lowest first (docs/architecture.md): a module may import its own layer and those below.
 LAYERS = (
-    ('imseg_jax.errors', 'imseg_jax.config', 'imseg_jax.exported'),
+    ('imseg_jax.errors', 'imseg_jax.config', 'imseg_jax.exported', 'imseg_jax.hosts'),
     ('imseg_jax.data', 'imseg_jax.models', 'imseg_jax.boxes', 'imseg_jax.anchors',
      'imseg_jax.masks', 'imseg_jax.losses', 'imseg_jax.postprocess', 'imseg_jax.head_fusion',
      'imseg_jax.viz', 'imseg_jax.charts'),

@@ -1,0 +1,191 @@
+"""Two processes training one model on the CPU (jax.distributed with gloo collectives).
+
+Each test launches two local processes that find each other through JAX_COORDINATOR_ADDRESS /
+JAX_NUM_PROCESSES / JAX_PROCESS_ID, as two hosts would: a step on a global batch split over them
+equals the one-process step; `python -m imseg_jax.train` run by both writes one set of logs,
+evaluates over the whole split (the same AP as a one-process `evaluate`), and a SIGINT to one of
+them stops both with one checkpoint.
+"""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+
+from imseg_jax import config as config_lib
+from imseg_jax import errors
+from imseg_jax import hosts
+from imseg_jax.data import datasets
+
+TINY = 'configs/synthetic/tiny.py'
+
+EQUALITY_SCRIPT = textwrap.dedent('''
+    import json, sys
+    from imseg_jax import hosts
+    hosts.initialize_from_env()
+    import jax
+    import numpy as np
+    from imseg_jax import config as config_lib, train_state, trainer
+    from imseg_jax.data import datasets, pipeline
+    cfg = config_lib.load_config(sys.argv[1])
+    cfg.train.batch_size = 4
+    cfg = datasets.resolve_datasets(cfg, progress=False)
+    assert not cfg.model.frozen_bn            # BatchNorm trains: its statistics are global too
+    setup = train_state.make_setup(cfg)
+    ds = cfg.datasets.main
+    loader = pipeline.make_loader(ds.root, ds.train_split, cfg.data, cfg.model.motion_mode, 4,
+                                  train=True, seed=1, shard_index=0, shard_count=1)
+    batch = trainer.model_batch(next(iter(loader)))       # the global batch, on both processes
+    fresh = lambda: train_state.init_state(setup, jax.random.key(0))
+    rng = jax.random.key(3)
+    i = jax.process_index()
+    runner = trainer.Runner(setup)                         # both processes' devices
+    local = {k: v[2 * i:2 * i + 2] for k, v in batch.items()}
+    state, metrics = runner.step(runner.replicate(fresh()), runner.shard_batch(local), rng,
+                                 'motion')
+    two = jax.device_get((state.params, state.batch_stats, metrics['loss']))
+    alone = trainer.Runner(setup, jax.sharding.Mesh(np.array(jax.local_devices()[:1]), ('data',)))
+    state, metrics = alone.step(alone.replicate(fresh()), alone.shard_batch(batch), rng, 'motion')
+    one = jax.device_get((state.params, state.batch_stats, metrics['loss']))
+    start = jax.device_get(fresh().params)
+    err = lambda a, b: max(float(np.max(np.abs(np.asarray(x) - np.asarray(y))))
+                           for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+    print(json.dumps({'devices': jax.device_count(), 'processes': jax.process_count(),
+                      'params': err(one[0], two[0]), 'batch_stats': err(one[1], two[1]),
+                      'loss': err(one[2], two[2]), 'moved': err(one[0], start)}))
+''')
+
+
+def _free_port() -> int:
+  with socket.socket() as s:
+    s.bind(('localhost', 0))
+    return s.getsockname()[1]
+
+
+def _launch(argv, repo_root, cache, log_dir, count=2):
+  """Starts `count` processes of `argv` as one distributed job; returns (Popen, log path) pairs."""
+  address = f'localhost:{_free_port()}'
+  procs = []
+  for i in range(count):
+    env = dict(os.environ, IMSEG_JAX_CACHE=str(cache), PYTHONPATH=str(repo_root),
+               JAX_COORDINATOR_ADDRESS=address, JAX_NUM_PROCESSES=str(count),
+               JAX_PROCESS_ID=str(i))
+    log = log_dir / f'process{i}.log'
+    with open(log, 'w') as out:
+      procs.append((subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, env=env,
+                                     cwd=repo_root), log))
+  return procs
+
+
+def _wait(procs, timeout=600):
+  """The processes' (return code, output) once all have ended."""
+  deadline = time.time() + timeout
+  for proc, _ in procs:
+    try:
+      proc.wait(max(deadline - time.time(), 1))
+    except subprocess.TimeoutExpired:
+      for p, _ in procs:
+        p.kill()
+      raise
+  return [(proc.returncode, log.read_text()) for proc, log in procs]
+
+
+@pytest.fixture(scope='module')
+def cache(tmp_path_factory, repo_root):
+  path = tmp_path_factory.mktemp('cache')
+  old = os.environ.get('IMSEG_JAX_CACHE')
+  os.environ['IMSEG_JAX_CACHE'] = str(path)
+  datasets.resolve_datasets(config_lib.load_config(str(repo_root / TINY)), progress=False)
+  yield path
+  if old is None:
+    os.environ.pop('IMSEG_JAX_CACHE')
+  else:
+    os.environ['IMSEG_JAX_CACHE'] = old
+
+
+def test_a_step_over_two_processes_equals_one_process(repo_root, cache, tmp_path):
+  script = tmp_path / 'equality.py'
+  script.write_text(EQUALITY_SCRIPT)
+  results = _wait(_launch([sys.executable, str(script), str(repo_root / TINY)], repo_root, cache,
+                          tmp_path))
+  for rc, out in results:
+    assert rc == 0, out[-3000:]
+  result = json.loads(results[0][1].strip().splitlines()[-1])
+  assert result['devices'] == 2 and result['processes'] == 2
+  assert result['moved'] > 1e-4, result          # the step really changed the parameters
+  assert result['params'] < 1e-5 and result['batch_stats'] < 1e-5, result
+  assert result['loss'] < 1e-5, result
+
+
+def _train_argv(workdir, *extra):
+  return [sys.executable, '-m', 'imseg_jax.train', '--config', TINY, '--workdir', str(workdir),
+          '--no-progress', *extra]
+
+
+def test_two_processes_stop_together_log_once_and_evaluate_the_whole_split(repo_root, cache,
+                                                                           tmp_path):
+  workdir = tmp_path / 'work'
+  # A SIGINT to process 1 alone, once training runs, stops both at one step with one checkpoint.
+  procs = _launch(_train_argv(workdir, '--config.train.num_steps=1000',
+                              '--config.train.ckpt_every=1000'), repo_root, cache, tmp_path)
+  deadline = time.time() + 600
+  while not (workdir / 'metrics.jsonl').exists() and time.time() < deadline:
+    assert all(p.poll() is None for p, _ in procs), [log.read_text()[-2000:] for _, log in procs]
+    time.sleep(0.5)
+  procs[1][0].send_signal(signal.SIGINT)
+  results = _wait(procs)
+  for rc, out in results:
+    assert rc == 0, out[-3000:]
+  assert 'received SIGINT' in results[1][1]
+  steps = sorted(int(p.name) for p in (workdir / 'checkpoints').iterdir() if p.name.isdigit())
+  assert len(steps) == 1 and 0 < steps[0] < 1000, steps
+  assert not (workdir / 'final_metrics.json').exists()
+
+  # Resumed by both to a few more steps: trains, evaluates over both shards, and logs once.
+  last = steps[0] + 2
+  results = _wait(_launch(_train_argv(workdir, f'--config.train.num_steps={last}'), repo_root,
+                          cache, tmp_path))
+  for rc, out in results:
+    assert rc == 0, out[-3000:]
+  assert 'final validation metrics' in results[0][1]
+  assert 'final validation metrics' not in results[1][1] and 'workdir' not in results[1][1]
+  logged = [json.loads(line)['step'] for line in
+            (workdir / 'metrics.jsonl').read_text().splitlines()]
+  assert logged == sorted(set(logged)), logged   # one writer: no step twice
+  final = json.loads((workdir / 'final_metrics.json').read_text())
+
+  # The AP is over the whole validation split: a one-process evaluation gives the same.
+  out = tmp_path / 'eval.json'
+  env = dict(os.environ, IMSEG_JAX_CACHE=str(cache))
+  done = subprocess.run([sys.executable, '-m', 'imseg_jax.evaluate', '--workdir', str(workdir),
+                         '--out', str(out), '--no-progress'], capture_output=True, text=True,
+                        env=env, cwd=repo_root, timeout=600)
+  assert done.returncode == 0, done.stderr[-3000:]
+  alone = json.loads(out.read_text())
+  assert alone['data']['num_images'] == 8
+  for key in ('mask', 'box'):
+    for name in ('AP', 'AP50'):
+      assert final[f'motion/{key}_{name}'] == pytest.approx(alone['motion'][key][name], abs=1e-9)
+  assert final['pixel/moving_iou'] == pytest.approx(alone['pixel']['moving_iou'], abs=1e-9)
+
+
+@pytest.mark.parametrize('environ, message', [
+    ({'JAX_COORDINATOR_ADDRESS': 'localhost:1234'}, 'JAX_NUM_PROCESSES, JAX_PROCESS_ID not'),
+    ({'JAX_COORDINATOR_ADDRESS': 'h:1', 'JAX_NUM_PROCESSES': '2', 'JAX_PROCESS_ID': 'x'},
+     'must be integers'),
+    ({'JAX_COORDINATOR_ADDRESS': 'h:1', 'JAX_NUM_PROCESSES': '2', 'JAX_PROCESS_ID': '2'},
+     r'not in \[0, JAX_NUM_PROCESSES=2\)'),
+])
+def test_a_partial_environment_is_a_clear_error(environ, message):
+  with pytest.raises(errors.UserError, match=message):
+    hosts.initialize_from_env(environ)
+
+
+def test_no_environment_is_one_process():
+  assert hosts.initialize_from_env({'SLURM_NTASKS': '1', 'SLURM_STEP_NODELIST': 'n1'}) is False
