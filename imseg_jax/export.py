@@ -28,6 +28,7 @@ import json
 import logging
 import os
 import sys
+import tempfile
 
 import jax
 import jax.numpy as jnp
@@ -157,6 +158,35 @@ def fuse_clips(graph) -> int:
   return len(fused)
 
 
+def optimize_graph(proto):
+  """The ONNX model `proto` after onnxruntime's basic graph optimizations, as plain ONNX.
+
+  jax2onnx keeps jax's NHWC layout and wraps every `Conv` (NCHW in ONNX) in a pair of
+  `Transpose`s, with the batch norm's scale and shift as `Mul`/`Add` of constants computed in the
+  graph between them. The basic level (constant folding, cancelling transposes through
+  element-wise ops, folding `Mul`/`Add` of constants into the `Conv` before them) is
+  hardware-independent and writes only standard ONNX operators. OpenVINO does not cancel those
+  transposes itself: they took a third of its time on MobileNetV2 (docs/export.md, latency).
+  The values are the same up to float rounding.
+  """
+  import onnx  # pylint: disable=import-outside-toplevel
+  import onnxruntime  # pylint: disable=import-outside-toplevel
+  options = onnxruntime.SessionOptions()
+  options.graph_optimization_level = onnxruntime.GraphOptimizationLevel.ORT_ENABLE_BASIC
+  options.log_severity_level = 3                 # its notes on initialisers it drops
+  with tempfile.TemporaryDirectory() as tmp:
+    options.optimized_model_filepath = os.path.join(tmp, 'optimized.onnx')
+    onnxruntime.InferenceSession(proto.SerializeToString(), options,
+                                 providers=['CPUExecutionProvider'])
+    optimized = onnx.load(options.optimized_model_filepath)
+  # onnxruntime declares every opset it knows; keep those the graph uses.
+  used = {node.domain for node in optimized.graph.node}
+  kept = [o for o in optimized.opset_import if o.domain in used]
+  del optimized.opset_import[:]
+  optimized.opset_import.extend(kept)
+  return optimized
+
+
 def export_onnx(cfg, model, variables, batch: int, path: str, source: dict,
                 opset: int = ONNX_OPSET) -> dict:
   """Writes `path` (.onnx): the model function (with `model.layer_impl='xla'`) converted by
@@ -182,6 +212,7 @@ def export_onnx(cfg, model, variables, batch: int, path: str, source: dict,
                            input_names=[i['name'] for i in meta['inputs']],
                            output_names=[o['name'] for o in meta['outputs']])
   fuse_clips(proto.graph)
+  proto = optimize_graph(proto)
   entry = proto.metadata_props.add()
   entry.key, entry.value = exported.METADATA_KEY, json.dumps(meta, sort_keys=True)
   with open(path, 'wb') as f:
