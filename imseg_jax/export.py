@@ -14,6 +14,7 @@ input size and batch, its input/output signature and the config it came from
 - `onnx`: the same function converted by jax2onnx (onnxruntime and OpenVINO run it on the CPU).
   The network is traced with XLA's own operators (`model.layer_impl='xla'`): a depthwise
   convolution becomes one grouped `Conv` instead of the k*k shifted slices of `models/layers.py`.
+  The graph is then simplified for the runtimes (`fuse_clips`, `optimize_graph`).
 
 After writing, the command runs the file and the Flax model on the same random inputs and prints
 their largest difference relative to the largest activation and whether the detections match
@@ -190,11 +191,13 @@ def optimize_graph(proto):
 def export_onnx(cfg, model, variables, batch: int, path: str, source: dict,
                 opset: int = ONNX_OPSET) -> dict:
   """Writes `path` (.onnx): the model function (with `model.layer_impl='xla'`) converted by
-  jax2onnx, the metadata in `metadata_props`."""
+  jax2onnx and simplified by `fuse_clips` and `optimize_graph`, the metadata in
+  `metadata_props`."""
   try:
     import jax2onnx  # pylint: disable=import-outside-toplevel
+    import onnxruntime  # pylint: disable=import-outside-toplevel,unused-import  # optimize_graph
   except ImportError as e:
-    raise UserError('--format onnx needs jax2onnx: pip install "imseg-jax[export]"') from e
+    raise UserError(f'--format onnx needs {e.name}: pip install "imseg-jax[export]"') from e
   # jax2onnx imports every plugin and warns about those of libraries this jax does not match.
   for name in ('jax2onnx', 'onnx_ir'):
     logging.getLogger(name).setLevel(logging.ERROR)

@@ -84,6 +84,10 @@ def test_onnx_depthwise_convolutions_are_grouped_convs(tiny, files):
   assert sorted(groups) == sorted(depthwise) and depthwise
   # ReLU6 is one Clip (export.fuse_clips), not a Max/Min pair.
   assert any(n.op_type == 'Clip' for n in graph.node)
+  # jax2onnx puts two Transposes around each Conv; export.optimize_graph cancels those between
+  # convolutions (and folds the batch norms' Mul/Add into them).
+  ops = [n.op_type for n in graph.node]
+  assert ops.count('Transpose') < ops.count('Conv') and 'Sqrt' not in ops
 
 
 def test_loader_runs_stablehlo_without_flax_or_the_package(files):
