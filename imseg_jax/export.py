@@ -14,6 +14,7 @@ input size and batch, its input/output signature and the config it came from
 - `onnx`: the same function converted by jax2onnx (onnxruntime and OpenVINO run it on the CPU).
   The network is traced with XLA's own operators (`model.layer_impl='xla'`): a depthwise
   convolution becomes one grouped `Conv` instead of the k*k shifted slices of `models/layers.py`.
+  The graph is then simplified for the runtimes (`fuse_clips`, `optimize_graph`).
 
 After writing, the command runs the file and the Flax model on the same random inputs and prints
 their largest difference relative to the largest activation and whether the detections match
@@ -28,6 +29,7 @@ import json
 import logging
 import os
 import sys
+import tempfile
 
 import jax
 import jax.numpy as jnp
@@ -157,14 +159,45 @@ def fuse_clips(graph) -> int:
   return len(fused)
 
 
+def optimize_graph(proto):
+  """The ONNX model `proto` after onnxruntime's basic graph optimizations, as plain ONNX.
+
+  jax2onnx keeps jax's NHWC layout and wraps every `Conv` (NCHW in ONNX) in a pair of
+  `Transpose`s, with the batch norm's scale and shift as `Mul`/`Add` of constants computed in the
+  graph between them. The basic level (constant folding, cancelling transposes through
+  element-wise ops, folding `Mul`/`Add` of constants into the `Conv` before them) is
+  hardware-independent and writes only standard ONNX operators. OpenVINO does not cancel those
+  transposes itself: they took a third of its time on MobileNetV2 (docs/export.md, latency).
+  The values are the same up to float rounding.
+  """
+  import onnx  # pylint: disable=import-outside-toplevel
+  import onnxruntime  # pylint: disable=import-outside-toplevel
+  options = onnxruntime.SessionOptions()
+  options.graph_optimization_level = onnxruntime.GraphOptimizationLevel.ORT_ENABLE_BASIC
+  options.log_severity_level = 3                 # its notes on initialisers it drops
+  with tempfile.TemporaryDirectory() as tmp:
+    options.optimized_model_filepath = os.path.join(tmp, 'optimized.onnx')
+    onnxruntime.InferenceSession(proto.SerializeToString(), options,
+                                 providers=['CPUExecutionProvider'])
+    optimized = onnx.load(options.optimized_model_filepath)
+  # onnxruntime declares every opset it knows; keep those the graph uses.
+  used = {node.domain for node in optimized.graph.node}
+  kept = [o for o in optimized.opset_import if o.domain in used]
+  del optimized.opset_import[:]
+  optimized.opset_import.extend(kept)
+  return optimized
+
+
 def export_onnx(cfg, model, variables, batch: int, path: str, source: dict,
                 opset: int = ONNX_OPSET) -> dict:
   """Writes `path` (.onnx): the model function (with `model.layer_impl='xla'`) converted by
-  jax2onnx, the metadata in `metadata_props`."""
+  jax2onnx and simplified by `fuse_clips` and `optimize_graph`, the metadata in
+  `metadata_props`."""
   try:
     import jax2onnx  # pylint: disable=import-outside-toplevel
+    import onnxruntime  # pylint: disable=import-outside-toplevel,unused-import  # optimize_graph
   except ImportError as e:
-    raise UserError('--format onnx needs jax2onnx: pip install "imseg-jax[export]"') from e
+    raise UserError(f'--format onnx needs {e.name}: pip install "imseg-jax[export]"') from e
   # jax2onnx imports every plugin and warns about those of libraries this jax does not match.
   for name in ('jax2onnx', 'onnx_ir'):
     logging.getLogger(name).setLevel(logging.ERROR)
@@ -182,6 +215,7 @@ def export_onnx(cfg, model, variables, batch: int, path: str, source: dict,
                            input_names=[i['name'] for i in meta['inputs']],
                            output_names=[o['name'] for o in meta['outputs']])
   fuse_clips(proto.graph)
+  proto = optimize_graph(proto)
   entry = proto.metadata_props.add()
   entry.key, entry.value = exported.METADATA_KEY, json.dumps(meta, sort_keys=True)
   with open(path, 'wb') as f:
