@@ -4,7 +4,8 @@ The train step is one pure function `train_step(setup, state, batch, rng, task)`
 `train_state.py`. The default runner jits it with the batch sharded over a `data` mesh axis of
 every device (all hosts), so XLA averages the gradients;
 `jax.pmap(functools.partial(train_step, ..., axis_name='data'), axis_name='data')` runs the same
-function per device, its loss normalisers and gradients reduced over the named axis.
+function per device, its loss normalisers, BatchNorm statistics and gradients reduced over the
+named axis. Either way the step equals the one-device step on the global batch.
 
 Multi-task training (the paper's alternation): `model.heads` lists the tasks in order; task `h`
 runs `train.tasks.<h>.steps` consecutive steps on its dataset, then the next task. A step updates
@@ -46,6 +47,7 @@ from imseg_jax.data import datasets
 from imseg_jax.data import files
 from imseg_jax.data import pipeline
 from imseg_jax.errors import RunError
+from imseg_jax.models import layers
 from imseg_jax.errors import TrainingError
 from imseg_jax.train_state import init_state
 from imseg_jax.train_state import make_setup
@@ -91,9 +93,10 @@ def train_step(setup: Setup, state: TrainState, batch: dict, rng: jax.Array, tas
   def loss_fn(trained_params):
     params = merge_params({**state.params, **trained_params})
     variables = {'params': params, 'batch_stats': state.batch_stats}
-    outputs, new_vars = setup.model.apply(variables, batch['image'], batch.get('motion'),
-                                          train=True, mutable=mutable,
-                                          rngs={'dropout': dropout_rng})
+    with layers.batch_axis(axis_name):      # BatchNorm: the global batch's statistics
+      outputs, new_vars = setup.model.apply(variables, batch['image'], batch.get('motion'),
+                                            train=True, mutable=mutable,
+                                            rngs={'dropout': dropout_rng})
     targets = losses.task_targets(batch, task)
     loss, terms = losses.head_loss(outputs[task], outputs['prototypes'], targets, setup.anchors,
                                    cfg.loss, rng, axis_name=axis_name)
@@ -104,7 +107,6 @@ def train_step(setup: Setup, state: TrainState, batch: dict, rng: jax.Array, tas
   if axis_name is not None:
     # Each device's loss is its share of the global loss (normalisers are global): sum them.
     grads = jax.lax.psum(grads, axis_name)
-    batch_stats = jax.lax.pmean(batch_stats, axis_name)
     loss = jax.lax.psum(loss, axis_name)
     terms = jax.lax.psum(terms, axis_name)
   grad_norm = optax.tree.norm(grads)

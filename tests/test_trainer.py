@@ -220,7 +220,7 @@ DATA_PARALLEL_SCRIPT = textwrap.dedent('''
     from imseg_jax.data import datasets
     cfg = config_lib.load_config(sys.argv[1])
     cfg.train.batch_size = 4
-    cfg.model.frozen_bn = True    # one sample per device: per-device BN statistics would differ
+    assert not cfg.model.frozen_bn   # BatchNorm trains: its statistics must be the global batch's
     cfg = datasets.resolve_datasets(cfg)
     setup = train_state.make_setup(cfg)
     local = trainer.model_batch(next(trainer.make_train_iterators(cfg)['motion']))

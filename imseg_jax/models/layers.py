@@ -39,6 +39,7 @@ KERNEL_INIT = nn.initializers.variance_scaling(2.0, 'fan_out', 'normal')
 _GRAD_BLOCK_BYTES = 1 << 16
 LAYER_IMPLS = ('auto', 'slices', 'xla')
 _LAYER_IMPL = contextvars.ContextVar('layer_impl', default='auto')
+_BATCH_AXIS = contextvars.ContextVar('batch_axis', default=None)
 
 
 def check_layer_impl(name: str) -> str:
@@ -57,6 +58,18 @@ def layer_impl(name: str):
     yield
   finally:
     _LAYER_IMPL.reset(token)
+
+
+@contextlib.contextmanager
+def batch_axis(axis_name: str | None):
+  """BatchNorm layers traced inside this context (in training mode) average their batch
+  statistics over the named mapped axis, so under `jax.pmap`/`shard_map` every device normalises
+  with the statistics of the whole global batch, as one device would; None: this device's."""
+  token = _BATCH_AXIS.set(axis_name)
+  try:
+    yield
+  finally:
+    _BATCH_AXIS.reset(token)
 
 
 def _use_slices() -> bool:
@@ -274,7 +287,8 @@ class BatchNorm(nn.Module):
   frozen: always normalise with the running statistics and never update them (train or not).
   Otherwise training normalises with the batch statistics and updates `batch_stats` (the caller
   passes mutable=['batch_stats']) like PyTorch: running = momentum * running + (1 - momentum) *
-  batch, with the unbiased batch variance; momentum 0.9 here is PyTorch's 0.1.
+  batch, with the unbiased batch variance; momentum 0.9 here is PyTorch's 0.1. Inside
+  `batch_axis(name)` the batch is the global one over that mapped axis (equal shards).
   """
   frozen: bool = True
   momentum: float = 0.9
@@ -290,10 +304,12 @@ class BatchNorm(nn.Module):
     running_var = self.variable('batch_stats', 'var', jnp.ones, (channels,), jnp.float32)
     if train and not self.frozen:
       xf = x.astype(jnp.float32)
-      mean = xf.mean(axis=(0, 1, 2))
-      var = jnp.square(xf - mean).mean(axis=(0, 1, 2))
+      axis = _BATCH_AXIS.get()
+      average = (lambda v: v) if axis is None else (lambda v: jax.lax.pmean(v, axis))
+      mean = average(xf.mean(axis=(0, 1, 2)))
+      var = average(jnp.square(xf - mean).mean(axis=(0, 1, 2)))
       if not self.is_initializing():
-        count = x.size // channels
+        count = x.size // channels * (1 if axis is None else jax.lax.axis_size(axis))
         unbiased = var * (count / max(count - 1, 1))
         running_mean.value = self.momentum * running_mean.value + (1 - self.momentum) * mean
         running_var.value = self.momentum * running_var.value + (1 - self.momentum) * unbiased
