@@ -16,6 +16,7 @@ import ml_collections
 
 CATEGORIES = ('car', 'van', 'truck', 'pedestrian', 'cyclist')
 HEADS = ('motion', 'semantic')             # the model's heads; `model.heads` lists a subset
+DTYPES = ('float32', 'bfloat16')           # `model.dtype`: what the network computes in
 
 
 def head_params_key(head: str) -> str:
@@ -79,6 +80,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.model.freeze_stages = 0                # backbone stages (from the stem) excluded from training
   c.model.drop_path_rate = 0.0             # EfficientNet stochastic depth (torchvision: 0.2)
   c.model.layer_impl = 'auto'              # 'slices' (XLA:CPU: shifted slices, 1x1 matmuls) | 'xla' | 'auto'
+  c.model.dtype = 'float32'                # 'float32' | 'bfloat16' compute; params, BN stats, losses f32
   c.model.pretrained = ''                  # torchvision ImageNet weights (.pth/.npz) for every backbone; '' = random
   c.model.anchors = ml_collections.ConfigDict()
   c.model.anchors.scales = (24, 48, 96, 192, 384)   # px at the reference size, P3..P7
@@ -139,15 +141,23 @@ def base_config() -> ml_collections.ConfigDict:
   return c
 
 
+def check_dtype(name: str) -> str:
+  """`name` if it is one of DTYPES (a `model.dtype`), else a ValueError naming the valid ones."""
+  if name not in DTYPES:
+    raise ValueError(f'unknown model.dtype {name!r}; valid: {", ".join(DTYPES)}')
+  return name
+
+
 def check_config(cfg: ml_collections.ConfigDict) -> None:
   """Refuses a training config that would not train the model it describes; raises ValueError.
 
-  Frozen BatchNorm (`model.frozen_bn`) and frozen backbone stages (`model.freeze_stages`) keep what
+  `model.dtype` must be one of DTYPES. Frozen BatchNorm (`model.frozen_bn`) and frozen backbone stages (`model.freeze_stages`) keep what
   the backbone starts with, which is only worth keeping when it is pretrained (`model.pretrained`).
   A randomly initialised BatchNorm is the identity (mean 0, variance 1, scale 1, bias 0): frozen,
   the network would train without any normalisation; frozen random stages would never learn.
   """
   model = cfg.model
+  check_dtype(model.dtype)
   if model.pretrained:
     return
   if model.frozen_bn:

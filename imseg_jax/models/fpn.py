@@ -8,8 +8,11 @@ ceil(n / 2**l) pixels (69, 35, 18, 9, 5 at 550).
 
 from __future__ import annotations
 
+import functools
+
 import flax.linen as nn
 import jax
+import jax.numpy as jnp
 
 from imseg_jax.models import layers
 
@@ -20,18 +23,21 @@ PYRAMID_LEVELS = ('P3', 'P4', 'P5', 'P6', 'P7')
 class XavierConv(nn.Module):
   """A k x k conv with bias as YOLACT initialises its non-backbone layers (Xavier-uniform, bias 0).
 
-  Runs on `layers.conv` (symmetric PyTorch padding, 1x1 as a matmul).
+  Runs on `layers.conv` (symmetric PyTorch padding, 1x1 as a matmul) in `dtype`; the parameters
+  stay float32.
   """
   features: int
   kernel_size: int = 3
   strides: int = 1
+  dtype: jnp.dtype = jnp.float32
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     kernel = self.param('kernel', nn.initializers.xavier_uniform(),
                         (self.kernel_size, self.kernel_size, x.shape[-1], self.features))
     bias = self.param('bias', nn.initializers.zeros, (self.features,))
-    return layers.conv(x, kernel, self.strides) + bias
+    return (layers.conv(x.astype(self.dtype), kernel.astype(self.dtype), self.strides)
+            + bias.astype(self.dtype))
 
 
 def resize_to(x: jax.Array, height: int, width: int) -> jax.Array:
@@ -45,22 +51,23 @@ def resize_to(x: jax.Array, height: int, width: int) -> jax.Array:
 
 
 class FPN(nn.Module):
-  """{'C3', 'C4', 'C5'} -> {'P3', ..., 'P7'}, each [B, h_l, w_l, channels]."""
+  """{'C3', 'C4', 'C5'} -> {'P3', ..., 'P7'}, each [B, h_l, w_l, channels], computed in dtype."""
   channels: int = 256
+  dtype: jnp.dtype = jnp.float32
 
   @nn.compact
   def __call__(self, features: dict[str, jax.Array]) -> dict[str, jax.Array]:
     missing = [k for k in BACKBONE_LEVELS if k not in features]
     if missing:
       raise ValueError(f'imseg_jax/models/fpn.py: backbone features lack {missing}')
-    laterals = [XavierConv(self.channels, 1, name=f'lateral_{level}')(features[level])
-                for level in BACKBONE_LEVELS]
+    conv = functools.partial(XavierConv, self.channels, dtype=self.dtype)
+    laterals = [conv(1, name=f'lateral_{level}')(features[level]) for level in BACKBONE_LEVELS]
     top_down = [laterals[-1]]
     for lateral in reversed(laterals[:-1]):
       top_down.insert(0, lateral + resize_to(top_down[0], lateral.shape[1], lateral.shape[2]))
-    pyramid = {level: nn.relu(XavierConv(self.channels, 3, name=f'smooth_{level}')(x))
+    pyramid = {level: nn.relu(conv(3, name=f'smooth_{level}')(x))
                for level, x in zip(PYRAMID_LEVELS, top_down)}
-    pyramid['P6'] = XavierConv(self.channels, 3, 2, name='downsample_P6')(pyramid['P5'])
-    pyramid['P7'] = XavierConv(self.channels, 3, 2, name='downsample_P7')(pyramid['P6'])
+    pyramid['P6'] = conv(3, 2, name='downsample_P6')(pyramid['P5'])
+    pyramid['P7'] = conv(3, 2, name='downsample_P7')(pyramid['P6'])
     return pyramid
 

@@ -24,21 +24,25 @@ class PredictionHead(nn.Module):
 
   num_classes is C, the foreground classes (1 for the class-agnostic motion head).
   `segm_logits` [B, h3, w3, C] is added when `segm_aux` and `train`; its conv is created at init
-  in either mode, so the parameter tree does not depend on `train`.
+  in either mode, so the parameter tree does not depend on `train`. Computed in dtype (the model
+  casts its outputs back to float32).
   """
   num_classes: int
   num_prototypes: int = 32
   num_anchors: int = 3
   channels: int = 256
   segm_aux: bool = True
+  dtype: jnp.dtype = jnp.float32
 
   @nn.compact
   def __call__(self, pyramid: dict[str, jax.Array], train: bool = False) -> dict[str, jax.Array]:
-    upfeature = XavierConv(self.channels, 3, name='upfeature')
+    upfeature = XavierConv(self.channels, 3, dtype=self.dtype, name='upfeature')
     outputs = {
-        'box_deltas': XavierConv(self.num_anchors * 4, 3, name='box'),
-        'class_logits': XavierConv(self.num_anchors * (self.num_classes + 1), 3, name='cls'),
-        'mask_coeffs': XavierConv(self.num_anchors * self.num_prototypes, 3, name='coeff'),
+        'box_deltas': XavierConv(self.num_anchors * 4, 3, dtype=self.dtype, name='box'),
+        'class_logits': XavierConv(self.num_anchors * (self.num_classes + 1), 3,
+                                   dtype=self.dtype, name='cls'),
+        'mask_coeffs': XavierConv(self.num_anchors * self.num_prototypes, 3,
+                                  dtype=self.dtype, name='coeff'),
     }
     per_level = {key: [] for key in outputs}
     for level in PYRAMID_LEVELS:
@@ -49,7 +53,7 @@ class PredictionHead(nn.Module):
     out = {key: jnp.concatenate(v, axis=1) for key, v in per_level.items()}  # [B, A_total, D]
     out['mask_coeffs'] = jnp.tanh(out['mask_coeffs'])
     if self.segm_aux and (train or self.is_initializing()):
-      segm = XavierConv(self.num_classes, 1, name=SEGM_AUX_NAME)(pyramid['P3'])
+      segm = XavierConv(self.num_classes, 1, dtype=self.dtype, name=SEGM_AUX_NAME)(pyramid['P3'])
       if train:
         out['segm_logits'] = segm                                    # [B, h3, w3, C]
     return out

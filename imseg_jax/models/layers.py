@@ -20,6 +20,11 @@ Padding is always explicit and symmetric like PyTorch (k // 2 on each side by de
 ceil(n / 2) and PyTorch weights give PyTorch's outputs. Parameters have flax `nn.Conv` shapes
 (kernel [kh, kw, in / groups, out], bias [out]) and `nn.BatchNorm` names (params `scale`, `bias`;
 batch_stats `mean`, `var`), so one init and one weight-import path serve every backbone.
+
+Each layer computes in its `dtype` (float32, or bfloat16 for `model.dtype='bfloat16'`): the
+parameters stay float32 and are cast inside the layer, so their gradients come back float32 and
+one checkpoint serves both; BatchNorm's statistics stay float32, and the custom kernel gradients
+accumulate in float32.
 """
 
 from __future__ import annotations
@@ -203,10 +208,11 @@ def _matmul_fwd(x, w):
 
 def _matmul_bwd(residuals, g):
   # Autodiff contracts g with x and transposes the result, which makes XLA:CPU copy a transposed
-  # g first (10x slower for big images); contracting x with g gives [Cin, Cout] directly.
+  # g first (10x slower for big images); contracting x with g gives [Cin, Cout] directly. The sum
+  # over every pixel accumulates in float32 also for bfloat16 inputs.
   x, w = residuals
   grad_w = jax.lax.dot_general(x.reshape(-1, w.shape[0]), g.reshape(-1, w.shape[1]),
-                               (((0,), (0,)), ((), ())))
+                               (((0,), (0,)), ((), ())), preferred_element_type=jnp.float32)
   return g @ w.T, grad_w.astype(w.dtype)
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import flax.linen as nn
 import jax
+import jax.numpy as jnp
 
 from imseg_jax.models.fpn import XavierConv
 from imseg_jax.models.fpn import resize_to
@@ -12,16 +13,18 @@ from imseg_jax.models.fpn import resize_to
 class Protonet(nn.Module):
   """3 x (3x3 conv + ReLU), bilinear x2 + ReLU, 3x3 conv + ReLU, 1x1 conv to K, ReLU.
 
-  [B, h3, w3, C] -> [B, 2 h3, 2 w3, num_prototypes]; the prototypes are non-negative.
+  [B, h3, w3, C] -> [B, 2 h3, 2 w3, num_prototypes]; the prototypes are non-negative. Computed
+  in dtype (the model casts its outputs back to float32).
   """
   channels: int = 256
   num_prototypes: int = 32
+  dtype: jnp.dtype = jnp.float32
 
   @nn.compact
   def __call__(self, p3: jax.Array) -> jax.Array:
     x = p3
     for i in range(3):
-      x = nn.relu(XavierConv(self.channels, 3, name=f'conv{i}')(x))
+      x = nn.relu(XavierConv(self.channels, 3, dtype=self.dtype, name=f'conv{i}')(x))
     x = nn.relu(resize_to(x, 2 * x.shape[1], 2 * x.shape[2]))
-    x = nn.relu(XavierConv(self.channels, 3, name='conv3')(x))
-    return nn.relu(XavierConv(self.num_prototypes, 1, name='prototypes')(x))
+    x = nn.relu(XavierConv(self.channels, 3, dtype=self.dtype, name='conv3')(x))
+    return nn.relu(XavierConv(self.num_prototypes, 1, dtype=self.dtype, name='prototypes')(x))

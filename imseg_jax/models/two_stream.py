@@ -50,14 +50,15 @@ def with_magnitude(flow: jax.Array) -> jax.Array:
 
 class Fusion(nn.Module):
   """Merges two level dicts: 'sum' adds them; 'concat' concatenates channels and projects each
-  level back to one stream's width with a 1x1 conv (`proj_<level>`)."""
+  level back to one stream's width with a 1x1 conv (`proj_<level>`, computed in dtype)."""
   method: str
+  dtype: jnp.dtype = jnp.float32
 
   @nn.compact
   def __call__(self, a: Features, b: Features) -> Features:
     if self.method == 'sum':
       return {k: a[k] + b[k] for k in a}
-    return {k: XavierConv(a[k].shape[-1], 1, name=f'proj_{k}')(
+    return {k: XavierConv(a[k].shape[-1], 1, dtype=self.dtype, name=f'proj_{k}')(
         jnp.concatenate([a[k], b[k]], axis=-1)) for k in a}
 
 

@@ -56,7 +56,11 @@ def motion_channels(model_cfg) -> int:
 
 
 class Yolact(nn.Module):
-  """image [B, H, W, 3], motion [B, H, W, c] or None -> prototypes and one output dict per head."""
+  """image [B, H, W, 3], motion [B, H, W, c] or None -> prototypes and one output dict per head.
+
+  Every layer computes in `dtype` from float32 parameters (cast inside the layer, so one parameter
+  tree serves both dtypes); BatchNorm statistics stay float32 and the outputs are float32.
+  """
   backbone_name: str
   width_multiplier: float
   frozen_bn: bool
@@ -73,27 +77,28 @@ class Yolact(nn.Module):
   num_anchors: int
   segm_aux: bool
   layer_impl: str = 'auto'   # `layers.layer_impl` of every layer (same parameters either way)
+  dtype: str = 'float32'     # what every layer computes in (config.DTYPES); parameters stay float32
 
   def setup(self):
     make_backbone = functools.partial(backbones.get_backbone, self.backbone_name,
                                       width_multiplier=self.width_multiplier,
                                       frozen_bn=self.frozen_bn,
-                                      drop_path_rate=self.drop_path_rate)
+                                      drop_path_rate=self.drop_path_rate, dtype=self.dtype)
     self.backbone = make_backbone()
-    self.fpn = FPN(self.fpn_channels)
+    self.fpn = FPN(self.fpn_channels, dtype=self.dtype)
     if self.motion_mode != 'rgb':
       method, point = two_stream.parse_fusion(self.fusion_name)
       if not self.shared_streams:
         self.motion_backbone = make_backbone()
         if point == 'fpn':
-          self.motion_fpn = FPN(self.fpn_channels)
+          self.motion_fpn = FPN(self.fpn_channels, dtype=self.dtype)
       elif not self.frozen_bn:
         self.motion_stream_statistics = two_stream.MotionStreamStatistics()
-      self.fusion = two_stream.Fusion(method)
-    self.protonet = Protonet(self.protonet_channels, self.num_prototypes)
+      self.fusion = two_stream.Fusion(method, dtype=self.dtype)
+    self.protonet = Protonet(self.protonet_channels, self.num_prototypes, dtype=self.dtype)
     head = functools.partial(PredictionHead, num_prototypes=self.num_prototypes,
                              num_anchors=self.num_anchors, channels=self.head_channels,
-                             segm_aux=self.segm_aux)
+                             segm_aux=self.segm_aux, dtype=self.dtype)
     if 'motion' in self.heads:
       self.motion_head = head(num_classes=1)
     if 'semantic' in self.heads:
@@ -139,7 +144,8 @@ class Yolact(nn.Module):
         out['motion'] = self.motion_head(pyramid, train)
       if 'semantic' in self.heads:
         out['semantic'] = self.semantic_head(pyramid, train)
-    return out
+    # Losses and post-processing take float32 whatever the network computed in.
+    return jax.tree.map(lambda x: x.astype(jnp.float32), out)
 
 
 def build_model(model_cfg, num_semantic_classes: int) -> Yolact:
@@ -171,7 +177,8 @@ def build_model(model_cfg, num_semantic_classes: int) -> Yolact:
       num_anchors=len(model_cfg.anchors.aspect_ratios),
       segm_aux=bool(model_cfg.segm_aux),
       # Configs written before the key existed (a workdir's config.json) mean the default.
-      layer_impl=layers.check_layer_impl(model_cfg.get('layer_impl', 'auto')))
+      layer_impl=layers.check_layer_impl(model_cfg.get('layer_impl', 'auto')),
+      dtype=config_lib.check_dtype(model_cfg.get('dtype', 'float32')))
 
 
 def backbone_keys(model_cfg) -> tuple[str, ...]:
