@@ -36,8 +36,8 @@ class XavierConv(nn.Module):
     kernel = self.param('kernel', nn.initializers.xavier_uniform(),
                         (self.kernel_size, self.kernel_size, x.shape[-1], self.features))
     bias = self.param('bias', nn.initializers.zeros, (self.features,))
-    return (layers.conv(x.astype(self.dtype), kernel.astype(self.dtype), self.strides)
-            + bias.astype(self.dtype))
+    return layers.add_bias(
+        layers.conv(x.astype(self.dtype), kernel.astype(self.dtype), self.strides), bias)
 
 
 def resize_to(x: jax.Array, height: int, width: int) -> jax.Array:

@@ -23,8 +23,8 @@ batch_stats `mean`, `var`), so one init and one weight-import path serve every b
 
 Each layer computes in its `dtype` (float32, or bfloat16 for `model.dtype='bfloat16'`): the
 parameters stay float32 and are cast inside the layer, so their gradients come back float32 and
-one checkpoint serves both; BatchNorm's statistics stay float32, and the custom kernel gradients
-accumulate in float32.
+one checkpoint serves both. BatchNorm (statistics and normalisation), bias additions and the
+custom kernel gradients run in float32, because their gradients sum over every pixel.
 """
 
 from __future__ import annotations
@@ -231,6 +231,12 @@ def conv(x: jax.Array, kernel: jax.Array, strides: int = 1,
   return _lax_conv(x, kernel, strides, padding)
 
 
+def add_bias(y: jax.Array, bias: jax.Array) -> jax.Array:
+  """y + bias, added in float32 and returned in y's dtype: the bias gradient sums the output
+  gradient over every pixel, which a bfloat16 sum gets wrong by tens of percent."""
+  return (y.astype(jnp.float32) + bias).astype(y.dtype)
+
+
 class Conv(nn.Module):
   """Dense k x k convolution with symmetric padding (default k // 2); 1x1 runs as a matmul."""
   features: int
@@ -246,7 +252,7 @@ class Conv(nn.Module):
                         (self.kernel_size, self.kernel_size, x.shape[-1], self.features))
     y = conv(x.astype(self.dtype), kernel.astype(self.dtype), self.strides, self.padding)
     if self.use_bias:
-      y = y + self.param('bias', nn.initializers.zeros, (self.features,)).astype(self.dtype)
+      y = add_bias(y, self.param('bias', nn.initializers.zeros, (self.features,)))
     return y
 
 
@@ -270,7 +276,7 @@ class DepthwiseConv(nn.Module):
     y = depthwise_conv(x.astype(self.dtype), kernel.astype(self.dtype), self.strides,
                        self.padding)
     if self.use_bias:
-      y = y + self.param('bias', nn.initializers.zeros, (channels,)).astype(self.dtype)
+      y = add_bias(y, self.param('bias', nn.initializers.zeros, (channels,)))
     return y
 
 
@@ -307,7 +313,9 @@ class BatchNorm(nn.Module):
       mean, var = running_mean.value, running_var.value
     mul = scale * jax.lax.rsqrt(var + self.epsilon)  # [C]
     add = bias - mean * mul
-    return x.astype(self.dtype) * mul.astype(self.dtype) + add.astype(self.dtype)
+    # In float32 also for bfloat16 x: the gradients of the statistics and of scale and bias sum
+    # over every pixel, which bfloat16 sums get wrong by tens of percent.
+    return (x.astype(jnp.float32) * mul + add).astype(self.dtype)
 
 
 class ConvBN(nn.Module):
