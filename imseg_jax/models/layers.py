@@ -23,8 +23,8 @@ batch_stats `mean`, `var`), so one init and one weight-import path serve every b
 
 Each layer computes in its `dtype` (float32, or bfloat16 for `model.dtype='bfloat16'`): the
 parameters stay float32 and are cast inside the layer, so their gradients come back float32 and
-one checkpoint serves both. BatchNorm (statistics and normalisation), bias additions and the
-custom kernel gradients run in float32, because their gradients sum over every pixel.
+one checkpoint serves both. BatchNorm (statistics and normalisation) and bias additions run in
+float32 and the custom kernel gradients accumulate in float32, because these sum over every pixel.
 """
 
 from __future__ import annotations
