@@ -20,6 +20,11 @@ Padding is always explicit and symmetric like PyTorch (k // 2 on each side by de
 ceil(n / 2) and PyTorch weights give PyTorch's outputs. Parameters have flax `nn.Conv` shapes
 (kernel [kh, kw, in / groups, out], bias [out]) and `nn.BatchNorm` names (params `scale`, `bias`;
 batch_stats `mean`, `var`), so one init and one weight-import path serve every backbone.
+
+Each layer computes in its `dtype` (float32, or bfloat16 for `model.dtype='bfloat16'`): the
+parameters stay float32 and are cast inside the layer, so their gradients come back float32 and
+one checkpoint serves both. BatchNorm (statistics and normalisation) and bias additions run in
+float32 and the custom kernel gradients accumulate in float32, because these sum over every pixel.
 """
 
 from __future__ import annotations
@@ -216,10 +221,11 @@ def _matmul_fwd(x, w):
 
 def _matmul_bwd(residuals, g):
   # Autodiff contracts g with x and transposes the result, which makes XLA:CPU copy a transposed
-  # g first (10x slower for big images); contracting x with g gives [Cin, Cout] directly.
+  # g first (10x slower for big images); contracting x with g gives [Cin, Cout] directly. The sum
+  # over every pixel accumulates in float32 also for bfloat16 inputs.
   x, w = residuals
   grad_w = jax.lax.dot_general(x.reshape(-1, w.shape[0]), g.reshape(-1, w.shape[1]),
-                               (((0,), (0,)), ((), ())))
+                               (((0,), (0,)), ((), ())), preferred_element_type=jnp.float32)
   return g @ w.T, grad_w.astype(w.dtype)
 
 
@@ -238,6 +244,12 @@ def conv(x: jax.Array, kernel: jax.Array, strides: int = 1,
   return _lax_conv(x, kernel, strides, padding)
 
 
+def add_bias(y: jax.Array, bias: jax.Array) -> jax.Array:
+  """y + bias, added in float32 and returned in y's dtype: the bias gradient sums the output
+  gradient over every pixel, which a bfloat16 sum gets wrong by tens of percent."""
+  return (y.astype(jnp.float32) + bias).astype(y.dtype)
+
+
 class Conv(nn.Module):
   """Dense k x k convolution with symmetric padding (default k // 2); 1x1 runs as a matmul."""
   features: int
@@ -253,7 +265,7 @@ class Conv(nn.Module):
                         (self.kernel_size, self.kernel_size, x.shape[-1], self.features))
     y = conv(x.astype(self.dtype), kernel.astype(self.dtype), self.strides, self.padding)
     if self.use_bias:
-      y = y + self.param('bias', nn.initializers.zeros, (self.features,)).astype(self.dtype)
+      y = add_bias(y, self.param('bias', nn.initializers.zeros, (self.features,)))
     return y
 
 
@@ -277,7 +289,7 @@ class DepthwiseConv(nn.Module):
     y = depthwise_conv(x.astype(self.dtype), kernel.astype(self.dtype), self.strides,
                        self.padding)
     if self.use_bias:
-      y = y + self.param('bias', nn.initializers.zeros, (channels,)).astype(self.dtype)
+      y = add_bias(y, self.param('bias', nn.initializers.zeros, (channels,)))
     return y
 
 
@@ -317,7 +329,9 @@ class BatchNorm(nn.Module):
       mean, var = running_mean.value, running_var.value
     mul = scale * jax.lax.rsqrt(var + self.epsilon)  # [C]
     add = bias - mean * mul
-    return x.astype(self.dtype) * mul.astype(self.dtype) + add.astype(self.dtype)
+    # In float32 also for bfloat16 x: the gradients of the statistics and of scale and bias sum
+    # over every pixel, which bfloat16 sums get wrong by tens of percent.
+    return (x.astype(jnp.float32) * mul + add).astype(self.dtype)
 
 
 class ConvBN(nn.Module):
