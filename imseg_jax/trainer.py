@@ -1,11 +1,14 @@
 """Functional training: the pure train step, data parallelism, task alternation and the loop.
 
 The train step is one pure function `train_step(setup, state, batch, rng, task)` of the state in
-`train_state.py`. The default runner jits it with the batch sharded over a `data` mesh axis of
-every device (all hosts), so XLA averages the gradients;
-`jax.pmap(functools.partial(train_step, ..., axis_name='data'), axis_name='data')` runs the same
-function per device, its loss normalisers, BatchNorm statistics and gradients reduced over the
-named axis. Either way the step equals the one-device step on the global batch.
+`train_state.py`. With `axis_name` it runs per device on that device's shard of the batch, its
+loss normalisers, BatchNorm statistics and gradients reduced over the named axis, so it equals
+the one-device step on the global batch. The runner maps it with `jax.shard_map` over a `data`
+mesh axis of every device of every host; `jax.pmap(functools.partial(train_step, ...,
+axis_name='data'), axis_name='data')` runs the same function. The reductions are explicit rather
+than left to XLA's partitioner: under two CPU processes the partitioned step (which all-gathers
+the batch for OHEM's top-k) gave gradients that differed from one device's by up to 6% and from
+run to run, the mapped one equals one device to 4e-6 (tests/test_multihost.py).
 
 Multi-task training (the paper's alternation): `model.heads` lists the tasks in order; task `h`
 runs `train.tasks.<h>.steps` consecutive steps on its dataset, then the next task. A step updates
@@ -139,7 +142,8 @@ def make_mesh() -> jax.sharding.Mesh:
 
 
 class Runner:
-  """Jits `train_step` once per task with the batch sharded over the mesh's `data` axis."""
+  """Jits `train_step` once per task, mapped over the mesh's `data` axis: the state replicated,
+  the batch sharded over the devices of every process."""
 
   def __init__(self, setup: Setup, mesh: jax.sharding.Mesh | None = None):
     self.setup = setup
@@ -163,10 +167,13 @@ class Runner:
 
   def step(self, state, batch, rng, task):
     if task not in self._steps:
-      self._steps[task] = jax.jit(
-          functools.partial(train_step, self.setup, task=task),
-          in_shardings=(self.replicated, self.data_sharding, self.replicated),
-          out_shardings=(self.replicated, self.replicated), donate_argnums=(0,))
+      spec, data = jax.sharding.PartitionSpec(), jax.sharding.PartitionSpec('data')
+      # The outputs are replicated because every value in them is reduced over `data`
+      # (`train_step`); tests/test_trainer.py and test_multihost.py check them against one device.
+      mapped = jax.shard_map(
+          functools.partial(train_step, self.setup, task=task, axis_name='data'),
+          mesh=self.mesh, in_specs=(spec, data, spec), out_specs=(spec, spec), check_vma=False)
+      self._steps[task] = jax.jit(mapped, donate_argnums=(0,))
     return self._steps[task](state, batch, rng)
 
   def step_at(self, state, iterators: dict, step: int):

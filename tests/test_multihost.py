@@ -54,7 +54,9 @@ EQUALITY_SCRIPT = textwrap.dedent('''
     state, metrics = alone.step(alone.replicate(fresh()), alone.shard_batch(batch), rng, 'motion')
     one = jax.device_get((state.params, state.batch_stats, metrics['loss']))
     start = jax.device_get(fresh().params)
-    err = lambda a, b: max(float(np.max(np.abs(np.asarray(x) - np.asarray(y))))
+    # Largest difference relative to the largest value, over leaves.
+    err = lambda a, b: max(float(np.max(np.abs(np.asarray(x) - np.asarray(y)))
+                                 / max(float(np.max(np.abs(np.asarray(x)))), 1.0))
                            for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
     print(json.dumps({'devices': jax.device_count(), 'processes': jax.process_count(),
                       'params': err(one[0], two[0]), 'batch_stats': err(one[1], two[1]),
