@@ -62,6 +62,9 @@ def base_config() -> ml_collections.ConfigDict:
   c.datasets.main.synthetic.seed = 0
   c.datasets.main.synthetic.negative_fraction = 0.2
   c.datasets.main.synthetic.min_separation = 1.0   # px at 256 px width: how visibly movers move
+  # Flow files: 'exact' (the renderer's) or a method infer computes flow with on real frames
+  # ('dis-medium', infer's default, 'dis-fast', ...), run on the rendered (frame, previous) pair.
+  c.datasets.main.synthetic.flow = 'exact'
 
   # Model.
   c.model = ml_collections.ConfigDict()

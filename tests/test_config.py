@@ -108,10 +108,12 @@ def test_a_saved_config_without_newer_keys_loads_with_their_defaults(repo_root, 
   cfg = config_lib.load_config(str(repo_root / 'configs' / 'synthetic' / 'tiny.py'))
   saved = cfg.to_dict()
   del saved['model']['drop_path_rate'], saved['eval']['second_threshold']  # keys added later
+  del saved['datasets']['main']['synthetic']['flow']
   saved['datasets']['davis'] = dict(saved['datasets']['main'], root='/data/davis')
   (tmp_path / 'config.json').write_text(json.dumps(saved))
   loaded = checkpoints.read_config(str(tmp_path))
   assert loaded.model.drop_path_rate == 0.0 and loaded.eval.second_threshold is False
+  assert loaded.datasets.main.synthetic.flow == 'exact'
   assert loaded.datasets.davis.root == '/data/davis'
   assert loaded.model.heads == cfg.model.heads and isinstance(loaded.model.heads, tuple)
   assert loaded.model.anchors.scales == cfg.model.anchors.scales

@@ -11,6 +11,9 @@ import os
 import numpy as np
 import pytest
 
+from imseg_jax import config as config_lib
+from imseg_jax import infer
+from imseg_jax.data import datasets
 from imseg_jax.data import flow as flow_lib
 from imseg_jax.data import format as fmt
 from imseg_jax.data import synthetic
@@ -253,7 +256,7 @@ def test_root_is_canonical_and_holds_the_rendered_frames(generated):
   assert len(fmt.read_split(root, 'val').images) == 3
   info = json.loads((root / 'synthetic.json').read_text())
   assert info['arguments'] == {'num_train': 6, 'num_val': 3, 'height': 48, 'width': 64, 'seed': 5,
-                               'negative_fraction': 0.2, 'min_separation': 1.0}
+                               'negative_fraction': 0.2, 'min_separation': 1.0, 'flow': 'exact'}
 
 
 def test_ensure_synthetic_reuses_or_regenerates(generated, tmp_path):
@@ -300,3 +303,66 @@ def test_min_separation_sets_how_visibly_movers_move():
     assert separations and min(separations) >= threshold
   with pytest.raises(ValueError, match='min_separation'):
     synthetic.generate('/nonexistent', 1, 1, 32, 32, 0, min_separation=0.0)
+
+
+def test_dis_flow_is_infers_flow_and_agrees_with_the_exact_flow(frames):
+  """The stored DIS flow is what `infer` computes for the frame and its previous frame, it points
+  the way the exact flow does, and it is deterministic."""
+  ratios, valid_errors = [], []
+  for _, views, anns in frames:
+    dis = synthetic.stored_flow(views, 'dis-medium')
+    np.testing.assert_array_equal(dis, infer.frame_flow(views['image'], views['pair'], False, 'f',
+                                                        'dis-medium', None))
+    np.testing.assert_array_equal(dis, synthetic.stored_flow(views, 'dis-medium'))
+    error = np.linalg.norm(dis - views['flow'], axis=-1)
+    valid_errors.append(error[views['valid']])
+    for ann in anns:
+      mask = views['labels'] == synthetic.OBJECT_BASE + ann['object_index']
+      magnitude = np.median(np.linalg.norm(views['flow'][mask], axis=-1))
+      if ann['moving'] and ann['area'] >= 100 and magnitude > 2.0:
+        ratios.append(np.median(error[mask]) / magnitude)
+  # Median end-point errors (px; the flow's median magnitude is 2-3 px): the wrong direction would
+  # give about twice the magnitude.
+  assert np.median(np.concatenate(valid_errors)) < 1.0
+  assert len(ratios) >= 5 and np.median(ratios) < 0.5, ratios
+  assert synthetic.stored_flow(frames[0][1]) is frames[0][1]['flow']
+
+
+def test_dis_roots_are_deterministic_recorded_and_cached_apart(generated, tmp_path, monkeypatch):
+  base, _ = generated
+  args = ['--num-train', '6', '--num-val', '3', '--height', '48', '--width', '64', '--seed', '5',
+          '--flow', 'dis-medium']
+  assert synthetic.main(['--out', str(tmp_path / 'cli'), '--workers', '1', '--no-progress']
+                        + args) == 0
+  synthetic.generate(tmp_path / 'pool', 6, 3, 48, 64, 5, workers=2, progress=False,
+                     flow='dis-medium')
+  names = _files(tmp_path / 'cli')
+  _, mismatch, errors = filecmp.cmpfiles(tmp_path / 'cli', tmp_path / 'pool', names, shallow=False)
+  assert not mismatch and not errors
+  info = json.loads((tmp_path / 'cli' / 'synthetic.json').read_text())
+  assert info['arguments']['flow'] == 'dis-medium'
+  image = fmt.read_split(tmp_path / 'cli', 'train').images[1]
+  _, views, _ = synthetic.make_frame(5, 'train', 1, 48, 64)
+  np.testing.assert_array_equal(fmt.read_frame(tmp_path / 'cli', image, need_flow=True)['flow'],
+                                synthetic.stored_flow(views, 'dis-medium'))
+  # Images and annotations are the exact root's; only the flow files differ.
+  flows = [n for n in names if n.startswith(fmt.FLOW_DIR)]
+  same, _, _ = filecmp.cmpfiles(base / 'cli', tmp_path / 'cli', names, shallow=False)
+  assert set(names) - set(same) == set(flows) | {'synthetic.json'}
+  kept = synthetic.ensure_synthetic(tmp_path / 'cli', 6, 3, 48, 64, 5, workers=1, progress=False,
+                                    flow='dis-medium')
+  assert not kept['generated']
+  with pytest.raises(ValueError, match='flow must be one of'):
+    synthetic.generate(tmp_path / 'x', 1, 1, 32, 40, 0, flow='raft')
+  # The cache keeps exact and DIS sets in different roots.
+  monkeypatch.setenv('IMSEG_JAX_CACHE', str(tmp_path / 'cache'))
+  cfg = config_lib.base_config()
+  s = cfg.datasets.main.synthetic
+  s.num_train, s.num_val, s.height, s.width = 1, 1, 32, 40
+  exact = datasets.resolve_datasets(cfg, progress=False).datasets.main.root
+  s.flow = 'dis-fast'
+  dis = datasets.resolve_datasets(cfg, progress=False).datasets.main.root
+  assert exact != dis
+  recorded = [json.loads(open(os.path.join(r, 'synthetic.json')).read())['arguments']['flow']
+              for r in (exact, dis)]
+  assert recorded == ['exact', 'dis-fast']

@@ -5,7 +5,9 @@ skyline, sky) holding 2-8 vehicles, pedestrians and cyclists built from boxes, r
 pinhole camera: at time t (the annotated frame) and at t-1 (its pair), from two poses related by
 the ego-motion (forward translation and yaw; some frames have none). Ray casting gives every
 pixel's 3D point, so the flow is exact: the point's position at t-1 (objects move rigidly by their
-own displacement, the world not at all) projected into the t-1 camera.
+own displacement, the world not at all) projected into the t-1 camera. A root can store instead the
+flow OpenCV estimates on the rendered pair (`--flow dis-medium`, ...), computed as
+`python -m imseg_jax.infer` computes it on real frames, so a model trains on the flow it will get.
 
 Static and moving objects draw their appearance (shape, size, colour, texture) from the same
 distributions, so only motion tells them apart, as on KITTI; class and moving frequencies follow
@@ -17,7 +19,8 @@ driving with the ego vehicle, which look nearly still, by at least `MIN_SEPARATI
 at a 256 px wide image.
 
   python -m imseg_jax.data.synthetic --out ROOT --num-train 1000 --num-val 200 \
-      --height 256 --width 256 --seed 0 [--negative-fraction 0.2] [--workers 2]
+      --height 256 --width 256 --seed 0 [--negative-fraction 0.2] [--flow exact|dis-medium|...] \
+      [--workers 2]
 
 The root is in the canonical format of docs/datasets.md: `images/<seq>/000001.png` (frame t),
 `pairs/<seq>/000000.png` (frame t-1), `flow/<seq>/000001.flo`, one sequence per frame, and
@@ -32,16 +35,16 @@ Modules, each importing only those before it: `camera` (the pinhole camera and p
 
 from imseg_jax.data.synthetic.camera import CAMERA_HEIGHT, FOCAL, HORIZON
 from imseg_jax.data.synthetic.cli import main
-from imseg_jax.data.synthetic.dataset import (MIN_AREA, VERSION, ensure_synthetic, generate,
-                                              make_frame)
+from imseg_jax.data.synthetic.dataset import (FLOWS, MIN_AREA, VERSION, ensure_synthetic,
+                                              generate, make_frame, stored_flow)
 from imseg_jax.data.synthetic.raycast import (FAR, GROUND, OBJECT_BASE, SKY, WALL_LEFT,
                                               WALL_RIGHT, render)
 from imseg_jax.data.synthetic.scene import (MIN_SEPARATION, MIN_SEPARATION_WITH_EGO,
                                             OBJECTS_PER_FRAME, PAPER_COUNTS, REFERENCE_WIDTH,
                                             cell_probabilities, is_negative, sample_scene)
 
-__all__ = ['CAMERA_HEIGHT', 'FAR', 'FOCAL', 'GROUND', 'HORIZON', 'MIN_AREA', 'MIN_SEPARATION',
-           'MIN_SEPARATION_WITH_EGO', 'OBJECTS_PER_FRAME', 'OBJECT_BASE', 'PAPER_COUNTS',
-           'REFERENCE_WIDTH', 'SKY', 'VERSION', 'WALL_LEFT', 'WALL_RIGHT', 'cell_probabilities',
-           'ensure_synthetic', 'generate', 'is_negative', 'main', 'make_frame', 'render',
-           'sample_scene']
+__all__ = ['CAMERA_HEIGHT', 'FAR', 'FLOWS', 'FOCAL', 'GROUND', 'HORIZON', 'MIN_AREA',
+           'MIN_SEPARATION', 'MIN_SEPARATION_WITH_EGO', 'OBJECTS_PER_FRAME', 'OBJECT_BASE',
+           'PAPER_COUNTS', 'REFERENCE_WIDTH', 'SKY', 'VERSION', 'WALL_LEFT', 'WALL_RIGHT',
+           'cell_probabilities', 'ensure_synthetic', 'generate', 'is_negative', 'main',
+           'make_frame', 'render', 'sample_scene', 'stored_flow']

@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from imseg_jax.data.synthetic.dataset import _default_workers, generate
+from imseg_jax.data.synthetic.dataset import FLOWS, _default_workers, generate
 from imseg_jax.data.synthetic.scene import MIN_SEPARATION
 
 
@@ -25,13 +25,16 @@ def main(argv=None) -> int:
   parser.add_argument('--min-separation', type=float, default=MIN_SEPARATION,
                       help='px (at 256 px width) by which a mover\'s flow must differ from the '
                       'static flow at its ground point')
+  parser.add_argument('--flow', default='exact', choices=FLOWS,
+                      help='flow files: the renderer\'s exact flow, or the flow the method '
+                      '(python -m imseg_jax.infer --flow) estimates on the rendered pair')
   parser.add_argument('--workers', type=int, default=_default_workers())
   parser.add_argument('--no-progress', action='store_true')
   a = parser.parse_args(argv)
   try:
     summary = generate(a.out, a.num_train, a.num_val, a.height, a.width, a.seed,
                        a.negative_fraction, a.workers, progress=not a.no_progress,
-                       min_separation=a.min_separation)
+                       min_separation=a.min_separation, flow=a.flow)
   except (ValueError, FileExistsError) as e:
     print(f'error: {e}', file=sys.stderr)
     return 2

@@ -1,7 +1,9 @@
 """Frames and roots: `make_frame` draws, renders and annotates one frame from its own RNG stream
 (COCO annotations of the visible objects), and `generate` writes a canonical root of such frames
 (optionally in worker processes, renamed into place when complete) that `ensure_synthetic`
-reuses while its recorded arguments and VERSION match.
+reuses while its recorded arguments and VERSION match. A root stores the renderer's exact flow or,
+with `flow` set to a method of `flow_lib.FLOW_METHODS`, the flow that method estimates on the
+rendered pair (`stored_flow`): the flow `python -m imseg_jax.infer` gives a model on real video.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from imseg_jax.data.synthetic.scene import MIN_SEPARATION, is_negative, sample_s
 VERSION = 1  # bump whenever the output changes, so cached roots are regenerated
 
 SPLITS = ('train', 'val')
+FLOWS = ('exact',) + flow_lib.FLOW_METHODS   # values of `flow`: the renderer's, or estimated
 MIN_AREA = 20                  # px: less visible objects are not annotated (they still occlude)
 _MAX_ATTEMPTS = 8              # scenes drawn for a frame before a positive frame gives up a mover
 
@@ -69,12 +72,21 @@ def make_frame(seed: int, split: str, index: int, height: int, width: int,
   return scene, views, anns
 
 
+def stored_flow(views: dict, flow: str = 'exact') -> np.ndarray:
+  """The flow a root stores for rendered `views`: 'exact', the renderer's; else `flow`'s estimate
+  (`flow_lib.compute_flow`, the function `infer` calls) from the frame towards its previous frame,
+  the direction of the exact flow and of `infer`'s flow (each frame paired with the previous)."""
+  if flow == 'exact':
+    return views['flow']
+  return flow_lib.compute_flow(views['image'], views['pair'], flow)
+
+
 # ----------------------------------------------------------------------------- writing a root
 
 
 def _frame_task(task: tuple) -> tuple:
   """Renders and writes one frame (worker side); returns (split, index, image entry, anns)."""
-  root, split, index, seed, height, width, negative_fraction, min_separation = task
+  root, split, index, seed, height, width, negative_fraction, min_separation, flow = task
   _, views, anns = make_frame(seed, split, index, height, width, negative_fraction, min_separation)
   sequence = f'{split}_{index:06d}'
   image = {'id': index + 1, 'file_name': f'{sequence}/000001.png',
@@ -82,13 +94,15 @@ def _frame_task(task: tuple) -> tuple:
            'width': width, 'height': height, 'sequence': sequence, 'frame_index': 1}
   files.write_image(os.path.join(root, fmt.IMAGE_DIR, image['file_name']), views['image'])
   files.write_image(os.path.join(root, fmt.PAIR_DIR, image['pair_file_name']), views['pair'])
-  flow_lib.write_flow(os.path.join(root, fmt.FLOW_DIR, image['flow_file_name']), views['flow'])
+  flow_lib.write_flow(os.path.join(root, fmt.FLOW_DIR, image['flow_file_name']),
+                      stored_flow(views, flow))
   for ann in anns:
     del ann['object_index']
   return split, index, image, anns
 
 
-def _arguments(num_train, num_val, height, width, seed, negative_fraction, min_separation) -> dict:
+def _arguments(num_train, num_val, height, width, seed, negative_fraction, min_separation,
+               flow) -> dict:
   for name, value, low in (('num_train', num_train, 0), ('num_val', num_val, 0),
                            ('height', height, 16), ('width', width, 16), ('seed', seed, 0)):
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
@@ -100,9 +114,11 @@ def _arguments(num_train, num_val, height, width, seed, negative_fraction, min_s
                      f'got {negative_fraction}')
   if not float(min_separation) > 0.0:
     raise ValueError(f'synthetic data: min_separation must be > 0, got {min_separation}')
+  if flow not in FLOWS:
+    raise ValueError(f'synthetic data: flow must be one of {", ".join(FLOWS)}, got {flow!r}')
   return {'num_train': int(num_train), 'num_val': int(num_val), 'height': int(height),
           'width': int(width), 'seed': int(seed), 'negative_fraction': float(negative_fraction),
-          'min_separation': float(min_separation)}
+          'min_separation': float(min_separation), 'flow': flow}
 
 
 def _counts(images: list[dict], anns: list[dict]) -> dict:
@@ -127,7 +143,8 @@ def _default_workers() -> int:
 
 def generate(root, num_train: int, num_val: int, height: int, width: int, seed: int,
              negative_fraction: float = 0.2, workers: int | None = None,
-             progress: bool = True, min_separation: float = MIN_SEPARATION) -> dict:
+             progress: bool = True, min_separation: float = MIN_SEPARATION,
+             flow: str = 'exact') -> dict:
   """Writes a canonical synthetic root (replacing an older synthetic root there) and returns its
   summary: `arguments`, per-split `splits` counts, `seconds`, `frames_per_second`.
 
@@ -136,7 +153,8 @@ def generate(root, num_train: int, num_val: int, height: int, width: int, seed: 
   spawned processes (safe beside JAX's threads), so a calling script needs the usual
   `if __name__ == '__main__':` guard.
   """
-  args = _arguments(num_train, num_val, height, width, seed, negative_fraction, min_separation)
+  args = _arguments(num_train, num_val, height, width, seed, negative_fraction, min_separation,
+                    flow)
   workers = _default_workers() if workers is None else int(workers)
   if workers < 1:
     raise ValueError(f'synthetic data: workers must be >= 1, got {workers}')
@@ -148,7 +166,7 @@ def generate(root, num_train: int, num_val: int, height: int, width: int, seed: 
   try:
     sizes = {'train': args['num_train'], 'val': args['num_val']}
     tasks = [(str(tmp), split, i, args['seed'], args['height'], args['width'],
-              args['negative_fraction'], args['min_separation'])
+              args['negative_fraction'], args['min_separation'], args['flow'])
              for split in SPLITS for i in range(sizes[split])]
     results = {split: [] for split in SPLITS}
     bar = tqdm.tqdm(total=len(tasks), desc='synthetic frames', unit='frame', disable=not progress)
@@ -192,10 +210,12 @@ def generate(root, num_train: int, num_val: int, height: int, width: int, seed: 
 
 def ensure_synthetic(root, num_train: int, num_val: int, height: int, width: int, seed: int,
                      negative_fraction: float = 0.2, workers: int | None = None,
-                     progress: bool = True, min_separation: float = MIN_SEPARATION) -> dict:
+                     progress: bool = True, min_separation: float = MIN_SEPARATION,
+                     flow: str = 'exact') -> dict:
   """Generates the root unless `root/synthetic.json` records these arguments and this VERSION;
   returns the summary (`generated` False when the root was already there)."""
-  args = _arguments(num_train, num_val, height, width, seed, negative_fraction, min_separation)
+  args = _arguments(num_train, num_val, height, width, seed, negative_fraction, min_separation,
+                    flow)
   try:
     info = json.loads(pathlib.Path(root, 'synthetic.json').read_text())
   except (OSError, ValueError):
