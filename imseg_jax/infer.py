@@ -1,7 +1,8 @@
 """Inference on image pairs, frame directories and videos: overlays, fused labels and COCO JSON.
 
   python -m imseg_jax.infer --workdir DIR --input INPUT --output OUTPUT [--flow dis-medium]
-      [--flow-dir DIR] [--score 0.3] [--show-flow] [--checkpoint STEP] [--prototypes --instance I]
+      [--flow-dir DIR] [--score 0.3] [--show-flow] [--checkpoint STEP] [--size HxW|auto]
+      [--prototypes --instance I]
   python -m imseg_jax.infer --model PATH.onnx|PATH.stablehlo [--runtime openvino] --input ...
 
 INPUT is an image pair `frame.png,previous.png` (or the two paths as two arguments), a directory
@@ -14,6 +15,12 @@ output is one PNG: the paper's prototype figure for detection `--instance` of th
 The model runs through `predict.Predictor` (the same predict function as evaluation), or with
 `--model` through `export.ExportedPredictor` (a file of `python -m imseg_jax.export`, no workdir);
 this module reads the inputs, computes flow, draws and writes the outputs.
+
+The network sees each frame resized to its training input size (the config's data.height x
+data.width), or with `--size` to another one: the network is fully convolutional and the anchors
+follow the input size, so a larger input keeps more of a large frame's detail. Sides must be
+multiples of SIZE_MULTIPLE; `--size auto` picks one from the first frame (`auto_size`). An exported
+file has a fixed input size, so with `--model` only that size is accepted.
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ import cv2
 import numpy as np
 import tqdm
 
+from imseg_jax import config as config_lib
 from imseg_jax import errors
 from imseg_jax import export
 from imseg_jax import exported
@@ -41,6 +49,66 @@ from imseg_jax.predict import Predictor
 VIDEO_EXTENSIONS = ('.mp4', '.avi', '.mov', '.mkv', '.webm', '.m4v')
 IMAGE_EXTENSIONS = ('.png', '.jpg', '.jpeg', '.bmp')
 FLOW_CHOICES = ('dis-medium', 'dis-fast', 'dis-ultrafast', 'farneback', 'file')
+# --size sides are multiples of the backbones' output stride (C5, and P5 of the FPN): P3..P5 then
+# tile the input exactly, as at the training sizes of the synthetic configs (128x160, 64x64). Any
+# size runs (every stride-2 layer maps n pixels to ceil(n / 2), as the anchors assume), but only
+# these keep the feature cells and the anchor centres aligned as in training.
+SIZE_MULTIPLE = 32
+# --size auto: the longer side is this many times the training input's longer side (the frame's own
+# if smaller). Not tuned on measurements: the default stays the training size.
+AUTO_SCALE = 2
+
+
+# ----------------------------------------------------------------------------- input size
+
+
+def parse_size(text: str | None):
+  """The value of `--size`: None (the training size), 'auto', or (height, width) from 'HxW' or
+  'N' with sides multiples of SIZE_MULTIPLE; anything else is a UserError naming the nearest
+  valid size."""
+  if text is None or text == 'auto':
+    return text
+  try:
+    height, width = config_lib.parse_size(text)
+  except argparse.ArgumentTypeError:
+    raise UserError(f'--size must be HxW, N or auto, got {text!r}') from None
+  if height % SIZE_MULTIPLE or width % SIZE_MULTIPLE:
+    raise UserError(f'--size {text}: both sides must be multiples of {SIZE_MULTIPLE} (the '
+                    f'network\'s output stride); nearest: {_to_multiple(height)}x'
+                    f'{_to_multiple(width)}')
+  return height, width
+
+
+def _to_multiple(side: float) -> int:
+  """`side` rounded to the nearest multiple of SIZE_MULTIPLE (at least SIZE_MULTIPLE)."""
+  return max(SIZE_MULTIPLE, int(side / SIZE_MULTIPLE + 0.5) * SIZE_MULTIPLE)
+
+
+def auto_size(frame_hw: tuple[int, int], train_hw: tuple[int, int]) -> tuple[int, int]:
+  """The `--size auto` input (height, width) for frames of `frame_hw`: the frame's aspect ratio,
+  the longer side AUTO_SCALE times the training input's longer side or the frame's own if that is
+  smaller (no upsampling), both sides rounded to multiples of SIZE_MULTIPLE."""
+  scale = min(AUTO_SCALE * max(train_hw), max(frame_hw)) / max(frame_hw)
+  return _to_multiple(frame_hw[0] * scale), _to_multiple(frame_hw[1] * scale)
+
+
+def at_input_size(predictor: Predictor, size, frame_hw: tuple[int, int]) -> Predictor:
+  """`predictor` with network input `size` (a `parse_size` value) for frames of `frame_hw`;
+  `auto` prints the size it picks. An exported file's fixed size is the only one it accepts."""
+  if size is None:
+    return predictor
+  if size == 'auto':
+    hw = auto_size(frame_hw, predictor.input_hw)
+    tqdm.tqdm.write(f'--size auto: model input {hw[0]}x{hw[1]} for {frame_hw[1]}x{frame_hw[0]} '
+                    'frames')
+  else:
+    hw = tuple(size)
+  if hw == predictor.input_hw:
+    return predictor
+  if isinstance(predictor, export.ExportedPredictor):
+    raise UserError(f'--size {hw[0]}x{hw[1]}: this exported file takes {predictor.input_hw[0]}x'
+                    f'{predictor.input_hw[1]} inputs (export the model again with --size)')
+  return Predictor(export.at_size(predictor.cfg, *hw), predictor.model, predictor.variables)
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -201,11 +269,12 @@ def motion_input(predictor: Predictor, frame, pair, is_next, name, flow_method, 
 
 def run(predictor: Predictor, inputs: list[str], output: str, *, flow: str = 'dis-medium',
         flow_dir: str | None = None, score: float = 0.3, show_flow: bool = False,
-        fuse_iou: float = 0.5, progress: bool = True) -> dict:
+        fuse_iou: float = 0.5, size=None, progress: bool = True) -> dict:
   """Runs `predictor` over INPUT, writes the overlays and the detections JSON; returns a summary.
 
   Detections scoring below `score` are dropped; with both heads the frame's instances are fused
   (`head_fusion.fuse` at `fuse_iou`). `show_flow` puts the colour-coded flow beside each overlay.
+  `size` is the network input (`parse_size`; 'auto' is picked from the first frame).
   """
   frames, count, fps = open_input(inputs)
   writer = OverlayWriter(output, fps)
@@ -218,6 +287,8 @@ def run(predictor: Predictor, inputs: list[str], output: str, *, flow: str = 'di
   try:
     for image_id, (name, frame, pair, is_next) in enumerate(
         tqdm.tqdm(frames, total=count, desc='infer', disable=not progress, dynamic_ncols=True)):
+      if image_id == 0:
+        predictor = at_input_size(predictor, size, frame.shape[:2])
       motion, used_flow = motion_input(predictor, frame, pair, is_next, name, flow, flow_dir)
       dets = predictor(frame, motion, min_score=score)
       fused = (head_fusion.fuse(dets['semantic'], dets['motion'], fuse_iou)
@@ -239,12 +310,14 @@ def run(predictor: Predictor, inputs: list[str], output: str, *, flow: str = 'di
   with open(writer.json_path, 'w') as f:
     json.dump(record, f)
   return {'frames': writer.count, 'output': output, 'json': writer.json_path,
+          'input_size': predictor.input_hw,
           'motion_detections': len(record['motion']),
           'semantic_detections': len(record['semantic'])}
 
 
 def prototypes(predictor: Predictor, inputs: list[str], output: str, *, instance: int = 0,
-               flow: str = 'dis-medium', flow_dir: str | None = None, score: float = 0.3) -> str:
+               flow: str = 'dis-medium', flow_dir: str | None = None, score: float = 0.3,
+               size=None) -> str:
   """Writes the prototype figure (PNG) of motion detection `instance` on INPUT's first frame.
 
   The semantic coefficients shown are those of the semantic detection overlapping it most.
@@ -253,6 +326,7 @@ def prototypes(predictor: Predictor, inputs: list[str], output: str, *, instance
     raise UserError('--prototypes shows motion-head instances; this model has no motion head')
   frames, _, _ = open_input(inputs)
   name, frame, pair, is_next = next(iter(frames))
+  predictor = at_input_size(predictor, size, frame.shape[:2])
   motion, _ = motion_input(predictor, frame, pair, is_next, name, flow, flow_dir)
   dets = predictor(frame, motion, min_score=score)
   found = len(dets['motion']['scores'])
@@ -295,6 +369,10 @@ def parse_args(argv):
                       help='mask IoU at which a semantic instance counts as moving')
   parser.add_argument('--show-flow', action='store_true', help='colour-coded flow beside overlays')
   parser.add_argument('--checkpoint', type=int, default=None, help='step (default: the latest)')
+  parser.add_argument('--size', default=None,
+                      help=f'network input HxW, sides multiples of {SIZE_MULTIPLE}, or auto (the '
+                      f'frame\'s aspect ratio, longer side {AUTO_SCALE}x the training input\'s); '
+                      'default: the training size')
   parser.add_argument('--prototypes', action='store_true',
                       help='write the prototype figure of one instance instead of overlays')
   parser.add_argument('--instance', type=int, default=0,
@@ -320,18 +398,20 @@ def check_output(output: str, prototype_figure: bool) -> None:
 def main(argv=None) -> int:
   args = parse_args(sys.argv[1:] if argv is None else argv)
   check_output(args.output, args.prototypes)
+  size = parse_size(args.size)
   predictor = export.load_predictor(args.workdir, args.checkpoint, args.model, args.runtime)
   if args.prototypes:
     path = prototypes(predictor, args.input, args.output, instance=args.instance,
-                      flow=args.flow, flow_dir=args.flow_dir, score=args.score)
+                      flow=args.flow, flow_dir=args.flow_dir, score=args.score, size=size)
     print(f'wrote {path}')
     return 0
   summary = run(predictor, args.input, args.output, flow=args.flow, flow_dir=args.flow_dir,
                 score=args.score, show_flow=args.show_flow, fuse_iou=args.fuse_iou,
-                progress=not args.no_progress)
+                size=size, progress=not args.no_progress)
+  height, width = summary['input_size']
   print(f"wrote {summary['frames']} frames to {summary['output']} and {summary['json']} "
         f"({summary['motion_detections']} motion, {summary['semantic_detections']} semantic "
-        'detections)')
+        f'detections; model input {height}x{width})')
   return 0
 
 

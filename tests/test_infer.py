@@ -13,6 +13,7 @@ from helpers import ROOT_HW
 from helpers import make_workdir
 from imseg_jax import checkpoints
 from imseg_jax import errors
+from imseg_jax import export
 from imseg_jax import head_fusion
 from imseg_jax import infer
 from imseg_jax import predict
@@ -239,3 +240,56 @@ def test_masks_are_resized_soft_to_the_frame_then_thresholded():
   np.testing.assert_allclose(predict.resize_soft_masks(dets['masks'][0], (1, 4))[0, 0],
                              [0.45, 0.5625, 0.7875, 0.9], atol=1e-6)
   np.testing.assert_array_equal(out['boxes'], [[0, 0, 4, 1]])
+
+
+# ----------------------------------------------------------------------------- --size
+
+
+def test_size_values_and_the_auto_rule():
+  assert infer.parse_size(None) is None and infer.parse_size('auto') == 'auto'
+  assert infer.parse_size('96x128') == (96, 128) and infer.parse_size('64') == (64, 64)
+  with pytest.raises(errors.UserError, match='multiples of 32.*nearest: 96x160'):
+    infer.parse_size('100x150')
+  for bad in ('big', '0x64', '64x'):
+    with pytest.raises(errors.UserError, match='HxW, N or auto'):
+      infer.parse_size(bad)
+  # The frame's aspect ratio, longer side twice the training input's, sides multiples of 32.
+  assert infer.auto_size((576, 768), (128, 160)) == (256, 320)     # vtest.avi
+  assert infer.auto_size((375, 1242), (128, 160)) == (96, 320)     # KITTI
+  assert infer.auto_size((1080, 1920), (128, 160)) == (192, 320)
+  assert infer.auto_size(ROOT_HW, (64, 64)) == (64, 64)            # never larger than the frame
+
+
+def test_command_runs_at_another_input_size(tiny, frames, tmp_path, monkeypatch, capsys):
+  _, _, loaded, predictor = tiny
+  monkeypatch.setattr(checkpoints, 'load_for_inference', lambda workdir, step=None: loaded)
+  pair = f"{os.path.join(frames, '1.png')},{os.path.join(frames, '0.png')}"
+  out = tmp_path / 'o'
+  assert infer.main(['--workdir', 'w', '--input', pair, '--output', str(out), '--size', '96x128',
+                     '--score', '0', '--no-progress']) == 0
+  assert 'model input 96x128' in capsys.readouterr().out
+  assert files.read_image(out / '1.png').shape == ROOT_HW + (3,)
+  record = json.loads((out / 'detections.json').read_text())
+  assert (record['images'][0]['height'], record['images'][0]['width']) == ROOT_HW
+  assert record['motion'] and {tuple(r['segmentation']['size']) for r in record['motion']} == {
+      ROOT_HW}
+  frame = files.read_image(os.path.join(frames, '1.png'))
+  larger = infer.at_input_size(predictor, (96, 128), ROOT_HW)
+  assert larger.prepare(frame, np.zeros(ROOT_HW + (2,), np.float32))[0].shape == (1, 96, 128, 3)
+  assert infer.at_input_size(predictor, None, ROOT_HW) is predictor
+  assert infer.main(['--workdir', 'w', '--input', pair, '--output', str(tmp_path / 'a'),
+                     '--size', 'auto', '--no-progress']) == 0
+  assert '--size auto: model input 64x64 for 64x48 frames' in capsys.readouterr().out
+  assert infer.main(['--workdir', 'w', '--input', pair, '--output', str(out),
+                     '--size', '100x150']) == 2
+  err = capsys.readouterr().err
+  assert err.count('\n') == 1 and 'multiples of 32' in err and 'Traceback' not in err
+
+
+def test_exported_files_take_only_their_own_size(tiny):
+  _, _, (cfg, _, _), _ = tiny
+  fixed = export.ExportedPredictor.__new__(export.ExportedPredictor)
+  predict.Predictor.__init__(fixed, cfg, None, None, predict_fn=lambda *args: None)
+  assert infer.at_input_size(fixed, (64, 64), ROOT_HW) is fixed
+  with pytest.raises(errors.UserError, match='takes 64x64 inputs'):
+    infer.at_input_size(fixed, (96, 128), ROOT_HW)
