@@ -355,8 +355,7 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
     if primary:
       print(f'resumed from {workdir} at step {int(state.step)}')
   else:
-    state = init_state(setup, jax.random.key(cfg.seed))
-  state = runner.replicate(state)
+    state = runner.replicate(init_state(setup, jax.random.key(cfg.seed)))
   logger = MetricLogger(workdir)
   step = first_step = int(jax.device_get(state.step))
   streak = int(jax.device_get(state.nonfinite_streak))

@@ -157,9 +157,10 @@ def test_two_processes_stop_together_log_once_and_evaluate_the_whole_split(repo_
     assert rc == 0, out[-3000:]
   assert 'final validation metrics' in results[0][1]
   assert 'final validation metrics' not in results[1][1] and 'workdir' not in results[1][1]
-  logged = [json.loads(line)['step'] for line in
-            (workdir / 'metrics.jsonl').read_text().splitlines()]
-  assert logged == sorted(set(logged)), logged   # one writer: no step twice
+  lines = [json.loads(line) for line in (workdir / 'metrics.jsonl').read_text().splitlines()]
+  train_steps = [line['step'] for line in lines if not any(k.startswith('val/') for k in line)]
+  assert train_steps == list(range(1, last + 1)), train_steps    # one writer: no step twice
+  assert [line['step'] for line in lines if 'val/motion/mask_AP' in line] == [last]
   final = json.loads((workdir / 'final_metrics.json').read_text())
 
   # The AP is over the whole validation split: a one-process evaluation gives the same.
