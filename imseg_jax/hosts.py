@@ -47,11 +47,15 @@ def initialize_from_env(environ=None) -> bool:
     if not 0 <= index < count:
       raise UserError(f'{ENV_ID}={index} is not in [0, {ENV_COUNT}={count})')
     jax.distributed.initialize(environ[ENV_COORDINATOR], count, index)
-    return True
-  if int(environ.get('SLURM_NTASKS', '1')) > 1 and 'SLURM_STEP_NODELIST' in environ:
+  elif int(environ.get('SLURM_NTASKS', '1')) > 1 and 'SLURM_STEP_NODELIST' in environ:
     jax.distributed.initialize()
-    return True
-  return False
+  else:
+    return False
+  # The first collective over all devices also sets up the CPU collectives (gloo), which fails
+  # unless every process joins within 30 s; here, just after start-up, they are in step, so a
+  # later skew (one host compiling the train step minutes after the other) cannot fail it.
+  barrier('imseg_jax.hosts.start')
+  return True
 
 
 def is_primary() -> bool:
