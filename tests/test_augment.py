@@ -1,11 +1,13 @@
 """Joint augmentation keeps frames, motion, boxes and masks consistent."""
 
+import cv2
 import numpy as np
 import pytest
 
 from imseg_jax import config as config_lib
 from imseg_jax.data import augment as augment_lib
 from imseg_jax.data import flow as flow_lib
+from imseg_jax.data import inputs
 
 H, W = 48, 64
 # The pair is the frame moved by the affine map p' = A p + t: flow (A - I) p + t varies in x and y.
@@ -240,3 +242,98 @@ def test_disabled_is_resize_only_and_seeded_is_deterministic():
   a = augment_lib.augment(s, np.random.default_rng(5), cfg, (24, 32))
   b = augment_lib.augment(s, np.random.default_rng(5), cfg, (24, 32))
   assert_samples_equal(a, b)
+
+
+# The augmentation as it was before it stopped building the expanded canvas: every step on whole
+# arrays in turn (photometric, mirror, expand, crop, resize). `augment` must give the same samples.
+
+
+def reference_augment(sample, rng, cfg, out_hw):
+  s = dict(sample)
+  s['boxes'] = np.asarray(s['boxes'], np.float32).reshape(-1, 4)
+  distort = augment_lib._photometric(rng, cfg.photometric_prob)
+  if distort is not None:
+    for key in augment_lib.FRAME_KEYS:
+      s[key] = distort(s[key])
+  w = s['image'].shape[1]
+  if rng.random() < cfg.mirror_prob:
+    for key in augment_lib.FRAME_KEYS:
+      s[key] = s[key][:, ::-1]
+    s['flow'] = s['flow'][:, ::-1] * np.array([-1, 1], np.float32)
+    s['masks'] = s['masks'][:, :, ::-1]
+    b = s['boxes']
+    s['boxes'] = np.stack([w - b[:, 2], b[:, 1], w - b[:, 0], b[:, 3]], axis=1)
+  if rng.random() < cfg.expand_prob:
+    h, w = s['image'].shape[:2]
+    ratio = rng.uniform(1, cfg.expand_max_ratio)
+    left, top = int(rng.uniform(0, w * ratio - w)), int(rng.uniform(0, h * ratio - h))
+    eh, ew = int(h * ratio), int(w * ratio)
+    fill = np.round(inputs.MEAN_RGB).astype(np.uint8)
+    for key in (*augment_lib.FRAME_KEYS, 'flow'):
+      canvas = np.zeros((eh, ew, s[key].shape[2]), s[key].dtype)
+      canvas[:] = fill if key != 'flow' else 0
+      canvas[top:top + h, left:left + w] = s[key]
+      s[key] = canvas
+    masks = np.zeros((len(s['masks']), eh, ew), np.uint8)
+    masks[:, top:top + h, left:left + w] = s['masks']
+    s['masks'] = masks
+    s['boxes'] = s['boxes'] + np.array([left, top, left, top], np.float32)
+  if rng.random() < cfg.crop_prob:
+    h, w = s['image'].shape[:2]
+    found = augment_lib._find_crop(s['boxes'], s['crowd'], h, w, rng, cfg.crop_iou_rule)
+    if found is not None:
+      rect, inside = found
+      x1, y1, x2, y2 = (int(v) for v in rect)
+      for key in augment_lib.INSTANCE_KEYS:
+        s[key] = s[key][inside]
+      for key in (*augment_lib.FRAME_KEYS, 'flow'):
+        s[key] = s[key][y1:y2, x1:x2]
+      s['masks'] = s['masks'][:, y1:y2, x1:x2]
+      s['boxes'] = np.concatenate([np.maximum(s['boxes'][:, :2], rect[:2]),
+                                   np.minimum(s['boxes'][:, 2:], rect[2:])], 1) - rect[[0, 1, 0, 1]]
+  h, w = s['image'].shape[:2]
+  sx, sy = out_hw[1] / w, out_hw[0] / h
+  for key in (*augment_lib.FRAME_KEYS, 'flow'):
+    s[key] = cv2.resize(np.ascontiguousarray(s[key]), out_hw[::-1],
+                        interpolation=cv2.INTER_LINEAR)
+  s['flow'] = s['flow'] * np.array([sx, sy], np.float32)
+  masks = np.zeros((len(s['masks']), *out_hw), np.uint8)
+  for i, m in enumerate(s['masks']):
+    scaled = cv2.resize(np.ascontiguousarray(m > 0).view(np.uint8) * np.uint8(255), out_hw[::-1],
+                        interpolation=cv2.INTER_LINEAR)
+    masks[i] = scaled > 127
+  s['masks'] = masks
+  s['boxes'] = s['boxes'] * np.array([sx, sy, sx, sy], np.float32)
+  wh = s['boxes'][:, 2:] - s['boxes'][:, :2]
+  keep = (wh > cfg.min_box_px).all(axis=1) & s['masks'].any(axis=(1, 2))
+  for key in augment_lib.INSTANCE_KEYS:
+    s[key] = s[key][keep]
+  return s
+
+
+def small_sample(rng, h=40, w=60, n=4):
+  """Random frames and flow (worst case for interpolation) and random rectangle instances."""
+  x1, y1 = rng.integers(0, w - 8, n), rng.integers(0, h - 8, n)
+  x2, y2 = x1 + rng.integers(4, w - x1 + 1), y1 + rng.integers(4, h - y1 + 1)
+  rects = np.stack([x1, y1, x2, y2], 1)
+  return {
+      'image': rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+      'pair': rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+      'flow': rng.normal(0, 5, (h, w, 2)).astype(np.float32),
+      'boxes': rects.astype(np.float32),
+      'masks': np.stack([rect_mask(*r, h=h, w=w) for r in rects]) if n else
+               np.zeros((0, h, w), np.uint8),
+      'classes': np.arange(1, n + 1, dtype=np.int32), 'moving': (np.arange(n) % 2).astype(np.int32),
+      'crowd': np.arange(n) == 1, 'image_id': 3,
+  }
+
+
+@pytest.mark.parametrize('out_hw', [(32, 32), (40, 60), (90, 70)])
+def test_augment_equals_whole_array_reference(out_hw):
+  cfg = aug_cfg(photometric_prob=0.5, expand_prob=0.5, crop_prob=1.0, mirror_prob=0.5)
+  for seed in range(60):
+    s = small_sample(np.random.default_rng(seed), n=seed % 5)
+    out = augment_lib.augment(s, np.random.default_rng(seed), cfg, out_hw)
+    ref = reference_augment(s, np.random.default_rng(seed), cfg, out_hw)
+    assert_samples_equal(out, ref)
+    assert out['image'].shape == (*out_hw, 3) and out['masks'].dtype == np.uint8

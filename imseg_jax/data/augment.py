@@ -11,6 +11,8 @@ resize by (sx, sy) scales (dx, dy) by (sx, sy), expand and crop shift nothing.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import cv2
 import numpy as np
 
@@ -36,27 +38,128 @@ def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, 
   default 4/550 px does the same; 4.0 drops boxes under 4 px as intended. An instance whose mask
   vanished in the resize is always dropped (YOLACT would keep it with an empty mask target).
   With `aug_cfg.enabled` False this is `resize_sample` alone.
+
+  The random draws come first and only move boxes: the expand defines a canvas up to
+  `expand_max_ratio` times the frame (mean colour, zero flow and masks around it) that is never
+  built, the crop picks a window of it, and each array is then made at `out_hw` from just the part
+  of the frame inside the window (`_render`): the result is that of distorting, mirroring,
+  expanding, cropping and resizing whole arrays in turn, without their cost. Output masks are
+  uint8 {0, 1}.
   """
   if not aug_cfg.enabled:
     return resize_sample(sample, out_hw)
   if aug_cfg.crop_iou_rule not in CROP_IOU_RULES:
     raise ValueError(f'data/augment.py: data.augment.crop_iou_rule must be one of '
                      f'{CROP_IOU_RULES}, got {aug_cfg.crop_iou_rule!r}')
-  s = dict(sample)
-  s['boxes'] = np.asarray(s['boxes'], np.float32).reshape(-1, 4)
-  _photometric(s, rng, aug_cfg.photometric_prob)
+  h, w = sample['image'].shape[:2]
+  boxes = np.asarray(sample['boxes'], np.float32).reshape(-1, 4)
+  distort = _photometric(rng, aug_cfg.photometric_prob)
   # YOLACT mirrors after expand and crop; both are left-right symmetric, so mirroring first gives
   # the same distribution on a smaller frame.
-  if rng.random() < aug_cfg.mirror_prob:
-    s = _mirror(s)
+  mirror = rng.random() < aug_cfg.mirror_prob
+  if mirror:
+    boxes = np.stack([w - boxes[:, 2], boxes[:, 1], w - boxes[:, 0], boxes[:, 3]], axis=1)
+  canvas_h, canvas_w, left, top = h, w, 0, 0
   if rng.random() < aug_cfg.expand_prob:
-    s = _expand(s, rng, aug_cfg.expand_max_ratio)
+    ratio = rng.uniform(1, aug_cfg.expand_max_ratio)
+    left = int(rng.uniform(0, w * ratio - w))
+    top = int(rng.uniform(0, h * ratio - h))
+    canvas_h, canvas_w = int(h * ratio), int(w * ratio)
+    boxes = boxes + np.array([left, top, left, top], np.float32)
+  window = (0, 0, canvas_w, canvas_h)
+  keep = np.ones(len(boxes), bool)
   if rng.random() < aug_cfg.crop_prob:
-    s = _random_crop(s, rng, aug_cfg.crop_iou_rule)
-  s = resize_sample(s, out_hw)
+    found = _find_crop(boxes, sample['crowd'], canvas_h, canvas_w, rng, aug_cfg.crop_iou_rule)
+    if found is not None:
+      rect, keep = found
+      window = tuple(int(v) for v in rect)
+      boxes = np.concatenate([np.maximum(boxes[keep, :2], rect[:2]),
+                              np.minimum(boxes[keep, 2:], rect[2:])], axis=1) - rect[[0, 1, 0, 1]]
+  view = _View(window, left, top, mirror)
+  s = _select({k: v for k, v in sample.items() if k not in ('boxes', 'masks')}, keep)
+  fill = tuple(int(v) for v in np.round(inputs.MEAN_RGB))
+  for key in FRAME_KEYS:
+    if key in s:
+      s[key] = _render(s[key], view, out_hw, fill, distort)
+  if 'flow' in s:
+    negate = (lambda f: f * np.array([-1, 1], np.float32)) if mirror else None
+    s['flow'] = _render(s['flow'], view, out_hw, (0, 0), negate)
+  s['masks'] = _render_masks(sample['masks'], keep, view, out_hw)
+  sx, sy = out_hw[1] / (window[2] - window[0]), out_hw[0] / (window[3] - window[1])
+  if 'flow' in s:
+    s['flow'] = (s['flow'] * np.array([sx, sy], np.float32)).astype(np.float32)
+  s['boxes'] = boxes * np.array([sx, sy, sx, sy], np.float32)
   wh = s['boxes'][:, 2:] - s['boxes'][:, :2]                       # [N, 2]
   keep = (wh > aug_cfg.min_box_px).all(axis=1) & s['masks'].any(axis=(1, 2))
   return _select(s, keep)
+
+
+class _View(NamedTuple):
+  """Where a window (x1, y1, x2, y2) of the (virtual) expanded canvas lies on the frame, which
+  sits at (`left`, `top`) of the canvas, mirrored when `mirror`."""
+  window: tuple[int, int, int, int]
+  left: int
+  top: int
+  mirror: bool
+
+  def overlap(self, h: int, w: int) -> tuple[slice, slice, tuple[int, int, int, int]] | None:
+    """The frame's rows and columns (unmirrored) inside the window and the margins (top,
+    bottom, left, right) around them in the window; None if the window misses the frame."""
+    x1, y1, x2, y2 = self.window
+    ox1, ox2 = max(x1, self.left), min(x2, self.left + w)
+    oy1, oy2 = max(y1, self.top), min(y2, self.top + h)
+    if ox1 >= ox2 or oy1 >= oy2:
+      return None
+    u1, u2 = ox1 - self.left, ox2 - self.left                      # columns of the mirrored frame
+    cols = slice(w - u2, w - u1) if self.mirror else slice(u1, u2)
+    return (slice(oy1 - self.top, oy2 - self.top), cols,
+            (oy1 - y1, y2 - oy2, ox1 - x1, x2 - ox2))
+
+
+def _render(array: np.ndarray, view: _View, out_hw: tuple[int, int], fill: tuple,
+            change=None) -> np.ndarray:
+  """The window of `view` of a frame or flow [H, W, C] resized (bilinear) to `out_hw`.
+
+  Only the frame's part inside the window is touched: cropped, changed by `change` (photometric
+  distortion, flow dx negation), mirrored, then bordered by `fill` to the window's size, the
+  exact input today's resize of the expanded and cropped canvas would get.
+  """
+  x1, y1, x2, y2 = view.window
+  part = view.overlap(*array.shape[:2])
+  if part is None:
+    windowed = np.empty((y2 - y1, x2 - x1, array.shape[2]), array.dtype)
+    windowed[:] = fill
+  else:
+    rows, cols, margins = part
+    crop = array[rows, cols]
+    if change is not None:
+      crop = change(crop)
+    if view.mirror:
+      crop = cv2.flip(crop, 1)
+    windowed = cv2.copyMakeBorder(crop, *margins, cv2.BORDER_CONSTANT, value=fill)
+  return cv2.resize(windowed, out_hw[::-1], interpolation=cv2.INTER_LINEAR)
+
+
+def _render_masks(masks: np.ndarray, keep: np.ndarray, view: _View,
+                  out_hw: tuple[int, int]) -> np.ndarray:
+  """`_render` of the masks [N, H, W] where `keep` [N] (zero around the frame), thresholded as
+  `resize_binary_masks`: uint8 {0, 1} [n, oh, ow].
+
+  The window is zeroed lazily (np.zeros), so the memory of an expanded canvas that the resize
+  never reads is never written either.
+  """
+  x1, y1, x2, y2 = view.window
+  n = int(np.count_nonzero(keep))
+  windowed = np.zeros((y2 - y1, x2 - x1, n), np.uint8)
+  part = view.overlap(*masks.shape[1:])
+  if part is not None and n:
+    rows, cols, (top, bottom, left, right) = part
+    crop = masks[keep, rows, cols]
+    if view.mirror:
+      crop = crop[:, :, ::-1]
+    inside = windowed[top:windowed.shape[0] - bottom, left:windowed.shape[1] - right]
+    np.multiply(crop.transpose(1, 2, 0) > 0, np.uint8(255), out=inside)
+  return _resize_binary_hwn(windowed, out_hw)
 
 
 def resize_sample(sample: dict, out_hw: tuple[int, int]) -> dict:
@@ -82,15 +185,27 @@ def resize_sample(sample: dict, out_hw: tuple[int, int]) -> dict:
 def resize_binary_masks(masks: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
   """Bilinear resize of binary masks [N, H, W] (non-zero = object) thresholded at one half.
 
-  Returns uint8 {0, 1} [N, oh, ow]; masks are resized one at a time (no large transposes).
+  Returns uint8 {0, 1} [N, oh, ow].
   """
   masks = np.asarray(masks)
+  binary = np.ascontiguousarray((masks > 0).transpose(1, 2, 0)).view(np.uint8)
+  binary *= np.uint8(255)
+  return _resize_binary_hwn(binary, out_hw)
+
+
+_MAX_CHANNELS = 512      # OpenCV's channel limit (CV_CN_MAX)
+
+
+def _resize_binary_hwn(binary: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
+  """Masks [H, W, N] of 0 and 255, resized bilinearly as channels of one image (the same values
+  as one resize per mask, in a fraction of the time) and thresholded: uint8 {0, 1} [N, oh, ow]."""
   out_h, out_w = out_hw
-  resized = np.zeros((masks.shape[0], out_h, out_w), np.uint8)
-  for i, mask in enumerate(masks):
-    scaled = cv2.resize((mask > 0).view(np.uint8) * np.uint8(255), (out_w, out_h),
-                        interpolation=cv2.INTER_LINEAR)
-    np.greater(scaled, 127, out=resized[i].view(bool))
+  n = binary.shape[2]
+  resized = np.zeros((n, out_h, out_w), np.uint8)
+  for i in range(0, n, _MAX_CHANNELS):
+    scaled = cv2.resize(binary[:, :, i:i + _MAX_CHANNELS], (out_w, out_h),
+                        interpolation=cv2.INTER_LINEAR).reshape(out_h, out_w, -1)
+    np.greater(scaled.transpose(2, 0, 1), 127, out=resized[i:i + _MAX_CHANNELS].view(bool))
   return resized
 
 
@@ -102,59 +217,39 @@ def _select(s: dict, keep: np.ndarray) -> dict:
   return s
 
 
-def _photometric(s: dict, rng: np.random.Generator, prob: float) -> None:
-  """SSD's photometric distortion, drawn once and applied identically to `image` and `pair`."""
+def _photometric(rng: np.random.Generator, prob: float):
+  """Draws SSD's photometric distortion; returns the function applying it to RGB uint8 pixels
+  (the same one for `image` and `pair`; per pixel, so it may see a crop only), or None when
+  nothing changes."""
   brightness = rng.uniform(-32, 32) if rng.random() < prob else None
   contrast_first = rng.random() < 0.5
   contrast = rng.uniform(0.5, 1.5) if rng.random() < prob else None
   saturation = rng.uniform(0.5, 1.5) if rng.random() < prob else None
   hue = rng.uniform(-18, 18) if rng.random() < prob else None
   if brightness is None and contrast is None and saturation is None and hue is None:
-    return
-  for key in FRAME_KEYS:
-    if key not in s:
-      continue
-    img = s[key].astype(np.float32)
+    return None
+
+  def distort(rgb: np.ndarray) -> np.ndarray:
+    img = rgb.astype(np.float32)
     if brightness is not None:
-      img = np.clip(img + brightness, 0, 255)
+      img += brightness
+      np.clip(img, 0, 255, out=img)
     if contrast is not None and contrast_first:
-      img = np.clip(img * contrast, 0, 255)
+      img *= contrast
+      np.clip(img, 0, 255, out=img)
     if saturation is not None or hue is not None:
       hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV)                   # H in degrees, S in [0, 1]
       if saturation is not None:
         hsv[..., 1] = np.clip(hsv[..., 1] * saturation, 0, 1)
       if hue is not None:
         hsv[..., 0] = np.mod(hsv[..., 0] + hue, 360)
-      img = np.clip(cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB), 0, 255)
+      img = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+      np.clip(img, 0, 255, out=img)
     if contrast is not None and not contrast_first:
-      img = np.clip(img * contrast, 0, 255)
-    s[key] = np.round(img).astype(np.uint8)
-
-
-def _expand(s: dict, rng: np.random.Generator, max_ratio: float) -> dict:
-  """Places the frame on a canvas up to `max_ratio` times larger (mean colour, zero flow/masks)."""
-  h, w = s['image'].shape[:2]
-  ratio = rng.uniform(1, max_ratio)
-  left = int(rng.uniform(0, w * ratio - w))
-  top = int(rng.uniform(0, h * ratio - h))
-  out_h, out_w = int(h * ratio), int(w * ratio)
-  s = dict(s)
-  fill = np.round(inputs.MEAN_RGB).astype(np.uint8)
-  for key in FRAME_KEYS:
-    if key in s:
-      canvas = np.empty((out_h, out_w, 3), np.uint8)
-      canvas[:] = fill
-      canvas[top:top + h, left:left + w] = s[key]
-      s[key] = canvas
-  if 'flow' in s:
-    flow = np.zeros((out_h, out_w, 2), np.float32)
-    flow[top:top + h, left:left + w] = s['flow']
-    s['flow'] = flow
-  masks = np.zeros((s['masks'].shape[0], out_h, out_w), np.uint8)
-  masks[:, top:top + h, left:left + w] = s['masks']
-  s['masks'] = masks
-  s['boxes'] = s['boxes'] + np.array([left, top, left, top], np.float32)
-  return s
+      img *= contrast
+      np.clip(img, 0, 255, out=img)
+    return np.rint(img, out=img).astype(np.uint8)
+  return distort
 
 
 def _iou_with(boxes: np.ndarray, rect: np.ndarray) -> np.ndarray:
@@ -183,12 +278,11 @@ def _window_passes(overlap: np.ndarray, mode: tuple, rule: str) -> bool:
   return not (overlap.min() < min_iou and overlap.max() > max_iou)
 
 
-def _find_crop(s: dict, rng: np.random.Generator,
+def _find_crop(boxes: np.ndarray, crowd, h: int, w: int, rng: np.random.Generator,
                iou_rule: str) -> tuple[np.ndarray, np.ndarray] | None:
-  """SSD's crop search: a window [4] (integer corners) and the kept instances [N], or None."""
-  h, w = s['image'].shape[:2]
-  boxes = s['boxes']
-  crowd = np.asarray(s['crowd'], bool).reshape(-1)
+  """SSD's crop search in an h x w canvas with `boxes` [N, 4]: a window [4] (integer corners) and
+  the kept instances [N], or None."""
+  crowd = np.asarray(crowd, bool).reshape(-1)
   # The window must keep a regular (non-crowd) box centre; a frame of crowds only keeps any.
   regular = ~crowd if (~crowd).any() else np.ones_like(crowd)
   centres = (boxes[:, :2] + boxes[:, 2:]) / 2                      # [N, 2]
@@ -211,36 +305,3 @@ def _find_crop(s: dict, rng: np.random.Generator,
         continue
       return rect, inside
   return None
-
-
-def _random_crop(s: dict, rng: np.random.Generator, iou_rule: str) -> dict:
-  """SSD random sample crop; boxes whose centre leaves the window are dropped, the rest clipped."""
-  found = _find_crop(s, rng, iou_rule)
-  if found is None:
-    return s
-  rect, inside = found
-  x1, y1, x2, y2 = (int(v) for v in rect)
-  s = _select(dict(s), inside)
-  for key in (*FRAME_KEYS, 'flow'):
-    if key in s:
-      s[key] = np.ascontiguousarray(s[key][y1:y2, x1:x2])
-  s['masks'] = np.ascontiguousarray(s['masks'][:, y1:y2, x1:x2])
-  offset = np.array([x1, y1, x1, y1], np.float32)
-  s['boxes'] = np.concatenate([np.maximum(s['boxes'][:, :2], rect[:2]),
-                               np.minimum(s['boxes'][:, 2:], rect[2:])], axis=1) - offset
-  return s
-
-
-def _mirror(s: dict) -> dict:
-  """Horizontal flip of frames, flow (dx negated), masks and boxes."""
-  w = s['image'].shape[1]
-  s = dict(s)
-  for key in FRAME_KEYS:
-    if key in s:
-      s[key] = cv2.flip(s[key], 1)
-  if 'flow' in s:
-    s['flow'] = cv2.flip(s['flow'], 1) * np.array([-1, 1], np.float32)
-  s['masks'] = s['masks'][:, :, ::-1].copy()
-  boxes = s['boxes']
-  s['boxes'] = np.stack([w - boxes[:, 2], boxes[:, 1], w - boxes[:, 0], boxes[:, 3]], axis=1)
-  return s
