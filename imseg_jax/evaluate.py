@@ -382,7 +382,7 @@ def write_overlays(model, variables, cfg, out_dir: str, progress: bool) -> list:
   _, ds = config_lib.validation_task(cfg)
   mode = cfg.model.motion_mode
   source = pipeline.open_source(ds.root, ds.val_split, cfg.data.categories, mode == 'rgb_of',
-                                cfg.data.flow_source)
+                                cfg.data.flow_source, need_pair=mode == 'rgb_rgb')
   predictor = predict_lib.Predictor(cfg, model, hosts.local_copy(variables))
   os.makedirs(out_dir, exist_ok=True)
   paths = []

@@ -227,3 +227,5 @@ def test_read_frame(tmp_path):
   with pytest.raises(DataError, match='differ in size') as e:
     fmt.read_frame(tmp_path, image)
   assert 'images/s/1.png' in str(e.value) and 'pairs/s/1.png' in str(e.value)
+  # Without need_pair the (now bad) pair is never read.
+  assert set(fmt.read_frame(tmp_path, image, need_flow=True, need_pair=False)) == {'image', 'flow'}

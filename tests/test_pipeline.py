@@ -221,6 +221,26 @@ def test_computed_flow_and_missing_flow_files(tmp_path):
   assert set(labels.tolist()) == {0, 1}    # pedestrians: no semantic label (ignored by that head)
 
 
+def test_sources_read_only_what_the_motion_mode_needs(tmp_path, tfds_dir):
+  categories = config_lib.CATEGORIES
+  for dataset in (write_root(tmp_path), tfds_dir):
+    for need_flow, need_pair in ((True, False), (False, False), (False, True), (True, True)):
+      raw = pipeline.open_source(dataset, 'train', categories, need_flow, 'file',
+                                 need_pair=need_pair)[0]
+      assert {'pair', 'flow'} & set(raw) == {k for k, on in (('pair', need_pair),
+                                                          ('flow', need_flow)) if on}
+    computed = pipeline.open_source(dataset, 'train', categories, True, 'dis-ultrafast',
+                                    need_pair=False)[0]
+    assert 'pair' not in computed and computed['flow'].shape == (H, W, 2)
+  # Training RGB+OF and RGB never open a pair file.
+  for path in (tmp_path / 'pairs').iterdir():
+    path.unlink()
+  for mode in ('rgb_of', 'rgb'):
+    batch = batches(pipeline.make_loader(tmp_path, 'train', data_cfg(), mode, 2, train=True,
+                                         seed=0, shard_index=0, shard_count=1), 1)[0]
+    assert batch['image'].shape == (2, OUT_H, OUT_W, 3)
+
+
 def test_normalize_round_trip():
   rgb = np.random.default_rng(0).integers(0, 256, (4, 5, 3), dtype=np.uint8)
   x = inputs.normalize_image(rgb)

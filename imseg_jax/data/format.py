@@ -396,21 +396,27 @@ def read_split(root, split: str) -> Split:
 # Frames.
 
 
-def read_frame(root, image: dict, need_flow: bool = False) -> dict:
-  """Reads an image entry's frame and pair (RGB uint8 [H, W, 3]) and, if asked, its flow.
+def read_frame(root, image: dict, need_flow: bool = False, need_pair: bool = True) -> dict:
+  """Reads an image entry's frame, its pair unless `need_pair` is False (RGB uint8 [H, W, 3])
+  and, if asked, its flow; what is not asked for is not read (a PNG decode is ~12 ms at KITTI
+  size).
 
   Flow is float32 [H, W, 2]; a DataError names the file of any size mismatch.
   """
-  frame_file, pair_file = image_path(root, image), pair_path(root, image)
-  frame, pair = files.read_image(frame_file), files.read_image(pair_file)
+  frame_file = image_path(root, image)
+  frame = files.read_image(frame_file)
   expected = (image['height'], image['width'])
   if frame.shape[:2] != expected:
     raise DataError(f'{frame_file}: size {frame.shape[1]}x{frame.shape[0]} differs from the JSON '
                     f'width x height {expected[1]}x{expected[0]} of image {image["id"]}')
-  if pair.shape != frame.shape:
-    raise DataError(f'{frame_file} ({frame.shape[1]}x{frame.shape[0]}) and its pair {pair_file} '
-                    f'({pair.shape[1]}x{pair.shape[0]}) differ in size')
-  out = {'image': frame, 'pair': pair}
+  out = {'image': frame}
+  if need_pair:
+    pair_file = pair_path(root, image)
+    pair = files.read_image(pair_file)
+    if pair.shape != frame.shape:
+      raise DataError(f'{frame_file} ({frame.shape[1]}x{frame.shape[0]}) and its pair {pair_file} '
+                      f'({pair.shape[1]}x{pair.shape[0]}) differ in size')
+    out['pair'] = pair
   if need_flow:
     flow_file = flow_path(root, image)
     flow = flow_lib.read_flow(flow_file)

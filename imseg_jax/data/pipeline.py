@@ -74,17 +74,20 @@ def _instance_fields(bboxes, classes, moving, crowd) -> dict:
 class FrameSource:
   """Random access to the raw samples of one split of a canonical root.
 
-  A raw sample holds `image` and `pair` (RGB uint8 [H, W, 3]), `flow` (float32 [H, W, 2], when
-  `need_flow`: read from the frame's flow file for `flow_source` 'file', else computed with that
-  method), pixel corner `boxes` [N, 4], `masks` uint8 [N, H, W], `classes` (1..C, the position of
-  the category name in `categories`), `moving`, `crowd` and `image_id`.
+  A raw sample holds `image` and, when `need_pair`, `pair` (RGB uint8 [H, W, 3]), `flow`
+  (float32 [H, W, 2], when `need_flow`: read from the frame's flow file for `flow_source` 'file',
+  else computed with that method from the frame and its pair), pixel corner `boxes` [N, 4], `masks`
+  uint8 [N, H, W], `classes` (1..C, the position of the category name in `categories`), `moving`,
+  `crowd` and `image_id`. Files of arrays not asked for are not read: training RGB+OF or RGB
+  decodes no pair.
   """
 
-  def __init__(self, root, split: str, categories, need_flow: bool, flow_source: str = 'file'):
+  def __init__(self, root, split: str, categories, need_flow: bool, flow_source: str = 'file',
+               need_pair: bool = True):
     _check_flow_source(flow_source)
     self.root, self.split = str(root), split
     self._data = fmt.read_split(self.root, split)
-    self._need_flow, self._flow_source = need_flow, flow_source
+    self._need_flow, self._flow_source, self._need_pair = need_flow, flow_source, need_pair
     self._label_of = {name: i + 1 for i, name in enumerate(categories)}
     self._json_path = json_path = fmt.split_path(self.root, split)
     id_to_name = {c['id']: c['name'] for c in self._data.categories}
@@ -112,9 +115,13 @@ class FrameSource:
   def __getitem__(self, index: int) -> dict:
     image = self._data.images[index]
     h, w = image['height'], image['width']
-    sample = fmt.read_frame(self.root, image, self._need_flow and self._flow_source == 'file')
-    if self._need_flow and self._flow_source != 'file':
+    computed = self._need_flow and self._flow_source != 'file'
+    sample = fmt.read_frame(self.root, image, self._need_flow and not computed,
+                            self._need_pair or computed)
+    if computed:
       sample['flow'] = flow_lib.compute_flow(sample['image'], sample['pair'], self._flow_source)
+      if not self._need_pair:
+        del sample['pair']
     anns = self._data.anns_by_image[image['id']]
     sample.update(_instance_fields(
         [ann['bbox'] for ann in anns], self._classes[image['id']],
@@ -133,7 +140,8 @@ class TfdsFrameSource:
   `dataset` is a prepared builder or its directory (`data_dir/<name>/<version>`).
   """
 
-  def __init__(self, dataset, split: str, categories, need_flow: bool, flow_source: str = 'file'):
+  def __init__(self, dataset, split: str, categories, need_flow: bool, flow_source: str = 'file',
+               need_pair: bool = True):
     _check_flow_source(flow_source)
     builder, self._records = tfds_builder.open_split(dataset, split)
     self._where = f'{builder.data_dir} split {split}'
@@ -142,7 +150,7 @@ class TfdsFrameSource:
           f'{builder.data_dir}: built without flow (some frames had no flow file); compute flow '
           f'with `python -m imseg_jax.data.precompute_flow ROOT`, rebuild, or set '
           f'data.flow_source to a method such as dis-medium')
-    self._need_flow, self._flow_source = need_flow, flow_source
+    self._need_flow, self._flow_source, self._need_pair = need_flow, flow_source, need_pair
     self._label_of = {name: i + 1 for i, name in enumerate(categories)}
 
   def __len__(self) -> int:
@@ -152,11 +160,14 @@ class TfdsFrameSource:
     record = self._records[index]
     where = f'{self._where} image {int(record["image_id"])}'
     image = files.decode_image(record['image'], where)
-    sample = {'image': image, 'pair': files.decode_image(record['pair'], where)}
+    computed = self._need_flow and self._flow_source != 'file'
+    pair = files.decode_image(record['pair'], where) if self._need_pair or computed else None
+    sample = {'image': image}
+    if self._need_pair:
+      sample['pair'] = pair
     if self._need_flow:
-      sample['flow'] = (flow_lib.check_flow_values(record['flow'], where)
-                        if self._flow_source == 'file' else
-                        flow_lib.compute_flow(sample['image'], sample['pair'], self._flow_source))
+      sample['flow'] = (flow_lib.compute_flow(image, pair, self._flow_source) if computed else
+                        flow_lib.check_flow_values(record['flow'], where))
     objects = record['objects']
     classes = _labels([name.decode() for name in objects['category']], self._label_of, where)
     sample.update(_instance_fields(objects['bbox'], classes, objects['moving'], objects['crowd']))
@@ -168,10 +179,11 @@ class TfdsFrameSource:
     return sample
 
 
-def open_source(root_or_tfds, split: str, categories, need_flow: bool, flow_source: str):
+def open_source(root_or_tfds, split: str, categories, need_flow: bool, flow_source: str,
+                need_pair: bool = True):
   """A `TfdsFrameSource` for a TFDS builder or dataset directory, else a `FrameSource`."""
   cls = TfdsFrameSource if tfds_builder.is_tfds(root_or_tfds) else FrameSource
-  return cls(root_or_tfds, split, categories, need_flow, flow_source)
+  return cls(root_or_tfds, split, categories, need_flow, flow_source, need_pair)
 
 
 def _blank_sample(out_hw: tuple[int, int]) -> dict:
@@ -252,7 +264,7 @@ def make_loader(root_or_tfds, split: str, data_cfg, motion_mode: str, batch_size
   if not 0 <= shard_index < shard_count:
     raise ValueError(f'shard_index {shard_index} is not in [0, {shard_count})')
   source = open_source(root_or_tfds, split, data_cfg.categories, motion_mode == 'rgb_of',
-                       data_cfg.flow_source)
+                       data_cfg.flow_source, need_pair=motion_mode == 'rgb_rgb')
   if train:
     if not len(source):
       raise DataError(f'{root_or_tfds} split {split}: no frames to train on')
