@@ -245,16 +245,38 @@ def test_disabled_is_resize_only_and_seeded_is_deterministic():
 
 
 # The augmentation as it was before it stopped building the expanded canvas: every step on whole
-# arrays in turn (photometric, mirror, expand, crop, resize). `augment` must give the same samples.
+# arrays in turn (photometric, mirror, expand, crop, resize). `augment` must give the same samples,
+# bit for bit (checked too against the old code on 200 samples, KITTI-size ones among them).
+
+
+def reference_photometric(s, rng, prob):
+  brightness = rng.uniform(-32, 32) if rng.random() < prob else None
+  contrast_first = rng.random() < 0.5
+  contrast = rng.uniform(0.5, 1.5) if rng.random() < prob else None
+  saturation = rng.uniform(0.5, 1.5) if rng.random() < prob else None
+  hue = rng.uniform(-18, 18) if rng.random() < prob else None
+  for key in augment_lib.FRAME_KEYS:
+    img = s[key].astype(np.float32)
+    if brightness is not None:
+      img = np.clip(img + brightness, 0, 255)
+    if contrast is not None and contrast_first:
+      img = np.clip(img * contrast, 0, 255)
+    if saturation is not None or hue is not None:
+      hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV)
+      if saturation is not None:
+        hsv[..., 1] = np.clip(hsv[..., 1] * saturation, 0, 1)
+      if hue is not None:
+        hsv[..., 0] = np.mod(hsv[..., 0] + hue, 360)
+      img = np.clip(cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB), 0, 255)
+    if contrast is not None and not contrast_first:
+      img = np.clip(img * contrast, 0, 255)
+    s[key] = np.round(img).astype(np.uint8)
 
 
 def reference_augment(sample, rng, cfg, out_hw):
   s = dict(sample)
   s['boxes'] = np.asarray(s['boxes'], np.float32).reshape(-1, 4)
-  distort = augment_lib._photometric(rng, cfg.photometric_prob)
-  if distort is not None:
-    for key in augment_lib.FRAME_KEYS:
-      s[key] = distort(s[key])
+  reference_photometric(s, rng, cfg.photometric_prob)
   w = s['image'].shape[1]
   if rng.random() < cfg.mirror_prob:
     for key in augment_lib.FRAME_KEYS:
@@ -331,7 +353,7 @@ def small_sample(rng, h=40, w=60, n=4):
 @pytest.mark.parametrize('out_hw', [(32, 32), (40, 60), (90, 70)])
 def test_augment_equals_whole_array_reference(out_hw):
   cfg = aug_cfg(photometric_prob=0.5, expand_prob=0.5, crop_prob=1.0, mirror_prob=0.5)
-  for seed in range(60):
+  for seed in range(80):
     s = small_sample(np.random.default_rng(seed), n=seed % 5)
     out = augment_lib.augment(s, np.random.default_rng(seed), cfg, out_hw)
     ref = reference_augment(s, np.random.default_rng(seed), cfg, out_hw)

@@ -81,13 +81,12 @@ def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, 
   for key in FRAME_KEYS:
     if key in s:
       s[key] = _render(s[key], view, out_hw, fill, distort)
-  if 'flow' in s:
-    negate = (lambda f: f * np.array([-1, 1], np.float32)) if mirror else None
-    s['flow'] = _render(s['flow'], view, out_hw, (0, 0), negate)
-  s['masks'] = _render_masks(sample['masks'], keep, view, out_hw)
   sx, sy = out_hw[1] / (window[2] - window[0]), out_hw[0] / (window[3] - window[1])
   if 'flow' in s:
-    s['flow'] = (s['flow'] * np.array([sx, sy], np.float32)).astype(np.float32)
+    # The mirror's dx negation after the resize: bilinear weights commute with it exactly.
+    s['flow'] = _render(s['flow'], view, out_hw, (0, 0))
+    s['flow'] *= np.array([-sx if mirror else sx, sy], np.float32)
+  s['masks'] = _render_masks(sample['masks'], keep, view, out_hw)
   s['boxes'] = boxes * np.array([sx, sy, sx, sy], np.float32)
   wh = s['boxes'][:, 2:] - s['boxes'][:, :2]                       # [N, 2]
   keep = (wh > aug_cfg.min_box_px).all(axis=1) & s['masks'].any(axis=(1, 2))
@@ -120,9 +119,9 @@ def _render(array: np.ndarray, view: _View, out_hw: tuple[int, int], fill: tuple
             change=None) -> np.ndarray:
   """The window of `view` of a frame or flow [H, W, C] resized (bilinear) to `out_hw`.
 
-  Only the frame's part inside the window is touched: cropped, changed by `change` (photometric
-  distortion, flow dx negation), mirrored, then bordered by `fill` to the window's size, the
-  exact input today's resize of the expanded and cropped canvas would get.
+  Only the frame's part inside the window is touched: cropped, changed by `change` (the
+  photometric distortion), mirrored, then bordered by `fill` to the window's size: the very input
+  a resize of the expanded and cropped whole array would get.
   """
   x1, y1, x2, y2 = view.window
   part = view.overlap(*array.shape[:2])
@@ -229,26 +228,32 @@ def _photometric(rng: np.random.Generator, prob: float):
   if brightness is None and contrast is None and saturation is None and hue is None:
     return None
 
+  hsv_change = saturation is not None or hue is not None
+
+  def value_table(table: np.ndarray, first: bool) -> np.ndarray:
+    """The steps before (`first`) or after the HSV change, on float32 values [256]."""
+    if first and brightness is not None:
+      table = np.clip(table + brightness, 0, 255)
+    if contrast is not None and contrast_first == first:
+      table = np.clip(table * contrast, 0, 255)
+    return table
+
+  # Brightness and contrast change each value alone, so on uint8 pixels they are a table lookup
+  # (the same float32 arithmetic); without an HSV change the whole distortion is one.
+  table = value_table(np.arange(256, dtype=np.float32), True)
+  if not hsv_change:
+    table = np.rint(value_table(table, False)).astype(np.uint8)
+
   def distort(rgb: np.ndarray) -> np.ndarray:
-    img = rgb.astype(np.float32)
-    if brightness is not None:
-      img += brightness
-      np.clip(img, 0, 255, out=img)
-    if contrast is not None and contrast_first:
-      img *= contrast
-      np.clip(img, 0, 255, out=img)
-    if saturation is not None or hue is not None:
-      hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV)                   # H in degrees, S in [0, 1]
-      if saturation is not None:
-        hsv[..., 1] = np.clip(hsv[..., 1] * saturation, 0, 1)
-      if hue is not None:
-        hsv[..., 0] = np.mod(hsv[..., 0] + hue, 360)
-      img = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
-      np.clip(img, 0, 255, out=img)
-    if contrast is not None and not contrast_first:
-      img *= contrast
-      np.clip(img, 0, 255, out=img)
-    return np.rint(img, out=img).astype(np.uint8)
+    if not hsv_change:
+      return cv2.LUT(rgb, table)
+    hsv = cv2.cvtColor(cv2.LUT(rgb, table), cv2.COLOR_RGB2HSV)   # H in degrees, S in [0, 1]
+    if saturation is not None:
+      hsv[..., 1] = np.clip(hsv[..., 1] * saturation, 0, 1)
+    if hue is not None:
+      hsv[..., 0] = np.mod(hsv[..., 0] + hue, 360)
+    img = value_table(np.clip(cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB), 0, 255), False)
+    return np.rint(img).astype(np.uint8)
   return distort
 
 

@@ -107,12 +107,12 @@ def check_flow_values(flow: np.ndarray, what) -> np.ndarray:
   """Returns `flow` [H, W, 2]; a DataError naming `what` if any value is NaN or infinite, or
   larger than MAX_FLOW_FACTOR times the image's larger side (the one rule for the validator, the
   loaders and the TFDS records: such flow would silently change training and the metrics)."""
-  finite = np.isfinite(flow)
-  if not finite.all():
-    bad = int((~finite.all(-1)).sum())
+  high, low = float(flow.max(initial=0.0)), float(flow.min(initial=0.0))   # NaN if any is NaN
+  if not np.isfinite(high) or not np.isfinite(low):
+    bad = int((~np.isfinite(flow).all(-1)).sum())
     raise DataError(f'{what}: flow has {bad} pixels with NaN or infinite values')
   limit = MAX_FLOW_FACTOR * max(flow.shape[:2])
-  largest = float(np.abs(flow).max(initial=0.0))
+  largest = max(high, -low)
   if largest > limit:
     raise DataError(f'{what}: flow value {largest:.4g} px is beyond {MAX_FLOW_FACTOR:g}x the '
                     f'{flow.shape[1]}x{flow.shape[0]} image (corrupt file?)')
