@@ -359,3 +359,13 @@ def test_augment_equals_whole_array_reference(out_hw):
     ref = reference_augment(s, np.random.default_rng(seed), cfg, out_hw)
     assert_samples_equal(out, ref)
     assert out['image'].shape == (*out_hw, 3) and out['masks'].dtype == np.uint8
+
+
+def test_masks_resize_as_one_resize_per_mask():
+  rng = np.random.default_rng(0)
+  masks = (rng.random((520, 9, 13)) < 0.5).astype(np.uint8) * rng.integers(1, 4, (520, 1, 1),
+                                                                          dtype=np.uint8)
+  for out_hw in ((5, 7), (20, 31)):
+    expected = np.stack([cv2.resize((m > 0).view(np.uint8) * np.uint8(255), out_hw[::-1],
+                                    interpolation=cv2.INTER_LINEAR) > 127 for m in masks])
+    np.testing.assert_array_equal(augment_lib.resize_binary_masks(masks, out_hw), expected)

@@ -26,6 +26,7 @@ _CROP_MODES = (None, (0.1, None), (0.3, None), (0.7, None), (0.9, None), (None, 
 _CROP_TRIALS = 50        # crop windows tried per mode (SSD)
 _CROP_MODE_TRIES = 20    # modes tried before giving up and keeping the frame (YOLACT: no limit)
 CROP_IOU_RULES = ('yolact', 'ssd')   # values of data.augment.crop_iou_rule (see _window_passes)
+_MAX_CHANNELS = 128      # masks resized at once: OpenCV 5's channel limit (CV_CN_MAX)
 
 
 def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, int]) -> dict:
@@ -141,24 +142,34 @@ def _render(array: np.ndarray, view: _View, out_hw: tuple[int, int], fill: tuple
 
 def _render_masks(masks: np.ndarray, keep: np.ndarray, view: _View,
                   out_hw: tuple[int, int]) -> np.ndarray:
-  """`_render` of the masks [N, H, W] where `keep` [N] (zero around the frame), thresholded as
-  `resize_binary_masks`: uint8 {0, 1} [n, oh, ow].
+  """`_render` of the masks [N, H, W] where `keep` [N] (zero around the frame), each resized
+  bilinearly as 0/255 and thresholded at one half: uint8 {0, 1} [n, oh, ow].
 
-  The window is zeroed lazily (np.zeros), so the memory of an expanded canvas that the resize
-  never reads is never written either.
+  The masks go through the resize as the channels of one image (the values of one resize per
+  mask, in a fraction of the time), up to OpenCV's 128 channels at once. Their window is zeroed
+  lazily (np.zeros), so the memory of an expanded canvas that the resize never reads is never
+  written either.
   """
-  x1, y1, x2, y2 = view.window
-  n = int(np.count_nonzero(keep))
-  windowed = np.zeros((y2 - y1, x2 - x1, n), np.uint8)
+  out_h, out_w = out_hw
+  kept = np.flatnonzero(keep)
+  resized = np.zeros((len(kept), out_h, out_w), np.uint8)
   part = view.overlap(*masks.shape[1:])
-  if part is not None and n:
-    rows, cols, (top, bottom, left, right) = part
-    crop = masks[keep, rows, cols]
+  if part is None:                                # no frame pixel in the window: all zero
+    return resized
+  rows, cols, (top, _, left, _) = part
+  x1, y1, x2, y2 = view.window
+  for i in range(0, len(kept), _MAX_CHANNELS):
+    crop = masks[kept[i:i + _MAX_CHANNELS], rows, cols]
+    binary = (crop > 0).view(np.uint8) * np.uint8(255)
+    channels = cv2.merge(list(binary)).reshape(*crop.shape[1:], -1)         # [h, w, n]
     if view.mirror:
-      crop = crop[:, :, ::-1]
-    inside = windowed[top:windowed.shape[0] - bottom, left:windowed.shape[1] - right]
-    np.multiply(crop.transpose(1, 2, 0) > 0, np.uint8(255), out=inside)
-  return _resize_binary_hwn(windowed, out_hw)
+      channels = cv2.flip(channels, 1).reshape(channels.shape)
+    windowed = np.zeros((y2 - y1, x2 - x1, len(crop)), np.uint8)
+    windowed[top:top + crop.shape[1], left:left + crop.shape[2]] = channels
+    scaled = cv2.resize(windowed, (out_w, out_h),
+                        interpolation=cv2.INTER_LINEAR).reshape(out_h, out_w, -1)
+    np.greater(scaled.transpose(2, 0, 1), 127, out=resized[i:i + _MAX_CHANNELS].view(bool))
+  return resized
 
 
 def resize_sample(sample: dict, out_hw: tuple[int, int]) -> dict:
@@ -187,25 +198,8 @@ def resize_binary_masks(masks: np.ndarray, out_hw: tuple[int, int]) -> np.ndarra
   Returns uint8 {0, 1} [N, oh, ow].
   """
   masks = np.asarray(masks)
-  binary = np.ascontiguousarray((masks > 0).transpose(1, 2, 0)).view(np.uint8)
-  binary *= np.uint8(255)
-  return _resize_binary_hwn(binary, out_hw)
-
-
-_MAX_CHANNELS = 512      # OpenCV's channel limit (CV_CN_MAX)
-
-
-def _resize_binary_hwn(binary: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
-  """Masks [H, W, N] of 0 and 255, resized bilinearly as channels of one image (the same values
-  as one resize per mask, in a fraction of the time) and thresholded: uint8 {0, 1} [N, oh, ow]."""
-  out_h, out_w = out_hw
-  n = binary.shape[2]
-  resized = np.zeros((n, out_h, out_w), np.uint8)
-  for i in range(0, n, _MAX_CHANNELS):
-    scaled = cv2.resize(binary[:, :, i:i + _MAX_CHANNELS], (out_w, out_h),
-                        interpolation=cv2.INTER_LINEAR).reshape(out_h, out_w, -1)
-    np.greater(scaled.transpose(2, 0, 1), 127, out=resized[i:i + _MAX_CHANNELS].view(bool))
-  return resized
+  n, h, w = masks.shape
+  return _render_masks(masks, np.ones(n, bool), _View((0, 0, w, h), 0, 0, False), out_hw)
 
 
 def _select(s: dict, keep: np.ndarray) -> dict:
