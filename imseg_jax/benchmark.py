@@ -18,6 +18,14 @@ config's shapes (`--size` overrides data.height x data.width), the train-mode fo
 network, its forward + backward (backward = the difference), the loss of the first task alone and
 with its gradient, the optimiser update and the whole jitted train step.
 
+  python -m imseg_jax.benchmark --config configs/kitti/rgbof_mobilenet_v2.py --prepare
+
+`--prepare` times the training input preparation instead (`run_prepare_benchmark`): decoding,
+augmenting and fixing the shapes of one training sample (`pipeline._prepare`, what each loader
+thread does per sample) on a synthetic root of `--frame-size` frames (default KITTI's 375x1242)
+made on the fly, to the config's data.height x data.width (`--size` overrides), single-threaded;
+it prints samples per second of CPU time (per core) and of wall time.
+
 `--exported` times files of `python -m imseg_jax.export` under every runtime of their format
 (XLA for .stablehlo; onnxruntime and OpenVINO for .onnx) beside the project's own jitted predict
 function (`predict.make_predict_fn`, random weights) of the config inside the first file, at its
@@ -29,12 +37,15 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import os
 import statistics
 import sys
+import tempfile
 import time
 
 import jax
 import jax.numpy as jnp
+import cv2
 import ml_collections
 import numpy as np
 
@@ -46,6 +57,8 @@ from imseg_jax import losses
 from imseg_jax import predict
 from imseg_jax import train_state
 from imseg_jax import trainer
+from imseg_jax.data import pipeline
+from imseg_jax.data.synthetic import dataset as synthetic
 from imseg_jax.models import yolact
 
 
@@ -285,6 +298,48 @@ def format_train_report(spec: str, r: dict) -> str:
   return '\n'.join(lines)
 
 
+KITTI_HW = (375, 1242)
+
+
+def run_prepare_benchmark(cfg, frame_hw: tuple[int, int], frames: int, repeats: int) -> dict:
+  """Rate of `pipeline._prepare` on training samples of config `cfg` (its motion mode, data and
+  augmentation settings): `frames` synthetic frames of `frame_hw` (a root written to a temporary
+  folder), each prepared `repeats` times at successive stream positions (so with new
+  augmentation draws) after one untimed pass. OpenCV runs on one thread, so CPU time is one
+  core's; `per_core_samples_per_s` is samples per CPU second of this process.
+  """
+  cv2.setNumThreads(1)
+  mode = cfg.model.motion_mode
+  with tempfile.TemporaryDirectory() as tmp:
+    root = os.path.join(tmp, 'root')
+    synthetic.generate(root, frames, 1, *frame_hw, seed=cfg.seed, workers=1, progress=False)
+    source = pipeline.open_mode_source(root, 'train', cfg.data, mode)
+    prepare = functools.partial(pipeline._prepare, source=source, data_cfg=cfg.data,
+                                motion_mode=mode, train=True, seed=cfg.seed, epoch_length=frames)
+    for position in range(frames):
+      prepare(position, position)
+    count = frames * repeats
+    cpu, wall = time.process_time(), time.perf_counter()
+    for position in range(frames, frames + count):
+      prepare(position, position % frames)
+    cpu, wall = time.process_time() - cpu, time.perf_counter() - wall
+  return {'motion_mode': mode, 'frame': list(frame_hw), 'output': [cfg.data.height, cfg.data.width],
+          'samples': count, 'cpu_s': cpu, 'wall_s': wall,
+          'per_core_samples_per_s': count / cpu, 'wall_samples_per_s': count / wall}
+
+
+def format_prepare_report(spec: str, r: dict) -> str:
+  """The human-readable lines of `run_prepare_benchmark`'s result."""
+  (fh, fw), (oh, ow) = r['frame'], r['output']
+  return '\n'.join([
+      f'config            {spec} ({r["motion_mode"]}, training augmentation)',
+      f'prepare           {r["samples"]} samples of {fh}x{fw} frames to {oh}x{ow} '
+      f'(decode, augment, fixed shapes), one thread',
+      f'per core          {r["per_core_samples_per_s"]:.1f} samples/s '
+      f'({1e3 * r["cpu_s"] / r["samples"]:.1f} ms CPU per sample)',
+      f'wall              {r["wall_samples_per_s"]:.1f} samples/s'])
+
+
 def _flatten_shapes(tree, prefix='') -> list[str]:
   if isinstance(tree, dict):
     return [s for k in sorted(tree) for s in _flatten_shapes(tree[k], f'{prefix}{k}.')]
@@ -332,25 +387,39 @@ def main(argv=None) -> int:
   parser.add_argument('--json', action='store_true', help='print one JSON object')
   parser.add_argument('--train', action='store_true',
                       help='time the train step and its parts (`run_train_benchmark`) instead')
+  parser.add_argument('--prepare', action='store_true',
+                      help='time the training input preparation (`run_prepare_benchmark`) instead')
+  parser.add_argument('--frame-size', type=config_lib.parse_size, default=KITTI_HW,
+                      help='--prepare: the synthetic frames\' HxW (default 375x1242, KITTI)')
+  parser.add_argument('--frames', type=int, default=8,
+                      help='--prepare: synthetic frames, each prepared --repeats times')
   args, rest = parser.parse_known_args(argv)
-  if args.batch < 1 or args.repeats < 1:
-    parser.error('--batch and --repeats must be >= 1')
+  if args.batch < 1 or args.repeats < 1 or args.frames < 1:
+    parser.error('--batch, --repeats and --frames must be >= 1')
+  if args.train and args.prepare:
+    parser.error('--train and --prepare time different things; choose one')
   try:
     overrides = config_lib.split_overrides(rest)
   except ValueError as e:
     parser.error(str(e))
   if args.exported:
-    if overrides or args.size or args.batch != 1 or args.train:
-      parser.error('--exported takes the size, batch and config inside the files (no --train)')
+    if overrides or args.size or args.batch != 1 or args.train or args.prepare:
+      parser.error('--exported takes the size, batch and config inside the files (no --train '
+                   'or --prepare)')
     result = run_exported_benchmark(args.exported, args.repeats)
     print(json.dumps(result) if args.json else format_exported_report(result))
     return 0
   cfg = config_lib.load_config(args.config)
   config_lib.apply_overrides(cfg, overrides)
+  if (args.train or args.prepare) and args.size:
+    with cfg.unlocked():
+      cfg.data.height, cfg.data.width = args.size
+  if args.prepare:
+    result = run_prepare_benchmark(cfg, args.frame_size, args.frames, args.repeats)
+    print(json.dumps({'config': args.config, **result}) if args.json
+          else format_prepare_report(args.config, result))
+    return 0
   if args.train:
-    if args.size:
-      with cfg.unlocked():
-        cfg.data.height, cfg.data.width = args.size
     result = run_train_benchmark(cfg, args.batch, args.repeats)
     print(json.dumps({'config': args.config, **result}) if args.json
           else format_train_report(args.config, result))

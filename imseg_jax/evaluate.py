@@ -381,8 +381,7 @@ def write_overlays(model, variables, cfg, out_dir: str, progress: bool) -> list:
   prediction overlay | ground-truth moving mask | flow (RGB+OF models). Returns the PNG paths."""
   _, ds = config_lib.validation_task(cfg)
   mode = cfg.model.motion_mode
-  source = pipeline.open_source(ds.root, ds.val_split, cfg.data.categories, mode == 'rgb_of',
-                                cfg.data.flow_source, need_pair=mode == 'rgb_rgb')
+  source = pipeline.open_mode_source(ds.root, ds.val_split, cfg.data, mode)
   predictor = predict_lib.Predictor(cfg, model, hosts.local_copy(variables))
   os.makedirs(out_dir, exist_ok=True)
   paths = []

@@ -85,8 +85,7 @@ def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, 
   sx, sy = out_hw[1] / (window[2] - window[0]), out_hw[0] / (window[3] - window[1])
   if 'flow' in s:
     # The mirror's dx negation after the resize: bilinear weights commute with it exactly.
-    s['flow'] = _render(s['flow'], view, out_hw, (0, 0))
-    s['flow'] *= np.array([-sx if mirror else sx, sy], np.float32)
+    s['flow'] = _scale_flow(_render(s['flow'], view, out_hw, (0, 0)), -sx if mirror else sx, sy)
   s['masks'] = _render_masks(sample['masks'], keep, view, out_hw)
   s['boxes'] = boxes * np.array([sx, sy, sx, sy], np.float32)
   wh = s['boxes'][:, 2:] - s['boxes'][:, :2]                       # [N, 2]
@@ -136,7 +135,8 @@ def _render(array: np.ndarray, view: _View, out_hw: tuple[int, int], fill: tuple
       crop = change(crop)
     if view.mirror:
       crop = cv2.flip(crop, 1)
-    windowed = cv2.copyMakeBorder(crop, *margins, cv2.BORDER_CONSTANT, value=fill)
+    windowed = (cv2.copyMakeBorder(crop, *margins, cv2.BORDER_CONSTANT, value=fill)
+                if any(margins) else crop)
   return cv2.resize(windowed, out_hw[::-1], interpolation=cv2.INTER_LINEAR)
 
 
@@ -184,12 +184,18 @@ def resize_sample(sample: dict, out_hw: tuple[int, int]) -> dict:
     if key in s:
       s[key] = cv2.resize(s[key], (out_w, out_h), interpolation=cv2.INTER_LINEAR)
   if 'flow' in s:
-    flow = cv2.resize(s['flow'], (out_w, out_h), interpolation=cv2.INTER_LINEAR)
-    s['flow'] = (flow * np.array([sx, sy], np.float32)).astype(np.float32)
+    s['flow'] = _scale_flow(cv2.resize(s['flow'], (out_w, out_h), interpolation=cv2.INTER_LINEAR),
+                            sx, sy)
   s['masks'] = resize_binary_masks(s['masks'], out_hw)
   s['boxes'] = (np.asarray(s['boxes'], np.float32).reshape(-1, 4)
                 * np.array([sx, sy, sx, sy], np.float32))
   return s
+
+
+def _scale_flow(flow: np.ndarray, sx: float, sy: float) -> np.ndarray:
+  """`flow` [H, W, 2] float32 times (float32(sx), float32(sy)) in place: the values of NumPy's
+  broadcast product, which on a last axis of 2 takes ten times as long."""
+  return cv2.multiply(flow, (float(np.float32(sx)), float(np.float32(sy)), 0, 0), dst=flow)
 
 
 def resize_binary_masks(masks: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
@@ -244,8 +250,11 @@ def _photometric(rng: np.random.Generator, prob: float):
     hsv = cv2.cvtColor(cv2.LUT(rgb, table), cv2.COLOR_RGB2HSV)   # H in degrees, S in [0, 1]
     if saturation is not None:
       hsv[..., 1] = np.clip(hsv[..., 1] * saturation, 0, 1)
-    if hue is not None:
-      hsv[..., 0] = np.mod(hsv[..., 0] + hue, 360)
+    if hue is not None:                           # np.mod(h + hue, 360) for |hue| < 360, faster
+      h = hsv[..., 0]
+      h += hue
+      np.subtract(h, 360, out=h, where=h >= 360)
+      np.add(h, 360, out=h, where=h < 0)
     img = value_table(np.clip(cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB), 0, 255), False)
     return np.rint(img).astype(np.uint8)
   return distort

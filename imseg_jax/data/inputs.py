@@ -44,7 +44,7 @@ def model_inputs(sample: dict, data_cfg, motion_mode: str) -> dict:
     raise ValueError(f'motion_mode must be one of {MOTION_MODES}, got {motion_mode!r}')
   out = {'image': normalize_image(sample['image'])}
   if motion_mode == 'rgb_of':
-    out['motion'] = (sample['flow'] / np.float32(data_cfg.flow_scale)).astype(np.float32)
+    out['motion'] = np.asarray(sample['flow'], np.float32) / np.float32(data_cfg.flow_scale)
   elif motion_mode == 'rgb_rgb':
     out['motion'] = normalize_image(sample['pair'])
   return out

@@ -186,6 +186,13 @@ def open_source(root_or_tfds, split: str, categories, need_flow: bool, flow_sour
   return cls(root_or_tfds, split, categories, need_flow, flow_source, need_pair)
 
 
+def open_mode_source(root_or_tfds, split: str, data_cfg, motion_mode: str):
+  """`open_source` of what `motion_mode` feeds the network: flow for 'rgb_of', the pair for
+  'rgb_rgb', the frame alone for 'rgb'."""
+  return open_source(root_or_tfds, split, data_cfg.categories, motion_mode == 'rgb_of',
+                     data_cfg.flow_source, need_pair=motion_mode == 'rgb_rgb')
+
+
 def _blank_sample(out_hw: tuple[int, int]) -> dict:
   """A padding sample: black frames, zero flow, no instances, image_id -1."""
   h, w = out_hw
@@ -263,8 +270,7 @@ def make_loader(root_or_tfds, split: str, data_cfg, motion_mode: str, batch_size
   shard_count = jax.process_count() if shard_count is None else shard_count
   if not 0 <= shard_index < shard_count:
     raise ValueError(f'shard_index {shard_index} is not in [0, {shard_count})')
-  source = open_source(root_or_tfds, split, data_cfg.categories, motion_mode == 'rgb_of',
-                       data_cfg.flow_source, need_pair=motion_mode == 'rgb_rgb')
+  source = open_mode_source(root_or_tfds, split, data_cfg, motion_mode)
   if train:
     if not len(source):
       raise DataError(f'{root_or_tfds} split {split}: no frames to train on')
