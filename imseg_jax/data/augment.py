@@ -166,9 +166,9 @@ def _render_masks(masks: np.ndarray, keep: np.ndarray, view: _View,
       channels = cv2.flip(channels, 1).reshape(channels.shape)
     windowed = np.zeros((y2 - y1, x2 - x1, len(crop)), np.uint8)
     windowed[top:top + crop.shape[1], left:left + crop.shape[2]] = channels
-    scaled = cv2.resize(windowed, (out_w, out_h),
-                        interpolation=cv2.INTER_LINEAR).reshape(out_h, out_w, -1)
-    np.greater(scaled.transpose(2, 0, 1), 127, out=resized[i:i + _MAX_CHANNELS].view(bool))
+    scaled = cv2.resize(windowed, (out_w, out_h), interpolation=cv2.INTER_LINEAR)
+    above = cv2.threshold(scaled, 127, 1, cv2.THRESH_BINARY)[1]     # 1 where > 127
+    resized[i:i + _MAX_CHANNELS] = above.reshape(out_h, out_w, -1).transpose(2, 0, 1)
   return resized
 
 

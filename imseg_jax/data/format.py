@@ -22,6 +22,7 @@ import json
 import os
 import pathlib
 
+import cv2
 import numpy as np
 from pycocotools import mask as mask_util
 
@@ -247,7 +248,8 @@ def decode_segmentation(segmentation, h: int, w: int) -> np.ndarray:
         f'segmentation must be an RLE dict or polygons, got {type(segmentation).__name__}')
   counts = _rle_counts(segmentation, h, w)
   values = (np.arange(counts.size) % 2).astype(np.uint8)
-  return np.ascontiguousarray(np.repeat(values, counts).reshape(w, h).T)  # RLE is column-major
+  # RLE is column-major; OpenCV's transpose is a few times faster than a NumPy copy of `.T`.
+  return cv2.transpose(np.repeat(values, counts).reshape(w, h)).reshape(h, w)
 
 
 def annotation_masks(anns: list[dict], h: int, w: int) -> np.ndarray:
