@@ -249,7 +249,9 @@ def _photometric(rng: np.random.Generator, prob: float):
       return cv2.LUT(rgb, table)
     hsv = cv2.cvtColor(cv2.LUT(rgb, table), cv2.COLOR_RGB2HSV)   # H in degrees, S in [0, 1]
     if saturation is not None:
-      hsv[..., 1] = np.clip(hsv[..., 1] * saturation, 0, 1)
+      sat = hsv[..., 1]
+      sat *= saturation
+      np.clip(sat, 0, 1, out=sat)
     if hue is not None:                           # np.mod(h + hue, 360) for |hue| < 360, faster
       h = hsv[..., 0]
       h += hue
