@@ -308,24 +308,30 @@ def run_prepare_benchmark(cfg, frame_hw: tuple[int, int], frames: int, repeats: 
   augmentation draws) after one untimed pass. OpenCV runs on one thread, so CPU time is one
   core's; `per_core_samples_per_s` is samples per CPU second of this process.
   """
+  threads = cv2.getNumThreads()
   cv2.setNumThreads(1)
   mode = cfg.model.motion_mode
-  with tempfile.TemporaryDirectory() as tmp:
-    root = os.path.join(tmp, 'root')
-    synthetic.generate(root, frames, 1, *frame_hw, seed=cfg.seed, workers=1, progress=False)
-    source = pipeline.open_mode_source(root, 'train', cfg.data, mode)
-    prepare = functools.partial(pipeline._prepare, source=source, data_cfg=cfg.data,
-                                motion_mode=mode, train=True, seed=cfg.seed, epoch_length=frames)
-    for position in range(frames):
-      prepare(position, position)
-    count = frames * repeats
-    cpu, wall = time.process_time(), time.perf_counter()
-    for position in range(frames, frames + count):
-      prepare(position, position % frames)
-    cpu, wall = time.process_time() - cpu, time.perf_counter() - wall
-  return {'motion_mode': mode, 'frame': list(frame_hw), 'output': [cfg.data.height, cfg.data.width],
-          'samples': count, 'cpu_s': cpu, 'wall_s': wall,
-          'per_core_samples_per_s': count / cpu, 'wall_samples_per_s': count / wall}
+  try:
+    with tempfile.TemporaryDirectory() as tmp:
+      root = os.path.join(tmp, 'root')
+      synthetic.generate(root, frames, 1, *frame_hw, seed=cfg.seed, workers=1, progress=False)
+      source = pipeline.open_mode_source(root, 'train', cfg.data, mode)
+      prepare = functools.partial(pipeline._prepare, source=source, data_cfg=cfg.data,
+                                  motion_mode=mode, train=True, seed=cfg.seed,
+                                  epoch_length=frames)
+      for position in range(frames):
+        prepare(position, position)
+      count = frames * repeats
+      cpu, wall = time.process_time(), time.perf_counter()
+      for position in range(frames, frames + count):
+        prepare(position, position % frames)
+      cpu, wall = time.process_time() - cpu, time.perf_counter() - wall
+  finally:
+    cv2.setNumThreads(threads)
+  return {'motion_mode': mode, 'frame': list(frame_hw),
+          'output': [cfg.data.height, cfg.data.width], 'samples': count, 'cpu_s': cpu,
+          'wall_s': wall, 'per_core_samples_per_s': count / cpu,
+          'wall_samples_per_s': count / wall}
 
 
 def format_prepare_report(spec: str, r: dict) -> str:
