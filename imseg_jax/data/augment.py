@@ -26,7 +26,7 @@ _CROP_MODES = (None, (0.1, None), (0.3, None), (0.7, None), (0.9, None), (None, 
 _CROP_TRIALS = 50        # crop windows tried per mode (SSD)
 _CROP_MODE_TRIES = 20    # modes tried before giving up and keeping the frame (YOLACT: no limit)
 CROP_IOU_RULES = ('yolact', 'ssd')   # values of data.augment.crop_iou_rule (see _window_passes)
-_MAX_CHANNELS = 128      # masks resized at once: OpenCV 5's channel limit (CV_CN_MAX)
+_MASK_CHANNELS = 4       # masks resized at once: OpenCV's fast paths take up to 4 channels
 
 
 def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, int]) -> dict:
@@ -145,10 +145,10 @@ def _render_masks(masks: np.ndarray, keep: np.ndarray, view: _View,
   """`_render` of the masks [N, H, W] where `keep` [N] (zero around the frame), each resized
   bilinearly as 0/255 and thresholded at one half: uint8 {0, 1} [n, oh, ow].
 
-  The masks go through the resize as the channels of one image (the values of one resize per
-  mask, in a fraction of the time), up to OpenCV's 128 channels at once. Their window is zeroed
-  lazily (np.zeros), so the memory of an expanded canvas that the resize never reads is never
-  written either.
+  The masks go through the resize four at a time as the channels of one image: the values of one
+  resize per mask in a fraction of the time (more channels take OpenCV's slower generic path).
+  Their window is zeroed lazily (np.zeros), so the memory of an expanded canvas that the resize
+  never reads is never written either.
   """
   out_h, out_w = out_hw
   kept = np.flatnonzero(keep)
@@ -156,19 +156,23 @@ def _render_masks(masks: np.ndarray, keep: np.ndarray, view: _View,
   part = view.overlap(*masks.shape[1:])
   if part is None:                                # no frame pixel in the window: all zero
     return resized
-  rows, cols, (top, _, left, _) = part
+  if masks.dtype != np.uint8:
+    masks = (masks != 0).view(np.uint8)
+  rows, cols, margins = part
+  top, _, left, _ = margins
   x1, y1, x2, y2 = view.window
-  for i in range(0, len(kept), _MAX_CHANNELS):
-    crop = masks[kept[i:i + _MAX_CHANNELS], rows, cols]
-    binary = (crop > 0).view(np.uint8) * np.uint8(255)
-    channels = cv2.merge(list(binary)).reshape(*crop.shape[1:], -1)         # [h, w, n]
+  for i in range(0, len(kept), _MASK_CHANNELS):
+    channels = cv2.merge([masks[k, rows, cols] for k in kept[i:i + _MASK_CHANNELS]])
+    channels = cv2.threshold(channels, 0, 255, cv2.THRESH_BINARY)[1]  # non-zero -> 255
     if view.mirror:
-      channels = cv2.flip(channels, 1).reshape(channels.shape)
-    windowed = np.zeros((y2 - y1, x2 - x1, len(crop)), np.uint8)
-    windowed[top:top + crop.shape[1], left:left + crop.shape[2]] = channels
-    scaled = cv2.resize(windowed, (out_w, out_h), interpolation=cv2.INTER_LINEAR)
+      channels = cv2.flip(channels, 1)
+    if any(margins):
+      crop = channels.reshape(*channels.shape[:2], -1)
+      channels = np.zeros((y2 - y1, x2 - x1, crop.shape[2]), np.uint8)
+      channels[top:top + crop.shape[0], left:left + crop.shape[1]] = crop
+    scaled = cv2.resize(channels, (out_w, out_h), interpolation=cv2.INTER_LINEAR)
     above = cv2.threshold(scaled, 127, 1, cv2.THRESH_BINARY)[1]     # 1 where > 127
-    resized[i:i + _MAX_CHANNELS] = above.reshape(out_h, out_w, -1).transpose(2, 0, 1)
+    resized[i:i + _MASK_CHANNELS] = above.reshape(out_h, out_w, -1).transpose(2, 0, 1)
   return resized
 
 
