@@ -400,8 +400,8 @@ def read_split(root, split: str) -> Split:
 
 def read_frame(root, image: dict, need_flow: bool = False, need_pair: bool = True) -> dict:
   """Reads an image entry's frame, its pair unless `need_pair` is False (RGB uint8 [H, W, 3])
-  and, if asked, its flow; what is not asked for is not read (a PNG decode is ~12 ms at KITTI
-  size).
+  and, if asked, its flow; what is not asked for is not read (a PNG decode at KITTI size takes
+  several milliseconds).
 
   Flow is float32 [H, W, 2]; a DataError names the file of any size mismatch.
   """
