@@ -197,8 +197,9 @@ def resize_sample(sample: dict, out_hw: tuple[int, int]) -> dict:
 
 
 def _scale_flow(flow: np.ndarray, sx: float, sy: float) -> np.ndarray:
-  """`flow` [H, W, 2] float32 times (float32(sx), float32(sy)) in place: the values of NumPy's
-  broadcast product, which on a last axis of 2 takes ten times as long."""
+  """`flow` [H, W, 2] as float32 times (float32(sx), float32(sy)), in place for a float32 array:
+  the values of NumPy's broadcast product, which on a last axis of 2 takes ten times as long."""
+  flow = np.asarray(flow, np.float32)
   return cv2.multiply(flow, (float(np.float32(sx)), float(np.float32(sy)), 0, 0), dst=flow)
 
 
