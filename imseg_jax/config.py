@@ -11,12 +11,33 @@ import argparse
 import ast
 import importlib.util
 import os
+import sys
 
 import ml_collections
 
 CATEGORIES = ('car', 'van', 'truck', 'pedestrian', 'cyclist')
 HEADS = ('motion', 'semantic')             # the model's heads; `model.heads` lists a subset
 DTYPES = ('float32', 'bfloat16')           # `model.dtype`: what the network computes in
+
+
+def cache_dir() -> str:
+  """Where the project caches what it makes: $IMSEG_JAX_CACHE or ~/.cache/imseg_jax (the
+  generated synthetic data sets, compiled XLA programs)."""
+  return os.environ.get('IMSEG_JAX_CACHE', os.path.join(os.path.expanduser('~'), '.cache',
+                                                        'imseg_jax'))
+
+
+def enable_compilation_cache() -> None:
+  """Makes JAX keep the programs it compiles in `cache_dir()/xla` unless a compilation cache is
+  already chosen (JAX_COMPILATION_CACHE_DIR), so running a command again skips its compiles
+  (minutes on a CPU for the KITTI configs). Works before or after jax is imported."""
+  path = os.path.join(cache_dir(), 'xla')
+  if 'jax' not in sys.modules:
+    os.environ.setdefault('JAX_COMPILATION_CACHE_DIR', path)
+    return
+  import jax  # pylint: disable=import-outside-toplevel  (already imported: no cost)
+  if not jax.config.jax_compilation_cache_dir:
+    jax.config.update('jax_compilation_cache_dir', path)
 
 
 def head_params_key(head: str) -> str:

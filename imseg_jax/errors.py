@@ -8,7 +8,8 @@
   exit code 1.
 
 `command(main)` wraps a command's `main(argv) -> int` so that these end as one `error: ...` line
-on stderr with their exit code instead of a traceback. `quiet_absl()` keeps the libraries' absl
+on stderr with their exit code instead of a traceback; it also turns on the persistent XLA
+compilation cache (`config.enable_compilation_cache`) for every command. `quiet_absl()` keeps the libraries' absl
 warnings that say nothing about the user's input (orbax's "read only" notes when evaluation and
 inference open a workdir) off the command's output.
 """
@@ -20,6 +21,8 @@ import functools
 import sys
 
 from absl import logging as absl_logging
+
+from imseg_jax import config
 
 EXIT_RUN_FAILED = 1
 EXIT_BAD_INPUT = 2
@@ -59,6 +62,7 @@ def command(main):
 
   @functools.wraps(main)
   def wrapped(argv=None) -> int:
+    config.enable_compilation_cache()
     try:
       return main(argv)
     except (RunError, ValueError, KeyError, FileNotFoundError) as e:

@@ -12,15 +12,10 @@ import os
 
 import ml_collections
 
+from imseg_jax import config as config_lib
 from imseg_jax.data import format as fmt
 from imseg_jax.data import synthetic
 from imseg_jax.data import tfds_builder
-
-
-def cache_dir() -> str:
-  """Where generated data sets are cached: $IMSEG_JAX_CACHE or ~/.cache/imseg_jax."""
-  return os.environ.get('IMSEG_JAX_CACHE', os.path.join(os.path.expanduser('~'), '.cache',
-                                                        'imseg_jax'))
 
 
 def resolve_datasets(cfg, progress: bool = True) -> ml_collections.ConfigDict:
@@ -35,7 +30,7 @@ def resolve_datasets(cfg, progress: bool = True) -> ml_collections.ConfigDict:
     s = ds.synthetic
     key = (f'{s.num_train}-{s.num_val}-{s.height}x{s.width}-seed{s.seed}-neg{s.negative_fraction}'
            f'-sep{s.min_separation}-flow{s.flow}')
-    root = os.path.join(cache_dir(), 'synthetic', key)
+    root = os.path.join(config_lib.cache_dir(), 'synthetic', key)
     synthetic.ensure_synthetic(root, num_train=s.num_train, num_val=s.num_val, height=s.height,
                                width=s.width, seed=s.seed, negative_fraction=s.negative_fraction,
                                min_separation=s.min_separation, flow=s.flow, progress=progress)
