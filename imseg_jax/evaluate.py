@@ -388,7 +388,7 @@ def write_overlays(model, variables, cfg, out_dir: str, progress: bool) -> list:
   for i in tqdm.tqdm(range(min(int(cfg.train.num_overlays), len(source))), desc='overlays',
                      disable=not progress):
     raw = source[i]
-    motion = {'rgb_of': raw.get('flow'), 'rgb_rgb': raw['pair']}.get(mode)
+    motion = {'rgb_of': raw.get('flow'), 'rgb_rgb': raw.get('pair')}.get(mode)
     dets = predictor(raw['image'], motion, min_score=cfg.eval.moving_score)
     fused = (head_fusion.fuse(dets['semantic'], dets['motion'])
              if 'semantic' in dets and 'motion' in dets else None)
