@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 
 import jax
 import ml_collections
@@ -20,6 +22,10 @@ from orbax.checkpoint import checkpoint_managers
 
 from imseg_jax import config as config_lib
 from imseg_jax import train_state
+from imseg_jax.errors import RunError
+
+# Where `default_model_workdir` keeps the embedded default model, under `config.cache_dir()`.
+DEFAULT_MODEL_DIR = 'default_model'
 
 
 def checkpoint_manager(workdir: str, cfg, read_only: bool = False) -> ocp.CheckpointManager:
@@ -100,3 +106,27 @@ def load_for_inference(workdir: str, step: int | None = None):
   except (ValueError, KeyError, TypeError) as e:
     raise ValueError(f'checkpoint in {workdir} does not match its config.json: {e}') from e
   return cfg, setup.model, train_state.variables(state)
+
+
+def default_model_workdir(progress: bool = True) -> str:
+  """The workdir of the embedded default model (`config.cache_dir()/default_model`), trained
+  first if it is not there yet: what `infer` and `evaluate_video` run without --workdir/--model.
+
+  Training is `python -m imseg_jax.train --workdir THAT` in a child process (its progress bar
+  shows; 15 to 40 minutes on a 2-core CPU, measured); a run stopped halfway resumes the next time.
+  A workdir counts as trained once it has `final_metrics.json`, which training writes last.
+  """
+  workdir = os.path.join(config_lib.cache_dir(), DEFAULT_MODEL_DIR)
+  if os.path.isfile(os.path.join(workdir, 'final_metrics.json')):
+    return workdir
+  command = [sys.executable, '-m', 'imseg_jax.train', '--workdir', workdir]
+  if not progress:
+    command.append('--no-progress')
+  print(f'no --workdir or --model given: training the embedded default model once into {workdir} '
+        '(15 to 40 minutes on a 2-core CPU; later runs reuse it, and a stopped run resumes)',
+        flush=True)
+  done = subprocess.run(command, check=False)
+  if done.returncode or not os.path.isfile(os.path.join(workdir, 'final_metrics.json')):
+    raise RunError(f'training the default model into {workdir} did not finish (exit code '
+                   f'{done.returncode}); run the same command again to resume it')
+  return workdir

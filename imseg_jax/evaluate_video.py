@@ -1,8 +1,8 @@
 """A real-footage check without labels: moving-object masks on a fixed-camera video scored against
 a pseudo ground truth from background subtraction, beside a thresholded-flow baseline.
 
-  python -m imseg_jax.evaluate_video VIDEO (--workdir DIR [--checkpoint STEP] | --model FILE
-      [--runtime R]) [--start K] [--frames N] [--score S] [--out DIR] [--flow dis-medium]
+  python -m imseg_jax.evaluate_video VIDEO [--workdir DIR [--checkpoint STEP] | --model FILE
+      [--runtime R]] [--start K] [--frames N] [--score S] [--out DIR] [--flow dis-medium]
       [--diff-threshold 30] [--flow-threshold 1.0] [--min-area 0.001] [--overlays 4]
       [--no-progress]
 
@@ -298,8 +298,10 @@ def format_table(result: dict) -> str:
 def parse_args(argv):
   parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
   parser.add_argument('video', help='a fixed-camera video (.avi, .mp4, ...)')
-  source = parser.add_mutually_exclusive_group(required=True)
-  source.add_argument('--workdir', help='training workdir (config.json, checkpoints)')
+  source = parser.add_mutually_exclusive_group()
+  source.add_argument('--workdir', help='training workdir (config.json, checkpoints); with '
+                      'neither --workdir nor --model: the embedded default model, trained once '
+                      'into the cache')
   source.add_argument('--model', help='exported model file (.onnx or .stablehlo; imseg_jax.export)')
   parser.add_argument('--runtime', default=None, choices=exported.RUNTIME_NAMES,
                       help='with --model: the runtime (default: by the file, as infer)')
@@ -329,7 +331,8 @@ def parse_args(argv):
 @errors.command
 def main(argv=None) -> int:
   args = parse_args(sys.argv[1:] if argv is None else argv)
-  predictor = export.load_predictor(args.workdir, args.checkpoint, args.model, args.runtime)
+  predictor = export.load_predictor(args.workdir, args.checkpoint, args.model, args.runtime,
+                                    not args.no_progress)
   result = evaluate_video(predictor, args.video, args.out, start=args.start, frames=args.frames,
                           score=args.score, flow=args.flow, diff_threshold=args.diff_threshold,
                           flow_threshold=args.flow_threshold, min_area=args.min_area,

@@ -317,15 +317,21 @@ class ExportedPredictor(predict.Predictor):
 
 
 def load_predictor(workdir: str | None = None, checkpoint: int | None = None,
-                   model: str | None = None, runtime: str | None = None) -> predict.Predictor:
+                   model: str | None = None, runtime: str | None = None,
+                   progress: bool = True) -> predict.Predictor:
   """The predictor a command's options name: a training `workdir` (at `checkpoint`, default the
-  latest) or an exported `model` file (run under `runtime`); UserError for a mixed choice."""
+  latest), an exported `model` file (run under `runtime`), or with neither the embedded default
+  model (`checkpoints.default_model_workdir`, trained once); UserError for a mixed choice."""
   if model:
     if checkpoint is not None:
       raise UserError('--checkpoint needs --workdir (an exported model has its weights inside)')
     return ExportedPredictor(model, runtime)
   if runtime:
     raise UserError('--runtime needs --model')
+  if workdir is None:
+    if checkpoint is not None:
+      raise UserError('--checkpoint needs --workdir')
+    workdir = checkpoints.default_model_workdir(progress)
   with errors.quiet_absl():                      # orbax's "read only" notes
     return predict.Predictor(*checkpoints.load_for_inference(workdir, checkpoint))
 

@@ -1,6 +1,6 @@
 """Inference on image pairs, frame directories and videos: overlays, fused labels and COCO JSON.
 
-  python -m imseg_jax.infer --workdir DIR --input INPUT --output OUTPUT [--flow dis-medium]
+  python -m imseg_jax.infer [--workdir DIR] --input INPUT --output OUTPUT [--flow dis-medium]
       [--flow-dir DIR] [--score 0.3] [--show-flow] [--checkpoint STEP] [--size HxW|auto]
       [--prototypes --instance I]
   python -m imseg_jax.infer --model PATH.onnx|PATH.stablehlo [--runtime openvino] --input ...
@@ -14,7 +14,9 @@ output is one PNG: the paper's prototype figure for detection `--instance` of th
 
 The model runs through `predict.Predictor` (the same predict function as evaluation), or with
 `--model` through `export.ExportedPredictor` (a file of `python -m imseg_jax.export`, no workdir);
-this module reads the inputs, computes flow, draws and writes the outputs.
+this module reads the inputs, computes flow, draws and writes the outputs. With neither --workdir
+nor --model it runs the embedded default model, trained once into the cache directory on first
+use (`checkpoints.default_model_workdir`).
 
 The network sees each frame resized to its training input size (the config's data.height x
 data.width), or with `--size` to another one: the network is fully convolutional and the anchors
@@ -351,8 +353,10 @@ def prototypes(predictor: Predictor, inputs: list[str], output: str, *, instance
 
 def parse_args(argv):
   parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-  source = parser.add_mutually_exclusive_group(required=True)
-  source.add_argument('--workdir', help='training workdir (config.json, checkpoints)')
+  source = parser.add_mutually_exclusive_group()
+  source.add_argument('--workdir', help='training workdir (config.json, checkpoints); with '
+                      'neither --workdir nor --model: the embedded default model, trained once '
+                      'into the cache')
   source.add_argument('--model', help='exported model file (.onnx or .stablehlo; imseg_jax.export)')
   parser.add_argument('--runtime', default=None, choices=exported.RUNTIME_NAMES,
                       help='with --model: the runtime (default: xla for .stablehlo, onnxruntime '
@@ -399,7 +403,8 @@ def main(argv=None) -> int:
   args = parse_args(sys.argv[1:] if argv is None else argv)
   check_output(args.output, args.prototypes)
   size = parse_size(args.size)
-  predictor = export.load_predictor(args.workdir, args.checkpoint, args.model, args.runtime)
+  predictor = export.load_predictor(args.workdir, args.checkpoint, args.model, args.runtime,
+                                    not args.no_progress)
   if args.prototypes:
     path = prototypes(predictor, args.input, args.output, instance=args.instance,
                       flow=args.flow, flow_dir=args.flow_dir, score=args.score, size=size)

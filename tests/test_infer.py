@@ -4,6 +4,8 @@ prototype figure and the command's errors, on a tiny random-weight multi-task mo
 import json
 import os
 import shutil
+import subprocess
+import sys
 
 import cv2
 import numpy as np
@@ -293,3 +295,42 @@ def test_exported_files_take_only_their_own_size(tiny):
   assert infer.at_input_size(fixed, (64, 64), ROOT_HW) is fixed
   with pytest.raises(errors.UserError, match='takes 64x64 inputs'):
     infer.at_input_size(fixed, (96, 128), ROOT_HW)
+
+
+# ----------------------------------------------------------------------------- the default model
+
+
+def test_without_workdir_or_model_the_default_model_is_trained_once(tiny, frames, tmp_path,
+                                                                    monkeypatch, capsys):
+  workdir, _, loaded, _ = tiny
+  monkeypatch.setenv('IMSEG_JAX_CACHE', str(tmp_path / 'cache'))
+  default = tmp_path / 'cache' / checkpoints.DEFAULT_MODEL_DIR
+  commands = []
+
+  def train(command, check):                 # what `python -m imseg_jax.train` leaves behind
+    commands.append(command)
+    shutil.copytree(workdir, default)
+    (default / 'final_metrics.json').write_text('{}')
+    return subprocess.CompletedProcess(command, 0)
+
+  monkeypatch.setattr(subprocess, 'run', train)
+  pair = f"{os.path.join(frames, '1.png')},{os.path.join(frames, '0.png')}"
+  for out in ('first', 'again'):
+    assert infer.main(['--input', pair, '--output', str(tmp_path / out), '--no-progress']) == 0
+    assert (tmp_path / out / 'detections.json').is_file()
+  # Trained on the first use only, by the training command, with a message that says so.
+  assert commands == [[sys.executable, '-m', 'imseg_jax.train', '--workdir', str(default),
+                       '--no-progress']]
+  printed = capsys.readouterr().out
+  assert printed.count('training the embedded default model once into') == 1
+  assert '15 to 40 minutes' in printed
+
+  # A training run that did not finish is a one-line error, and it resumes next time.
+  shutil.rmtree(default)
+  monkeypatch.setattr(subprocess, 'run', lambda command, check: subprocess.CompletedProcess(
+      command, 130))
+  assert infer.main(['--input', pair, '--output', str(tmp_path / 'x')]) == 1
+  err = capsys.readouterr().err
+  assert 'did not finish (exit code 130)' in err and 'resume' in err and 'Traceback' not in err
+  assert infer.main(['--input', pair, '--output', str(tmp_path / 'x'), '--checkpoint', '3']) == 2
+  assert '--checkpoint needs --workdir' in capsys.readouterr().err
