@@ -21,3 +21,16 @@ os.environ.setdefault('JAX_DEFAULT_MATMUL_PRECISION', 'highest')
 @pytest.fixture(scope='session')
 def repo_root() -> pathlib.Path:
   return ROOT
+
+
+@pytest.fixture(scope='module')
+def cache(tmp_path_factory):
+  """A fresh $IMSEG_JAX_CACHE for one test module (its synthetic sets), restored after it."""
+  path = tmp_path_factory.mktemp('cache')
+  old = os.environ.get('IMSEG_JAX_CACHE')
+  os.environ['IMSEG_JAX_CACHE'] = str(path)
+  yield path
+  if old is None:
+    os.environ.pop('IMSEG_JAX_CACHE')
+  else:
+    os.environ['IMSEG_JAX_CACHE'] = old

@@ -5,7 +5,6 @@ The tiny config (mobilenet_v2 at width 0.25) runs everything on a 64x64 input.
 """
 
 import functools
-import os
 import re
 
 import jax
@@ -75,18 +74,6 @@ def test_bfloat16_forward_is_float32_out_and_close(repo_root):
   for a, b in zip(jax.tree.leaves(out_f32), jax.tree.leaves(out_bf16)):
     assert b.dtype == jnp.float32
     np.testing.assert_allclose(b, a, atol=5e-2 * float(jnp.max(jnp.abs(a))))
-
-
-@pytest.fixture(scope='module')
-def cache(tmp_path_factory):
-  path = tmp_path_factory.mktemp('cache')
-  old = os.environ.get('IMSEG_JAX_CACHE')
-  os.environ['IMSEG_JAX_CACHE'] = str(path)
-  yield path
-  if old is None:
-    os.environ.pop('IMSEG_JAX_CACHE')
-  else:
-    os.environ['IMSEG_JAX_CACHE'] = old
 
 
 def test_bfloat16_training_steps_track_float32(repo_root, cache):

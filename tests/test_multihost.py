@@ -55,9 +55,10 @@ EQUALITY_SCRIPT = textwrap.dedent('''
     one = jax.device_get((state.params, state.batch_stats, metrics['loss']))
     start = jax.device_get(fresh().params)
     # Largest difference relative to the largest value, over leaves.
+    leaves = jax.tree_util.tree_leaves
     err = lambda a, b: max(float(np.max(np.abs(np.asarray(x) - np.asarray(y)))
                                  / max(float(np.max(np.abs(np.asarray(x)))), 1.0))
-                           for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+                           for x, y in zip(leaves(a), leaves(b)))
     print(json.dumps({'devices': jax.device_count(), 'processes': jax.process_count(),
                       'params': err(one[0], two[0]), 'batch_stats': err(one[1], two[1]),
                       'loss': err(one[2], two[2]), 'moved': err(one[0], start)}))
@@ -99,23 +100,17 @@ def _wait(procs, timeout=600):
 
 
 @pytest.fixture(scope='module')
-def cache(tmp_path_factory, repo_root):
-  path = tmp_path_factory.mktemp('cache')
-  old = os.environ.get('IMSEG_JAX_CACHE')
-  os.environ['IMSEG_JAX_CACHE'] = str(path)
+def tiny_data(cache, repo_root):
+  """The module's cache with the tiny synthetic set made (the processes then only read it)."""
   datasets.resolve_datasets(config_lib.load_config(str(repo_root / TINY)), progress=False)
-  yield path
-  if old is None:
-    os.environ.pop('IMSEG_JAX_CACHE')
-  else:
-    os.environ['IMSEG_JAX_CACHE'] = old
+  return cache
 
 
-def test_a_step_over_two_processes_equals_one_process(repo_root, cache, tmp_path):
+def test_a_step_over_two_processes_equals_one_process(repo_root, tiny_data, tmp_path):
   script = tmp_path / 'equality.py'
   script.write_text(EQUALITY_SCRIPT)
-  results = _wait(_launch([sys.executable, str(script), str(repo_root / TINY)], repo_root, cache,
-                          tmp_path))
+  results = _wait(_launch([sys.executable, str(script), str(repo_root / TINY)], repo_root,
+                          tiny_data, tmp_path))
   for rc, out in results:
     assert rc == 0, out[-3000:]
   result = json.loads(results[0][1].strip().splitlines()[-1])
@@ -130,8 +125,9 @@ def _train_argv(workdir, *extra):
           '--no-progress', *extra]
 
 
-def test_two_processes_stop_together_log_once_and_evaluate_the_whole_split(repo_root, cache,
+def test_two_processes_stop_together_log_once_and_evaluate_the_whole_split(repo_root, tiny_data,
                                                                            tmp_path):
+  cache = tiny_data
   workdir = tmp_path / 'work'
   # A SIGINT to process 1 alone, once training runs, stops both at one step with one checkpoint.
   procs = _launch(_train_argv(workdir, '--config.train.num_steps=1000',

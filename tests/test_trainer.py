@@ -31,18 +31,6 @@ def tiny_config(repo_root, arg='rgb_of', **overrides):
 
 
 @pytest.fixture(scope='module')
-def cache(tmp_path_factory):
-  path = tmp_path_factory.mktemp('cache')
-  old = os.environ.get('IMSEG_JAX_CACHE')
-  os.environ['IMSEG_JAX_CACHE'] = str(path)
-  yield path
-  if old is None:
-    os.environ.pop('IMSEG_JAX_CACHE')
-  else:
-    os.environ['IMSEG_JAX_CACHE'] = old
-
-
-@pytest.fixture(scope='module')
 def multitask(repo_root, cache):
   """A resolved multi-task config with frozen BatchNorm, its setup, runner and a batch per task."""
   cfg = datasets.resolve_datasets(tiny_config(repo_root, 'multitask', **{
