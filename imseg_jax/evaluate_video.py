@@ -48,7 +48,6 @@ import tqdm
 
 from imseg_jax import errors
 from imseg_jax import export
-from imseg_jax import exported
 from imseg_jax import head_fusion
 from imseg_jax import infer
 from imseg_jax import viz
@@ -298,14 +297,7 @@ def format_table(result: dict) -> str:
 def parse_args(argv):
   parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
   parser.add_argument('video', help='a fixed-camera video (.avi, .mp4, ...)')
-  source = parser.add_mutually_exclusive_group()
-  source.add_argument('--workdir', help='training workdir (config.json, checkpoints); with '
-                      'neither --workdir nor --model: the embedded default model, trained once '
-                      'into the cache')
-  source.add_argument('--model', help='exported model file (.onnx or .stablehlo; imseg_jax.export)')
-  parser.add_argument('--runtime', default=None, choices=exported.RUNTIME_NAMES,
-                      help='with --model: the runtime (default: by the file, as infer)')
-  parser.add_argument('--checkpoint', type=int, default=None, help='step (default: the latest)')
+  export.add_model_arguments(parser)
   parser.add_argument('--start', type=int, default=0, help='first frame (0-based)')
   parser.add_argument('--frames', type=int, default=DEFAULT_FRAMES,
                       help=f'frames to evaluate (default {DEFAULT_FRAMES}, at least {MIN_FRAMES})')

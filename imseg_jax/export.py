@@ -336,6 +336,20 @@ def load_predictor(workdir: str | None = None, checkpoint: int | None = None,
     return predict.Predictor(*checkpoints.load_for_inference(workdir, checkpoint))
 
 
+def add_model_arguments(parser) -> None:
+  """The options `load_predictor` takes (--workdir | --model, --runtime, --checkpoint), for the
+  commands that run a trained model on frames (infer, evaluate_video)."""
+  source = parser.add_mutually_exclusive_group()
+  source.add_argument('--workdir', help='training workdir (config.json, checkpoints); with '
+                      'neither --workdir nor --model: the embedded default model, trained once '
+                      'into the cache')
+  source.add_argument('--model', help='exported model file (.onnx or .stablehlo; imseg_jax.export)')
+  parser.add_argument('--runtime', default=None, choices=exported.RUNTIME_NAMES,
+                      help='with --model: the runtime (default: xla for .stablehlo, onnxruntime '
+                      'for .onnx)')
+  parser.add_argument('--checkpoint', type=int, default=None, help='step (default: the latest)')
+
+
 # ----------------------------------------------------------------------------- command line
 
 

@@ -39,7 +39,6 @@ import tqdm
 from imseg_jax import config as config_lib
 from imseg_jax import errors
 from imseg_jax import export
-from imseg_jax import exported
 from imseg_jax import head_fusion
 from imseg_jax import viz
 from imseg_jax.data import files
@@ -353,14 +352,7 @@ def prototypes(predictor: Predictor, inputs: list[str], output: str, *, instance
 
 def parse_args(argv):
   parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-  source = parser.add_mutually_exclusive_group()
-  source.add_argument('--workdir', help='training workdir (config.json, checkpoints); with '
-                      'neither --workdir nor --model: the embedded default model, trained once '
-                      'into the cache')
-  source.add_argument('--model', help='exported model file (.onnx or .stablehlo; imseg_jax.export)')
-  parser.add_argument('--runtime', default=None, choices=exported.RUNTIME_NAMES,
-                      help='with --model: the runtime (default: xla for .stablehlo, onnxruntime '
-                      'for .onnx)')
+  export.add_model_arguments(parser)
   parser.add_argument('--input', required=True, nargs='+',
                       help='video, directory of frames, image, or frame,previous image pair')
   parser.add_argument('--output', required=True,
@@ -372,7 +364,6 @@ def parse_args(argv):
   parser.add_argument('--fuse-iou', type=float, default=0.5,
                       help='mask IoU at which a semantic instance counts as moving')
   parser.add_argument('--show-flow', action='store_true', help='colour-coded flow beside overlays')
-  parser.add_argument('--checkpoint', type=int, default=None, help='step (default: the latest)')
   parser.add_argument('--size', default=None,
                       help=f'network input HxW, sides multiples of {SIZE_MULTIPLE}, or auto (the '
                       f'frame\'s aspect ratio, longer side {AUTO_SCALE}x the training input\'s); '
