@@ -48,14 +48,16 @@ import jax.numpy as jnp
 from imseg_jax import boxes as box_lib
 from imseg_jax import config as config_lib
 from imseg_jax import masks as mask_lib
+from imseg_jax.models import yolact
 
 
 
 def task_targets(batch, head: str) -> dict:
   """Ground truth of one head from a pipeline batch (docs/architecture.md).
 
-  Returns boxes [B, N, 4], labels [B, N] int32, masks [B, N, H, W], valid [B, N] bool and crowd
-  [B, N] bool. 'motion': label 1 for moving objects; static objects (and static crowds) are
+  Returns boxes [B, N, 4], labels [B, N] int32, masks [B, N, H, W] (the mask loss's; at any
+  size), segm_masks (the segmentation loss's: the batch's `segm_masks` if it has them, else
+  `masks`), valid [B, N] bool and crowd [B, N] bool. 'motion': label 1 for moving objects; static objects (and static crowds) are
   background, so valid = valid & moving; a moving crowd stays a crowd. 'semantic': labels are the
   classes 1..C, valid as given; an object of a category outside data.categories (class 0) is an
   ignore region (crowd). `crowd` is always a subset of `valid`.
@@ -72,7 +74,17 @@ def task_targets(batch, head: str) -> dict:
     raise ValueError(f'imseg_jax/losses.py: unknown head {head!r}, expected one of '
                      f'{config_lib.HEADS}')
   return dict(boxes=jnp.asarray(batch['boxes'], jnp.float32), labels=labels,
-              masks=jnp.asarray(batch['masks']), valid=valid, crowd=crowd)
+              masks=jnp.asarray(batch['masks']),
+              segm_masks=jnp.asarray(batch.get('segm_masks', batch['masks'])), valid=valid,
+              crowd=crowd)
+
+
+def mask_sizes(height: int, width: int) -> dict:
+  """The sizes the losses use the GT masks at, for an input of `height` x `width`: `masks` at the
+  prototypes' resolution, `segm_masks` at P3's. A pipeline batch with masks at these sizes
+  (`pipeline.make_loader(mask_sizes=...)`) gives the same losses as one at the input size."""
+  return {'masks': yolact.prototype_shape(height, width),
+          'segm_masks': yolact.level_shapes(height, width)[0]}
 
 
 # Static bound of the OHEM selection's top-k (per frame): a batch whose frames all keep at most this
@@ -273,7 +285,7 @@ def head_loss(head_out, prototypes, targets, anchors, loss_cfg, rng, axis_name=N
     segm_frames = positive.any(axis=1)
 
   if 'segm_logits' in head_out:
-    segm = segm_loss(head_out['segm_logits'], targets['masks'], targets['labels'],
+    segm = segm_loss(head_out['segm_logits'], targets['segm_masks'], targets['labels'],
                      targets['valid'] & ~targets['crowd'], loss_cfg, segm_frames) / batch_size
   else:
     segm = jnp.zeros((), jnp.float32)

@@ -54,17 +54,22 @@ def _linear_taps(size_in: int, size_out: int):
   return low, high, (position - low).astype(np.float32)
 
 
-def resize_masks(masks: jax.Array, out_hw) -> jax.Array:
+def resize_masks(masks, out_hw):
   """Bilinear resize (half-pixel centres, no antialiasing) of masks [D, H, W] -> float [D, oh, ow].
 
   The same values as `jax.image.resize(..., 'bilinear', antialias=False)`, computed from the two
   source pixels of each output pixel instead of dense resampling matrices (550 <-> 138 px at a
-  fraction of the cost).
+  fraction of the cost). Takes a jax or a NumPy array and returns the same kind, with the same
+  float32 values: the input pipeline downsamples the training masks on the host with it, and the
+  losses, given masks already at their size, leave them as they are (a resize to the same size is
+  the identity).
   """
   out_h, out_w = out_hw
-  masks = masks.astype(jnp.float32)
+  if tuple(masks.shape[1:]) == (out_h, out_w):
+    return masks.astype(jnp.float32)
   low, high, weight = _linear_taps(masks.shape[1], out_h)
-  masks = masks[:, low] * (1 - weight)[:, None] + masks[:, high] * weight[:, None]  # [D, oh, W]
+  masks = (masks[:, low].astype(jnp.float32) * (1 - weight)[:, None]
+           + masks[:, high].astype(jnp.float32) * weight[:, None])        # [D, oh, W]
   low, high, weight = _linear_taps(masks.shape[2], out_w)
   return masks[:, :, low] * (1 - weight) + masks[:, :, high] * weight             # [D, oh, ow]
 

@@ -225,13 +225,16 @@ def local_batch_size(batch_size: int, devices: int | None = None,
 
 
 def make_train_iterators(cfg) -> dict:
-  """One deterministic, checkpointable training iterator per task (this host's shard)."""
+  """One deterministic, checkpointable training iterator per task (this host's shard), its masks
+  at the losses' sizes."""
   local_batch = local_batch_size(int(cfg.train.batch_size))
+  sizes = losses.mask_sizes(cfg.data.height, cfg.data.width)
   iterators = {}
   for i, head in enumerate(cfg.model.heads):
     ds = cfg.datasets[cfg.train.tasks[head].dataset]
     loader = pipeline.make_loader(ds.root, ds.train_split, cfg.data, cfg.model.motion_mode,
-                                  local_batch, train=True, seed=cfg.seed + 1000 * i)
+                                  local_batch, train=True, seed=cfg.seed + 1000 * i,
+                                  mask_sizes=sizes)
     iterators[head] = iter(loader)
   return iterators
 

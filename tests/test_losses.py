@@ -366,6 +366,27 @@ def test_head_loss_normalisation_and_terms():
   assert _finite((loss, terms, grads))
 
 
+def test_masks_downsampled_on_the_host_give_the_same_loss():
+  # The pipeline ships the GT masks at the losses' sizes (pipeline.make_loader(mask_sizes=...)),
+  # downsampled in NumPy with the losses' own resize: the loss and its gradients are unchanged.
+  head_out, protos = _head_out(1)
+  batch = _batch('mixed')
+  rng = np.random.default_rng(0)
+  batch['masks'] = (batch['masks'] & (rng.random(batch['masks'].shape) < 0.8)).astype(np.uint8)
+  small = dict(batch, masks=mask_lib.image_masks(batch['masks'].reshape(B * N, H, H), (HP, HP)),
+               segm_masks=mask_lib.image_masks(batch['masks'].reshape(B * N, H, H), (H3, H3)))
+  assert isinstance(small['masks'], np.ndarray)
+  small = {k: v.reshape(B, N, *v.shape[1:]) if 'masks' in k else v for k, v in small.items()}
+  full = _run(HEAD_LOSS, head_out, protos, _numpy(TARGETS(batch, 'motion')))
+  host = _run(HEAD_LOSS, head_out, protos, _numpy(TARGETS(small, 'motion')))
+  assert float(full[0][1]['mask']) > 0 and float(full[0][1]['segm']) > 0
+  jax.tree.map(np.testing.assert_array_equal, host, full)
+  # The segmentation term reads `segm_masks`, the mask term `masks`.
+  blank = dict(small, segm_masks=np.zeros_like(small['segm_masks']))
+  terms = _run(HEAD_LOSS, head_out, protos, _numpy(TARGETS(blank, 'motion')))[0][1]
+  assert terms['mask'] == full[0][1]['mask'] and terms['segm'] != full[0][1]['segm']
+
+
 def _fp_raw_np(class_logits, state, num_negatives=16):
   """Sum over frames without positives of their hardest negatives' mean CE, / B."""
   total = 0.0

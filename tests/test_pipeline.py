@@ -4,10 +4,12 @@ import json
 import sys
 
 import cv2
+import jax
 import numpy as np
 import pytest
 
 from imseg_jax import config as config_lib
+from imseg_jax import masks as mask_lib
 from imseg_jax.data import datasets
 from imseg_jax.data import files
 from imseg_jax.data import flow as flow_lib
@@ -248,20 +250,53 @@ def test_normalize_round_trip():
   np.testing.assert_array_equal(inputs.denormalize_image(x), rgb)
 
 
-def test_worker_processes_give_the_same_batches_and_a_json_state(root):
+def test_batches_and_states_do_not_depend_on_the_number_of_workers(root):
   make = lambda workers: pipeline.make_loader(root, 'train', data_cfg(num_workers=workers),
                                               'rgb_of', 2, train=True, seed=0, shard_index=0,
                                               shard_count=1)
-  it = iter(make(1))
+  reference = batches(make(0), 6)
+  it = iter(make(2))
   try:
-    for a, b in zip(batches(make(0), 3), [next(it) for _ in range(3)]):
+    for a, b in zip(reference, [next(it) for _ in range(3)]):
       assert_batches_equal(a, b)
     state = json.loads(json.dumps(it.get_state()))
   finally:
     it.close()
-  resumed = iter(make(1))
-  try:
-    resumed.set_state(state)
-    assert_batches_equal(next(resumed), batches(make(0), 4)[3])
-  finally:
-    resumed.close()
+  assert state == {'next_index': 3}
+  for workers in (0, 1):                  # a state restores into any number of workers
+    resumed = iter(make(workers))
+    try:
+      resumed.set_state(state)
+      for expected in reference[3:5]:
+        assert_batches_equal(next(resumed), expected)
+    finally:
+      resumed.close()
+
+
+def test_num_workers_auto_and_bad_values(monkeypatch):
+  assert pipeline.num_workers(data_cfg()) == 0             # auto, CPU-only run: in-process
+  monkeypatch.setattr(pipeline.jax, 'default_backend', lambda: 'gpu')
+  for cores, workers in ((16, 8), (6, 3), (64, 8)):
+    monkeypatch.setattr(pipeline.os, 'cpu_count', lambda cores=cores: cores)
+    assert pipeline.num_workers(data_cfg()) == workers
+  assert pipeline.num_workers(data_cfg(num_workers=3)) == 3
+  with pytest.raises(ValueError, match='data.num_workers'):
+    pipeline.num_workers(data_cfg(num_workers=-2))
+
+
+def test_masks_at_the_losses_sizes(root):
+  sizes = {'masks': (8, 10), 'segm_masks': (4, 5)}
+  make = lambda **kw: pipeline.make_loader(root, 'train', data_cfg(), 'rgb_of', 3, train=True,
+                                           seed=5, shard_index=0, shard_count=1, **kw)
+  full, small = batches(make(), 3), batches(make(mask_sizes=sizes), 3)
+  resize = {key: jax.jit(lambda m, size=size: mask_lib.image_masks(m > 0, size))
+            for key, size in sizes.items()}
+  for a, b in zip(full, small):
+    assert set(b) == set(a) | {'segm_masks'}
+    for key, size in sizes.items():
+      assert b[key].shape == (3, 2, *size) and b[key].dtype == np.uint8
+      expected = resize[key](a['masks'].reshape(6, OUT_H, OUT_W)).reshape(3, 2, *size)
+      np.testing.assert_array_equal(b[key], expected)     # the losses' own downsampling
+    assert b['masks'][b['valid']].any()
+    assert_batches_equal({k: v for k, v in a.items() if k != 'masks'},
+                         {k: v for k, v in b.items() if 'masks' not in k})

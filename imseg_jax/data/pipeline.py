@@ -10,8 +10,8 @@ Training shuffles each process's shard anew every epoch from the seed and augmen
 with a generator seeded by (seed, epoch, frame index), so order and augmentation depend only on the
 seed and the position in the stream. Evaluation keeps the split's order, does not augment, and pads
 the end with blank samples (`image_id` -1, no valid instances) so every batch is full. With worker
-processes (`data.num_workers`) each worker prepares whole batches; a state restores into a loader
-with the same number of workers.
+processes (`data.num_workers`) each worker prepares whole batches; the batches and the iterator's
+state are the same whatever the number of workers.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ import grain
 import jax
 import numpy as np
 
+from imseg_jax import masks as mask_lib
 from imseg_jax.data import augment as augment_lib
 from imseg_jax.data import files
 from imseg_jax.data import flow as flow_lib
@@ -204,8 +205,9 @@ def _blank_sample(out_hw: tuple[int, int]) -> dict:
   }
 
 
-def _fixed_sample(s: dict, data_cfg, motion_mode: str) -> dict:
-  """One element of a batch: normalised inputs and instances padded to `max_instances`."""
+def _fixed_sample(s: dict, data_cfg, motion_mode: str, mask_sizes: dict | None = None) -> dict:
+  """One element of a batch: normalised inputs and instances padded to `max_instances`; the masks
+  at input resolution (`masks`), or under each key of `mask_sizes` at its (height, width)."""
   h, w = s['image'].shape[:2]
   m = data_cfg.max_instances
   n = min(len(s['boxes']), m)
@@ -216,15 +218,17 @@ def _fixed_sample(s: dict, data_cfg, motion_mode: str) -> dict:
   for key, dtype in (('classes', np.int32), ('moving', np.int32), ('crowd', bool)):
     out[key] = np.zeros(m, dtype)
     out[key][:n] = s[key][:n]
-  out['masks'] = np.zeros((m, h, w), np.uint8)
-  out['masks'][:n] = s['masks'][:n]
+  for key, size in (mask_sizes or {'masks': (h, w)}).items():
+    out[key] = np.zeros((m, *size), np.uint8)
+    out[key][:n] = (s['masks'][:n] if tuple(size) == (h, w) else
+                    mask_lib.image_masks(s['masks'][:n], size))
   out['valid'] = np.arange(m) < n
   out['image_id'] = np.int32(s['image_id'])
   return out
 
 
 def _prepare(position: int, index: int, *, source, data_cfg, motion_mode: str, train: bool,
-             seed: int, epoch_length: int) -> dict:
+             seed: int, epoch_length: int, mask_sizes: dict | None) -> dict:
   """Reads frame `index` (training wraps past the end, evaluation gives a blank sample there),
   augments or resizes it and fixes its shapes; `position` is the place in this shard's stream."""
   out_hw = (data_cfg.height, data_cfg.width)
@@ -241,13 +245,78 @@ def _prepare(position: int, index: int, *, source, data_cfg, motion_mode: str, t
     sample = augment_lib.augment(raw, rng, data_cfg.augment, out_hw)
   else:
     sample = augment_lib.resize_sample(raw, out_hw)
-  return _fixed_sample(sample, data_cfg, motion_mode)
+  return _fixed_sample(sample, data_cfg, motion_mode, mask_sizes)
+
+
+class Loader:
+  """The batches of one split for this process: `iter(loader)` gives a `BatchIterator`."""
+
+  def __init__(self, batches: grain.MapDataset, num_workers: int):
+    self._batches, self._num_workers = batches, num_workers
+
+  def __iter__(self) -> 'BatchIterator':
+    return BatchIterator(self._batches, self._num_workers)
+
+
+class BatchIterator:
+  """An iterator over a loader's batches whose state is how many it has given.
+
+  `get_state()` is `{'next_index': n}` whatever the number of worker processes (grain's own
+  state of a worker pool has one entry per worker), so a training run resumes exactly with
+  another `data.num_workers` (another machine, or auto on another backend); it is also the state grain gives without
+  workers, which older checkpoints hold. `set_state` restarts the stream at batch n: the batches
+  are a random-access grain dataset (`_prepare` depends only on the position), sliced there.
+  Workers start at the first `next`.
+  """
+
+  def __init__(self, batches: grain.MapDataset, num_workers: int):
+    self._batches, self._num_workers = batches, num_workers
+    self._next, self._iterator = 0, None
+
+  def __iter__(self):
+    return self
+
+  def __next__(self) -> dict:
+    if self._iterator is None:
+      ds = self._batches[self._next:].to_iter_dataset(
+          grain.ReadOptions(num_threads=_READ_THREADS, prefetch_buffer_size=_PREFETCH_BATCHES))
+      if self._num_workers:
+        ds = ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=self._num_workers))
+      self._iterator = iter(ds)
+    batch = next(self._iterator)
+    self._next += 1
+    return batch
+
+  def get_state(self) -> dict:
+    return {'next_index': self._next}
+
+  def set_state(self, state: dict) -> None:
+    self.close()
+    self._next = int(state['next_index'])
+
+  def close(self) -> None:
+    """Stops the worker processes, if any (the next `next` starts them again)."""
+    if self._iterator is not None and hasattr(self._iterator, 'close'):
+      self._iterator.close()
+    self._iterator = None
+
+
+def num_workers(data_cfg) -> int:
+  """Worker processes of a loader: `data.num_workers`, or for -1 (auto, the default) none on a
+  CPU-only run (the train step uses every core) and otherwise half the cores, at most 8, leaving
+  the rest to the main process's reading threads and the accelerator's host side."""
+  value = data_cfg.num_workers
+  if isinstance(value, bool) or not isinstance(value, int) or value < -1:
+    raise ValueError(f'data.num_workers must be -1 (auto) or an integer >= 0, got {value!r}')
+  if value == -1:
+    return 0 if jax.default_backend() == 'cpu' else min((os.cpu_count() or 1) // 2, 8)
+  return value
 
 
 def make_loader(root_or_tfds, split: str, data_cfg, motion_mode: str, batch_size: int, *,
                 train: bool, seed: int, shard_index: int | None = None,
-                shard_count: int | None = None, num_epochs: int | None = None
-                ) -> grain.IterDataset:
+                shard_count: int | None = None, num_epochs: int | None = None,
+                mask_sizes: dict | None = None) -> Loader:
   """The batches of one split for this process (iterate it; its iterator has get/set_state).
 
   Args:
@@ -263,6 +332,10 @@ def make_loader(root_or_tfds, split: str, data_cfg, motion_mode: str, batch_size
       `jax.process_count()`. Every shard gets the same number of frames: training wraps around
       the split (up to shard_count - 1 frames twice per epoch), evaluation pads with blanks.
     num_epochs: training passes over the shard (None: forever); evaluation makes one pass.
+    mask_sizes: the instance masks under each key at its (height, width), e.g. the losses' sizes
+      {'masks': prototype size, 'segm_masks': P3 size}: downsampled here (`masks.image_masks`,
+      the losses' own resize and threshold) instead of shipping input-size masks to the device.
+      Default: `masks` at the input size.
   """
   if motion_mode not in inputs.MOTION_MODES:
     raise ValueError(f'motion_mode must be one of {inputs.MOTION_MODES}, got {motion_mode!r}')
@@ -283,10 +356,5 @@ def make_loader(root_or_tfds, split: str, data_cfg, motion_mode: str, batch_size
     ds = grain.MapDataset.range(per_shard * shard_count)[shard_index::shard_count]
   ds = ds.map_with_index(functools.partial(
       _prepare, source=source, data_cfg=data_cfg, motion_mode=motion_mode, train=train,
-      seed=seed, epoch_length=per_shard))
-  ds = ds.batch(batch_size, drop_remainder=train)
-  loader = ds.to_iter_dataset(grain.ReadOptions(num_threads=_READ_THREADS,
-                                                prefetch_buffer_size=_PREFETCH_BATCHES))
-  if data_cfg.num_workers:
-    loader = loader.mp_prefetch(grain.MultiprocessingOptions(num_workers=data_cfg.num_workers))
-  return loader
+      seed=seed, epoch_length=per_shard, mask_sizes=mask_sizes))
+  return Loader(ds.batch(batch_size, drop_remainder=train), num_workers(data_cfg))
