@@ -147,6 +147,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.train.tasks.semantic = ml_collections.ConfigDict(dict(dataset='main', steps=1))
   c.train.max_nonfinite = 10               # consecutive non-finite losses before the run stops
   c.train.log_every = 20
+  c.train.prefetch = 2                     # batches read and put on the devices ahead of the step
   c.train.ckpt_every = 1000
   c.train.keep_checkpoints = 3
   c.train.eval_every = 0                   # 0 = only at the end

@@ -149,20 +149,21 @@ def measure_step_seconds(cfg, repeats: int = 3, progress: bool = True) -> tuple[
   cfg = datasets.resolve_datasets(cfg, progress)
   setup = make_setup(cfg)
   runner = trainer.Runner(setup)
-  iterators = trainer.make_train_iterators(cfg)
   state = runner.replicate(init_state(setup, jax.random.key(cfg.seed)))
   cycle = len(runner.cycle)
+  timed = max(repeats, cycle)
+  batches = trainer.DeviceBatches(runner, trainer.make_train_iterators(cfg), 0,
+                                  int(cfg.train.prefetch), cycle + timed)
 
   def run_steps(start: int, count: int) -> float:
     nonlocal state
     begin = time.perf_counter()
     for step in range(start, start + count):
-      _, state, metrics = runner.step_at(state, iterators, step)
+      _, state, metrics = runner.step_at(state, batches, step)
     jax.block_until_ready(metrics)
     return time.perf_counter() - begin
 
   compile_seconds = run_steps(0, cycle)
-  timed = max(repeats, cycle)
   return run_steps(cycle, timed) / timed, compile_seconds
 
 

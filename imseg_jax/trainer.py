@@ -28,6 +28,7 @@ saved without a metric, is always the latest checkpoint, and its metrics are `fi
 
 from __future__ import annotations
 
+import collections
 import functools
 import json
 import os
@@ -179,13 +180,59 @@ class Runner:
       self._steps[task] = jax.jit(step, donate_argnums=(0,))
     return self._steps[task](state, batch, rng)
 
-  def step_at(self, state, iterators: dict, step: int):
-    """Runs step `step` of the task schedule: its task's next batch from `iterators` (one per
-    task), with the state's rng folded with the step. Returns (task, new state, metrics)."""
-    task = self.cycle[step % len(self.cycle)]
-    batch = self.shard_batch(model_batch(next(iterators[task])))
+  def step_at(self, state, batches: 'DeviceBatches', step: int):
+    """Runs step `step` of the task schedule on its batch from `batches`, with the state's rng
+    folded with the step, then reads the next batches onto the devices while it runs. Returns
+    (task, new state, metrics)."""
+    task, batch = batches.take(step)
     state, metrics = self.step(state, batch, jax.random.fold_in(state.rng, step), task)
+    batches.read_ahead()
     return task, state, metrics
+
+
+class DeviceBatches:
+  """The batches of the coming steps, each put on the devices while an earlier step runs.
+
+  Step s reads the next batch of its task's iterator (`iterators`, one per task; the task is the
+  schedule's, `task_schedule`). `take(s)` hands out step s's batch; `read_ahead()` then reads and
+  copies (asynchronously) the batches of up to `depth` further steps, before `end`, so an
+  accelerator finds its next batch there and does not wait for the host. `get_states()` is every
+  iterator's state as of the batches taken, not those read ahead: a checkpoint resumes exactly.
+  """
+
+  def __init__(self, runner: Runner, iterators: dict, step: int, depth: int, end: int):
+    if isinstance(depth, bool) or not isinstance(depth, int) or depth < 0:
+      raise ValueError(f'train.prefetch must be an integer >= 0, got {depth!r}')
+    self._runner, self._iterators, self._depth, self._end = runner, iterators, depth, end
+    self._ahead = collections.deque()   # (step, task, batch, its iterator's state before it)
+    self._next = step                   # the step whose batch is read next
+
+  def _read(self) -> None:
+    task = self._runner.cycle[self._next % len(self._runner.cycle)]
+    iterator = self._iterators[task]
+    before = iterator.get_state()
+    batch = self._runner.shard_batch(model_batch(next(iterator)))
+    self._ahead.append((self._next, task, batch, before))
+    self._next += 1
+
+  def take(self, step: int) -> tuple[str, dict]:
+    """(task, batch on the devices) of step `step`, the step after the last one taken."""
+    if not self._ahead:
+      self._read()
+    taken, task, batch, _ = self._ahead.popleft()
+    if taken != step:
+      raise ValueError(f'DeviceBatches: asked for step {step}, the next batch is step {taken}\'s')
+    return task, batch
+
+  def read_ahead(self) -> None:
+    while len(self._ahead) < self._depth and self._next < self._end:
+      self._read()
+
+  def get_states(self) -> dict:
+    states = {task: iterator.get_state() for task, iterator in self._iterators.items()}
+    for _, task, _, before in reversed(self._ahead):   # the earliest unread batch's state wins
+      states[task] = before
+    return states
 
 
 def model_batch(batch: dict) -> dict:
@@ -317,9 +364,9 @@ class MetricLogger:
       self.tb.close()
 
 
-def _gathered_data_state(iterators: dict) -> dict:
+def _gathered_data_state(batches: DeviceBatches) -> dict:
   """The checkpoint's `data` item: every process's pipeline states, in process order."""
-  return {'processes': hosts.allgather_json({h: it.get_state() for h, it in iterators.items()})}
+  return {'processes': hosts.allgather_json(batches.get_states())}
 
 
 def _own_data_state(saved: dict, workdir: str) -> dict:
@@ -368,8 +415,9 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
   num_steps = int(cfg.train.num_steps)
   history, pending = [], None
   last_time, last_step = time.time(), step
+  batches = DeviceBatches(runner, iterators, step, int(cfg.train.prefetch), num_steps)
   save = lambda metrics=None: checkpoints.save_checkpoint(
-      manager, state, _gathered_data_state(iterators), metrics)
+      manager, state, _gathered_data_state(batches), metrics)
   best_key = config_lib.best_metric_key(cfg)
 
   def finish_pending():
@@ -411,7 +459,7 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
   try:
     with _StopFlag(cfg.train.log_every) as stop:
       while step < num_steps and not stop.agreed(step):
-        task, state, metrics = runner.step_at(state, iterators, step)
+        task, state, metrics = runner.step_at(state, batches, step)
         finish_pending()
         pending = (step + 1, task, metrics)
         step += 1

@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import types
 
 import jax
 import jax.numpy as jnp
@@ -145,7 +146,9 @@ def test_sigint_checkpoints_and_resume_equals_uninterrupted(repo_root, cache, tm
   trainer.train_and_evaluate(full, str(tmp_path / 'full'), progress=False)
 
   def interrupt(n, batch):
-    if n == 3:        # SIGINT while step 3 runs: the run saves after it and stops
+    # Batch n feeds step n - 1 and is read (train.prefetch = 2 ahead) while step n - 3 runs:
+    # SIGINT then, and the run saves after that step (3 steps done) and stops.
+    if n == 5:
       os.kill(os.getpid(), signal.SIGINT)
     return batch
 
@@ -286,3 +289,37 @@ def test_the_global_batch_must_split_over_every_device():
   assert trainer.local_batch_size(4, devices=1, processes=1) == 4
   with pytest.raises(ValueError, match='batch_size 4 does not split evenly over the 8 devices'):
     trainer.local_batch_size(4, devices=8, processes=1)
+
+
+class _Counter:
+  """An iterator of batches {'image': [k]} whose state is the number given."""
+
+  def __init__(self):
+    self.k = 0
+
+  def __next__(self):
+    self.k += 1
+    return {'image': np.array([self.k]), 'image_id': np.array([self.k])}
+
+  def get_state(self):
+    return {'next_index': self.k}
+
+
+def test_device_batches_read_ahead_and_checkpoint_the_batches_taken():
+  runner = types.SimpleNamespace(cycle=['semantic', 'semantic', 'motion'],
+                                 shard_batch=lambda batch: batch)
+  iterators = {'semantic': _Counter(), 'motion': _Counter()}
+  batches = trainer.DeviceBatches(runner, iterators, 4, depth=2, end=7)
+  task, batch = batches.take(4)              # step 4: cycle[1]
+  assert task == 'semantic' and batch.keys() == {'image'} and batch['image'][0] == 1
+  batches.read_ahead()                       # steps 5 (motion) and 6 (semantic) read ahead
+  assert iterators['semantic'].k == 2 and iterators['motion'].k == 1
+  assert batches.get_states() == {'semantic': {'next_index': 1}, 'motion': {'next_index': 0}}
+  assert batches.take(5)[0] == 'motion'
+  batches.read_ahead()                       # nothing at or past `end`
+  assert iterators['semantic'].k == 2
+  assert batches.get_states() == {'semantic': {'next_index': 1}, 'motion': {'next_index': 1}}
+  with pytest.raises(ValueError, match='step 7'):
+    batches.take(7)
+  with pytest.raises(ValueError, match='train.prefetch'):
+    trainer.DeviceBatches(runner, iterators, 0, depth=-1, end=1)
