@@ -18,6 +18,7 @@ import ml_collections
 CATEGORIES = ('car', 'van', 'truck', 'pedestrian', 'cyclist')
 HEADS = ('motion', 'semantic')             # the model's heads; `model.heads` lists a subset
 DTYPES = ('float32', 'bfloat16')           # `model.dtype`: what the network computes in
+CROP_IOU_RULES = ('yolact', 'ssd')         # `data.augment.crop_iou_rule` (data/augment.py)
 
 
 def cache_dir() -> str:
@@ -70,6 +71,11 @@ def base_config() -> ml_collections.ConfigDict:
   c.data.augment.crop_iou_rule = 'yolact'  # 'yolact': its inert IoU check | 'ssd': min IoU applies
   c.data.augment.mirror_prob = 0.5
   c.data.augment.min_box_px = 4 / 550      # drop boxes not wider and taller (input px; YOLACT's)
+  # Zoom of the whole sample by s, log-uniform in scale_range, with probability scale_prob, after
+  # expand and before the crop: s > 1 shows a 1/s window of it, s < 1 puts it in a mean-colour
+  # canvas 1/s its size. Not YOLACT's; off by default (prob 0 draws nothing: the same samples).
+  c.data.augment.scale_range = (1.0, 1.0)  # (lo, hi), 0 < lo <= hi
+  c.data.augment.scale_prob = 0.0
   c.datasets = ml_collections.ConfigDict()
   c.datasets.main = ml_collections.ConfigDict()
   c.datasets.main.root = ''                # '' = generate the synthetic set into the cache dir
@@ -172,14 +178,32 @@ def check_dtype(name: str) -> str:
   return name
 
 
+def check_augment(aug: ml_collections.ConfigDict) -> None:
+  """Refuses `data.augment` (`aug`) values the augmentation cannot use: a ValueError naming the
+  key. `data/augment.py` checks on every sample, `check_config` before a run starts."""
+  if aug.crop_iou_rule not in CROP_IOU_RULES:
+    raise ValueError(f'data.augment.crop_iou_rule must be one of {CROP_IOU_RULES}, '
+                     f'got {aug.crop_iou_rule!r}')
+  scale_range = aug.scale_range
+  if (not isinstance(scale_range, (tuple, list)) or len(scale_range) != 2
+      or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in scale_range)):
+    raise ValueError(f'data.augment.scale_range must be two numbers (lo, hi), got {scale_range!r}')
+  if not 0 < scale_range[0] <= scale_range[1]:
+    raise ValueError(f'data.augment.scale_range (lo, hi) must have 0 < lo <= hi, '
+                     f'got {tuple(scale_range)}')
+  if not 0 <= aug.scale_prob <= 1:
+    raise ValueError(f'data.augment.scale_prob must be in [0, 1], got {aug.scale_prob!r}')
+
+
 def check_config(cfg: ml_collections.ConfigDict) -> None:
   """Refuses a training config that would not train the model it describes; raises ValueError.
 
-  `model.dtype` must be one of DTYPES. Frozen BatchNorm (`model.frozen_bn`) and frozen backbone stages (`model.freeze_stages`) keep what
+  The `data.augment` keys must pass `check_augment`. `model.dtype` must be one of DTYPES. Frozen BatchNorm (`model.frozen_bn`) and frozen backbone stages (`model.freeze_stages`) keep what
   the backbone starts with, which is only worth keeping when it is pretrained (`model.pretrained`).
   A randomly initialised BatchNorm is the identity (mean 0, variance 1, scale 1, bias 0): frozen,
   the network would train without any normalisation; frozen random stages would never learn.
   """
+  check_augment(cfg.data.augment)
   model = cfg.model
   check_dtype(model.dtype)
   if model.pretrained:

@@ -222,7 +222,7 @@ def test_crop_rate_on_a_small_box():
   # fail and draw again, so a sample is cropped when 'free' comes before 'keep': 1/2.
   s = make_sample(rects=((30, 20, 34, 24),))
   rates = {}
-  for rule in augment_lib.CROP_IOU_RULES:
+  for rule in config_lib.CROP_IOU_RULES:
     cfg = aug_cfg(crop_prob=1.0, crop_iou_rule=rule)
     cropped = [not np.array_equal(
         augment_lib.augment(s, np.random.default_rng(seed), cfg, (H, W))['image'], s['image'])

@@ -6,7 +6,8 @@ frame) and `flow` float32 [H, W, 2], and per instance `boxes` float32 [N, 4] (pi
 (`image_id`) pass through. Geometry moves every pixel-grid array together; photometric changes touch
 the RGB frames only (the pair gets the same change as the frame, flow none). Flow follows the
 project's convention (`flow[y, x] = (dx, dy)` on the annotated frame's grid): a mirror negates dx, a
-resize by (sx, sy) scales (dx, dy) by (sx, sy), expand and crop shift nothing.
+resize by (sx, sy) scales (dx, dy) by (sx, sy), expand, zoom and crop shift nothing (a zoom is an
+expand or a crop; the one resize to the output size scales the flow).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
+from imseg_jax import config as config_lib
 from imseg_jax.data import inputs
 
 INSTANCE_KEYS = ('boxes', 'masks', 'classes', 'moving', 'crowd')
@@ -25,13 +27,20 @@ FRAME_KEYS = ('image', 'pair')
 _CROP_MODES = (None, (0.1, None), (0.3, None), (0.7, None), (0.9, None), (None, None))
 _CROP_TRIALS = 50        # crop windows tried per mode (SSD)
 _CROP_MODE_TRIES = 20    # modes tried before giving up and keeping the frame (YOLACT: no limit)
-CROP_IOU_RULES = ('yolact', 'ssd')   # values of data.augment.crop_iou_rule (see _window_passes)
 _MASK_CHANNELS = 4       # masks resized at once: OpenCV's fast paths take up to 4 channels
 
 
 def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, int]) -> dict:
-  """Photometric, mirror, expand, SSD crop, resize to `out_hw`; drops small or emptied instances.
+  """Photometric, mirror, expand, zoom, SSD crop, resize to `out_hw`; drops small or emptied
+  instances.
 
+  The zoom (`scale_range`, `scale_prob`; not YOLACT's) shows objects at other pixel sizes than
+  the frame gives them: with probability `scale_prob` it draws s log-uniform in `scale_range`;
+  s > 1 keeps a window 1/s the size of the (expanded) frame at a random place, its boxes clipped
+  to the window and those left outside dropped; s < 1 puts the frame at a random place of a
+  mean-colour canvas 1/s its size, as the expand does. The crop then picks its window in what the
+  zoom shows, so with or without a crop every object ends up s times the size it would have had.
+  With `scale_prob` 0 it draws nothing: the samples are those of the code without the zoom.
   The crop is attempted with probability `crop_prob` (YOLACT: 1, every sample; one mode in six
   keeps the whole frame) under `crop_iou_rule`. After the resize an instance is kept when its box
   is wider and taller than `min_box_px` and its mask is not empty. YOLACT compares its pixel box
@@ -40,18 +49,17 @@ def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, 
   vanished in the resize is always dropped (YOLACT would keep it with an empty mask target).
   With `aug_cfg.enabled` False this is `resize_sample` alone.
 
-  The random draws come first and only move boxes: the expand defines a canvas up to
-  `expand_max_ratio` times the frame (mean colour, zero flow and masks around it) that is never
-  built, the crop picks a window of it, and each array is then made at `out_hw` from just the part
-  of the frame inside the window (`_render`): the result is that of distorting, mirroring,
-  expanding, cropping and resizing whole arrays in turn, without their cost. Output masks are
-  uint8 {0, 1}.
+  The random draws come first and only move boxes: the expand and the zoom define a canvas (mean
+  colour, zero flow and masks around the frame; up to `expand_max_ratio` / `scale_range[0]` times
+  the frame) that is never built, the crop picks a window of it, and each array is then made at
+  `out_hw` from just the part of the frame inside the window (`_render`): the result is that of
+  distorting, mirroring, expanding, zooming, cropping and resizing whole arrays in turn, without
+  their cost, and with one resize per array, whose factors (the flow's too) are those from the
+  window to `out_hw`. Output masks are uint8 {0, 1}.
   """
   if not aug_cfg.enabled:
     return resize_sample(sample, out_hw)
-  if aug_cfg.crop_iou_rule not in CROP_IOU_RULES:
-    raise ValueError(f'data/augment.py: data.augment.crop_iou_rule must be one of '
-                     f'{CROP_IOU_RULES}, got {aug_cfg.crop_iou_rule!r}')
+  config_lib.check_augment(aug_cfg)
   h, w = sample['image'].shape[:2]
   boxes = np.asarray(sample['boxes'], np.float32).reshape(-1, 4)
   distort = _photometric(rng, aug_cfg.photometric_prob)
@@ -60,6 +68,7 @@ def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, 
   mirror = rng.random() < aug_cfg.mirror_prob
   if mirror:
     boxes = np.stack([w - boxes[:, 2], boxes[:, 1], w - boxes[:, 0], boxes[:, 3]], axis=1)
+  kept = np.arange(len(boxes))                                      # instances still in
   canvas_h, canvas_w, left, top = h, w, 0, 0
   if rng.random() < aug_cfg.expand_prob:
     ratio = rng.uniform(1, aug_cfg.expand_max_ratio)
@@ -67,17 +76,25 @@ def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, 
     top = int(rng.uniform(0, h * ratio - h))
     canvas_h, canvas_w = int(h * ratio), int(w * ratio)
     boxes = boxes + np.array([left, top, left, top], np.float32)
+  if aug_cfg.scale_prob and rng.random() < aug_cfg.scale_prob:
+    x0, y0, canvas_w, canvas_h = _zoom_window(rng, aug_cfg.scale_range, canvas_h, canvas_w)
+    left, top = left - x0, top - y0
+    boxes = np.clip(boxes - np.array([x0, y0, x0, y0], np.float32), 0,
+                    np.array([canvas_w, canvas_h, canvas_w, canvas_h], np.float32))
+    inside = (boxes[:, 2:] > boxes[:, :2]).all(axis=1)
+    kept, boxes = kept[inside], boxes[inside]
   window = (0, 0, canvas_w, canvas_h)
-  keep = np.ones(len(boxes), bool)
   if rng.random() < aug_cfg.crop_prob:
-    found = _find_crop(boxes, sample['crowd'], canvas_h, canvas_w, rng, aug_cfg.crop_iou_rule)
+    crowd = np.asarray(sample['crowd'], bool).reshape(-1)[kept]
+    found = _find_crop(boxes, crowd, canvas_h, canvas_w, rng, aug_cfg.crop_iou_rule)
     if found is not None:
-      rect, keep = found
+      rect, inside = found
       window = tuple(int(v) for v in rect)
-      boxes = np.concatenate([np.maximum(boxes[keep, :2], rect[:2]),
-                              np.minimum(boxes[keep, 2:], rect[2:])], axis=1) - rect[[0, 1, 0, 1]]
+      kept = kept[inside]
+      boxes = np.concatenate([np.maximum(boxes[inside, :2], rect[:2]),
+                              np.minimum(boxes[inside, 2:], rect[2:])], axis=1) - rect[[0, 1, 0, 1]]
   view = _View(window, left, top, mirror)
-  s = _select({k: v for k, v in sample.items() if k not in ('boxes', 'masks')}, keep)
+  s = _select({k: v for k, v in sample.items() if k not in ('boxes', 'masks')}, kept)
   fill = tuple(int(v) for v in np.round(inputs.MEAN_RGB))
   for key in FRAME_KEYS:
     if key in s:
@@ -86,7 +103,7 @@ def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, 
   if 'flow' in s:
     # The mirror's dx negation after the resize: bilinear weights commute with it exactly.
     s['flow'] = _scale_flow(_render(s['flow'], view, out_hw, (0, 0)), -sx if mirror else sx, sy)
-  s['masks'] = _render_masks(sample['masks'], keep, view, out_hw)
+  s['masks'] = _render_masks(sample['masks'], kept, view, out_hw)
   s['boxes'] = boxes * np.array([sx, sy, sx, sy], np.float32)
   wh = s['boxes'][:, 2:] - s['boxes'][:, :2]                       # [N, 2]
   keep = (wh > aug_cfg.min_box_px).all(axis=1) & s['masks'].any(axis=(1, 2))
@@ -94,8 +111,9 @@ def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, 
 
 
 class _View(NamedTuple):
-  """Where a window (x1, y1, x2, y2) of the (virtual) expanded canvas lies on the frame, which
-  sits at (`left`, `top`) of the canvas, mirrored when `mirror`."""
+  """Where a window (x1, y1, x2, y2) of the (virtual) expanded and zoomed canvas lies on the
+  frame, which sits at (`left`, `top`) of the canvas (negative where a zoom-in cut the canvas
+  out of the frame), mirrored when `mirror`."""
   window: tuple[int, int, int, int]
   left: int
   top: int
@@ -140,9 +158,9 @@ def _render(array: np.ndarray, view: _View, out_hw: tuple[int, int], fill: tuple
   return cv2.resize(windowed, out_hw[::-1], interpolation=cv2.INTER_LINEAR)
 
 
-def _render_masks(masks: np.ndarray, keep: np.ndarray, view: _View,
+def _render_masks(masks: np.ndarray, kept: np.ndarray, view: _View,
                   out_hw: tuple[int, int]) -> np.ndarray:
-  """`_render` of the masks [N, H, W] where `keep` [N] (zero around the frame), each resized
+  """`_render` of the masks [N, H, W] numbered in `kept` [n] (zero around the frame), each resized
   bilinearly as 0/255 and thresholded at one half: uint8 {0, 1} [n, oh, ow].
 
   The masks go through the resize four at a time as the channels of one image: the values of one
@@ -151,7 +169,6 @@ def _render_masks(masks: np.ndarray, keep: np.ndarray, view: _View,
   never reads is never written either.
   """
   out_h, out_w = out_hw
-  kept = np.flatnonzero(keep)
   resized = np.zeros((len(kept), out_h, out_w), np.uint8)
   part = view.overlap(*masks.shape[1:])
   if part is None:                                # no frame pixel in the window: all zero
@@ -210,15 +227,28 @@ def resize_binary_masks(masks: np.ndarray, out_hw: tuple[int, int]) -> np.ndarra
   """
   masks = np.asarray(masks)
   n, h, w = masks.shape
-  return _render_masks(masks, np.ones(n, bool), _View((0, 0, w, h), 0, 0, False), out_hw)
+  return _render_masks(masks, np.arange(n), _View((0, 0, w, h), 0, 0, False), out_hw)
 
 
 def _select(s: dict, keep: np.ndarray) -> dict:
-  """Keeps the instances where `keep` [N] is true."""
+  """Keeps the instances `keep` selects: a bool mask [N] or their numbers."""
   for key in INSTANCE_KEYS:
     if key in s:
       s[key] = s[key][keep]
   return s
+
+
+def _zoom_window(rng: np.random.Generator, scale_range, h: int, w: int
+                 ) -> tuple[int, int, int, int]:
+  """Draws the zoom of an h x w canvas: s log-uniform in `scale_range`, then the canvas of the
+  zoomed sample as (x0, y0, width, height) in the old one's pixels: round(w / s) x round(h / s)
+  at a uniform integer position, inside the old canvas for s > 1 and around it for s < 1."""
+  lo, hi = scale_range
+  scale = np.exp(rng.uniform(np.log(lo), np.log(hi)))
+  zoom_w, zoom_h = max(1, round(w / scale)), max(1, round(h / scale))
+  x0 = int(rng.integers(min(0, w - zoom_w), max(0, w - zoom_w) + 1))
+  y0 = int(rng.integers(min(0, h - zoom_h), max(0, h - zoom_h) + 1))
+  return x0, y0, zoom_w, zoom_h
 
 
 def _photometric(rng: np.random.Generator, prob: float):
