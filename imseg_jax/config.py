@@ -198,8 +198,9 @@ def check_augment(aug: ml_collections.ConfigDict) -> None:
 def check_config(cfg: ml_collections.ConfigDict) -> None:
   """Refuses a training config that would not train the model it describes; raises ValueError.
 
-  The `data.augment` keys must pass `check_augment`. `model.dtype` must be one of DTYPES. Frozen BatchNorm (`model.frozen_bn`) and frozen backbone stages (`model.freeze_stages`) keep what
-  the backbone starts with, which is only worth keeping when it is pretrained (`model.pretrained`).
+  The `data.augment` keys must pass `check_augment`. `model.dtype` must be one of DTYPES. Frozen
+  BatchNorm (`model.frozen_bn`) and frozen backbone stages (`model.freeze_stages`) keep what the
+  backbone starts with, which is only worth keeping when it is pretrained (`model.pretrained`).
   A randomly initialised BatchNorm is the identity (mean 0, variance 1, scale 1, bias 0): frozen,
   the network would train without any normalisation; frozen random stages would never learn.
   """

@@ -300,6 +300,23 @@ def reference_augment(sample, rng, cfg, out_hw):
     masks[:, top:top + h, left:left + w] = s['masks']
     s['masks'] = masks
     s['boxes'] = s['boxes'] + np.array([left, top, left, top], np.float32)
+  if cfg.scale_prob and rng.random() < cfg.scale_prob:
+    h, w = s['image'].shape[:2]
+    scale = np.exp(rng.uniform(np.log(cfg.scale_range[0]), np.log(cfg.scale_range[1])))
+    zw, zh = max(1, round(w / scale)), max(1, round(h / scale))
+    x0 = int(rng.integers(min(0, w - zw), max(0, w - zw) + 1))
+    y0 = int(rng.integers(min(0, h - zh), max(0, h - zh) + 1))
+    fill = np.round(inputs.MEAN_RGB).astype(np.uint8)
+    for key in augment_lib.FRAME_KEYS:
+      s[key] = reference_window(s[key], x0, y0, zw, zh, fill)
+    s['flow'] = reference_window(s['flow'], x0, y0, zw, zh, 0)
+    masks = reference_window(s['masks'].transpose(1, 2, 0), x0, y0, zw, zh, 0)
+    s['masks'] = masks.transpose(2, 0, 1)
+    shift, size = np.float32([x0, y0, x0, y0]), np.float32([zw, zh, zw, zh])
+    s['boxes'] = np.minimum(np.maximum(s['boxes'] - shift, np.float32(0)), size)
+    inside = (s['boxes'][:, 2:] > s['boxes'][:, :2]).all(axis=1)
+    for key in augment_lib.INSTANCE_KEYS:
+      s[key] = s[key][inside]
   if rng.random() < cfg.crop_prob:
     h, w = s['image'].shape[:2]
     found = augment_lib._find_crop(s['boxes'], s['crowd'], h, w, rng, cfg.crop_iou_rule)
@@ -333,6 +350,18 @@ def reference_augment(sample, rng, cfg, out_hw):
   return s
 
 
+def reference_window(array, x0, y0, width, height, fill):
+  """The width x height window at (x0, y0) of `array` [H, W, C] (it may reach outside): what of
+  the array lies in it, `fill` around."""
+  out = np.empty((height, width, array.shape[2]), array.dtype)
+  out[:] = fill
+  h, w = array.shape[:2]
+  ax1, ay1, ax2, ay2 = max(x0, 0), max(y0, 0), min(x0 + width, w), min(y0 + height, h)
+  if ax1 < ax2 and ay1 < ay2:
+    out[ay1 - y0:ay2 - y0, ax1 - x0:ax2 - x0] = array[ay1:ay2, ax1:ax2]
+  return out
+
+
 def small_sample(rng, h=40, w=60, n=4):
   """Random frames and flow (worst case for interpolation) and random rectangle instances."""
   x1, y1 = rng.integers(0, w - 8, n), rng.integers(0, h - 8, n)
@@ -350,14 +379,18 @@ def small_sample(rng, h=40, w=60, n=4):
   }
 
 
+@pytest.mark.parametrize('scale_prob', [0.0, 0.6])
 @pytest.mark.parametrize('out_hw', [(32, 32), (40, 60), (90, 70)])
-def test_augment_equals_whole_array_reference(out_hw):
-  cfg = aug_cfg(photometric_prob=0.5, expand_prob=0.5, crop_prob=1.0, mirror_prob=0.5)
+def test_augment_equals_whole_array_reference(out_hw, scale_prob):
+  cfg = aug_cfg(photometric_prob=0.5, expand_prob=0.5, crop_prob=1.0, mirror_prob=0.5,
+                scale_prob=scale_prob, scale_range=(0.4, 2.5))
   for seed in range(80):
     s = small_sample(np.random.default_rng(seed), n=seed % 5)
-    out = augment_lib.augment(s, np.random.default_rng(seed), cfg, out_hw)
-    ref = reference_augment(s, np.random.default_rng(seed), cfg, out_hw)
+    rng, ref_rng = np.random.default_rng(seed), np.random.default_rng(seed)
+    out = augment_lib.augment(s, rng, cfg, out_hw)
+    ref = reference_augment(s, ref_rng, cfg, out_hw)
     assert_samples_equal(out, ref)
+    assert rng.bit_generator.state == ref_rng.bit_generator.state     # the same draws
     assert out['image'].shape == (*out_hw, 3) and out['masks'].dtype == np.uint8
 
 
@@ -369,3 +402,135 @@ def test_masks_resize_as_one_resize_per_mask():
     expected = np.stack([cv2.resize((m > 0).view(np.uint8) * np.uint8(255), out_hw[::-1],
                                     interpolation=cv2.INTER_LINEAR) > 127 for m in masks])
     np.testing.assert_array_equal(augment_lib.resize_binary_masks(masks, out_hw), expected)
+
+
+# The zoom (data.augment.scale_range, scale_prob).
+
+SQUARE = 96                                      # frame and output side of the zoom tests
+FLOW = np.float32([3.0, -2.0])                   # their constant flow
+
+
+def square_sample():
+  """A SQUARE x SQUARE frame with one 20 x 20 px square instance in the middle and constant flow:
+  every zoom window of the tests below (0.5 <= s <= 1.6) holds the whole square."""
+  rng = np.random.default_rng(0)
+  return {
+      'image': rng.integers(0, 256, (SQUARE, SQUARE, 3), dtype=np.uint8),
+      'pair': rng.integers(0, 256, (SQUARE, SQUARE, 3), dtype=np.uint8),
+      'flow': np.broadcast_to(FLOW, (SQUARE, SQUARE, 2)).copy(),
+      'boxes': np.float32([[38, 38, 58, 58]]),
+      'masks': rect_mask(38, 38, 58, 58, SQUARE, SQUARE)[None],
+      'classes': np.int32([1]), 'moving': np.int32([1]), 'crowd': np.zeros(1, bool), 'image_id': 1,
+  }
+
+
+def zoom_factor(out):
+  """The resize factor a zoom gave, read off the flow of square_sample (FLOW times it on the
+  frame, zero on a zoom-out's canvas, in between on the seam)."""
+  return out['flow'][..., 0].max() / FLOW[0]
+
+
+@pytest.mark.parametrize('scale', [0.5, 0.8, 1.25, 1.6])
+def test_zoom_scales_objects_flow_and_boxes(scale):
+  s = square_sample()
+  factor = SQUARE / round(SQUARE / scale)        # the zoom window is a whole number of pixels
+  cfg = aug_cfg(scale_prob=1.0, scale_range=(scale, scale))
+  for seed in range(4):
+    out = augment_lib.augment(s, np.random.default_rng(seed), cfg, (SQUARE, SQUARE))
+    assert len(out['boxes']) == 1
+    box = out['boxes'][0]
+    np.testing.assert_allclose(box[2:] - box[:2], [20 * factor] * 2, rtol=1e-5)
+    np.testing.assert_allclose(mask_boxes(out['masks'])[0], box, atol=1)
+    # The square's area goes with factor^2 (to within the half-pixel band around its outline).
+    np.testing.assert_allclose(out['masks'].sum() / 400, factor ** 2, rtol=0.2)
+    # A constant flow comes out as the constant times the resize factor (on the frame).
+    np.testing.assert_allclose(zoom_factor(out), factor, rtol=1e-6)
+    np.testing.assert_allclose(out['flow'][..., 1].min(), FLOW[1] * factor, rtol=1e-6)
+    if scale > 1:                                # a window inside the frame: flow constant
+      np.testing.assert_allclose(out['flow'], np.broadcast_to(FLOW * factor, out['flow'].shape),
+                                 rtol=1e-6)
+
+
+def test_zoom_out_canvas_is_mean_colour_with_zero_flow_and_masks():
+  s = square_sample()
+  s['masks'][0] = 1                              # an instance over the whole frame
+  s['boxes'] = np.float32([[0, 0, SQUARE, SQUARE]])
+  fill = np.round(inputs.MEAN_RGB).astype(np.uint8)
+  cfg = aug_cfg(scale_prob=1.0, scale_range=(0.5, 0.5), mirror_prob=0.5)
+  for seed in range(6):
+    out = augment_lib.augment(s, np.random.default_rng(seed), cfg, (SQUARE, SQUARE))
+    canvas = (out['flow'] == 0).all(axis=-1)     # off the frame (48 x 48 px of 96 x 96)
+    assert canvas.sum() >= SQUARE ** 2 - 49 ** 2
+    assert (out['image'][canvas] == fill).all() and (out['pair'][canvas] == fill).all()
+    assert not out['masks'][0][canvas].any()
+    # The frame's 48 x 48 px (at an odd offset half a pixel off the grid, so its mask is 49 px
+    # wide there): the instance's mask and box, the flow halved (dx mirrored or not).
+    np.testing.assert_allclose(mask_boxes(out['masks']), out['boxes'], atol=0.5)
+    np.testing.assert_allclose(out['boxes'][0, 2:] - out['boxes'][0, :2], [48, 48])
+    assert 48 * 48 <= out['masks'].sum() <= 49 * 49
+    assert np.isclose(np.abs(out['flow'][..., 0]), FLOW[0] / 2).sum() >= 46 ** 2
+
+
+def test_zoom_is_log_uniform_with_its_probability():
+  s = square_sample()
+  factors = {}
+  for prob in (1.0, 0.5):
+    cfg = aug_cfg(scale_prob=prob, scale_range=(0.5, 2.0))
+    factors[prob] = np.array([zoom_factor(augment_lib.augment(
+        s, np.random.default_rng(seed), cfg, (SQUARE, SQUARE))) for seed in range(200)])
+  zoomed = factors[1.0]
+  assert 0.5 <= zoomed.min() < 0.55 and 1.8 < zoomed.max() <= 2.0
+  # Log-uniform on [1/2, 2]: half the draws zoom out (a uniform s would zoom out a third).
+  assert 0.4 < np.mean(zoomed < 1) < 0.6
+  assert 0.4 < np.mean(np.abs(np.log(zoomed)) < np.log(2) / 2) < 0.6
+  assert 0.4 < np.mean(factors[0.5] == 1.0) < 0.6     # prob 0.5: half the samples unzoomed
+
+
+def test_zoom_in_clips_boxes_to_masks_and_drops_instances_outside():
+  s = make_sample()
+  # No expand: its canvas edge, magnified by the zoom, would dominate the warp error.
+  cfg = aug_cfg(scale_prob=1.0, scale_range=(1.5, 3.0), crop_prob=0.5, mirror_prob=0.5,
+                photometric_prob=0.5)
+  counts = []
+  for seed in range(40):
+    out = augment_lib.augment(s, np.random.default_rng(seed), cfg, (H, W))
+    n = len(out['boxes'])
+    counts.append(n)
+    assert all(len(out[k]) == n for k in augment_lib.INSTANCE_KEYS)
+    assert out['masks'].any(axis=(1, 2)).all()
+    np.testing.assert_allclose(mask_boxes(out['masks']), out['boxes'], atol=1.5)
+    assert (out['boxes'] >= 0).all() and (out['boxes'][:, 2:] <= [W, H]).all()
+    assert warp_error(out) < 3                   # the flow still maps the frame onto the pair
+  assert min(counts) < 3                         # some zooms cut instances out
+
+
+def test_zoom_off_is_the_default_and_draws_nothing():
+  cfg = config_lib.base_config().data.augment
+  assert cfg.scale_prob == 0.0 and tuple(cfg.scale_range) == (1.0, 1.0)
+  s = make_sample()
+  base = aug_cfg(photometric_prob=0.5, expand_prob=0.5, crop_prob=1.0, mirror_prob=0.5)
+  off = aug_cfg(photometric_prob=0.5, expand_prob=0.5, crop_prob=1.0, mirror_prob=0.5,
+                scale_range=(0.5, 2.0), scale_prob=0.0)
+  for seed in range(10):
+    a, b = np.random.default_rng(seed), np.random.default_rng(seed)
+    assert_samples_equal(augment_lib.augment(s, a, base, (H, W)),
+                         augment_lib.augment(s, b, off, (H, W)))
+    assert a.random() == b.random()
+
+
+@pytest.mark.parametrize('key, value, message', [
+    ('scale_range', (2.0, 1.0), r'scale_range \(lo, hi\) must have 0 < lo <= hi, got \(2.0, 1.0\)'),
+    ('scale_range', (0.0, 1.0), r'scale_range \(lo, hi\) must have 0 < lo <= hi'),
+    ('scale_range', (0.5,), r'scale_range must be two numbers \(lo, hi\), got \(0.5,\)'),
+    ('scale_range', ('a', 'b'), 'scale_range must be two numbers'),
+    ('scale_prob', 1.5, r'scale_prob must be in \[0, 1\], got 1.5'),
+    ('scale_prob', -0.1, 'scale_prob must be in'),
+    ('crop_iou_rule', 'iou', 'crop_iou_rule must be one of'),
+])
+def test_bad_augment_keys_are_refused(key, value, message):
+  cfg = config_lib.base_config()
+  cfg.data.augment[key] = value
+  with pytest.raises(ValueError, match=f'^data.augment.{message}'):
+    config_lib.check_config(cfg)
+  with pytest.raises(ValueError, match=f'^data.augment.{message}'):
+    augment_lib.augment(make_sample(), np.random.default_rng(0), cfg.data.augment, (H, W))
