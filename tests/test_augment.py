@@ -499,7 +499,8 @@ def test_zoom_in_clips_boxes_to_masks_and_drops_instances_outside():
     assert all(len(out[k]) == n for k in augment_lib.INSTANCE_KEYS)
     assert out['masks'].any(axis=(1, 2)).all()
     np.testing.assert_allclose(mask_boxes(out['masks']), out['boxes'], atol=1.5)
-    assert (out['boxes'] >= 0).all() and (out['boxes'][:, 2:] <= [W, H]).all()
+    # Clipped to the window, then scaled in float32: at most the output size to within rounding.
+    assert (out['boxes'] >= 0).all() and (out['boxes'][:, 2:] <= np.float32([W, H]) + 1e-4).all()
     assert warp_error(out) < 3                   # the flow still maps the frame onto the pair
   assert min(counts) < 3                         # some zooms cut instances out
 
