@@ -41,6 +41,7 @@ def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, 
   mean-colour canvas 1/s its size, as the expand does. The crop then picks its window in what the
   zoom shows, so with or without a crop every object ends up s times the size it would have had.
   With `scale_prob` 0 it draws nothing: the samples are those of the code without the zoom.
+
   The crop is attempted with probability `crop_prob` (YOLACT: 1, every sample; one mode in six
   keeps the whole frame) under `crop_iou_rule`. After the resize an instance is kept when its box
   is wider and taller than `min_box_px` and its mask is not empty. YOLACT compares its pixel box
@@ -50,8 +51,8 @@ def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, 
   With `aug_cfg.enabled` False this is `resize_sample` alone.
 
   The random draws come first and only move boxes: the expand and the zoom define a canvas (mean
-  colour, zero flow and masks around the frame; up to `expand_max_ratio` / `scale_range[0]` times
-  the frame) that is never built, the crop picks a window of it, and each array is then made at
+  colour, zero flow and masks around the frame; each side up to `expand_max_ratio` /
+  `scale_range[0]` times the frame's) that is never built, the crop picks a window of it, and each array is then made at
   `out_hw` from just the part of the frame inside the window (`_render`): the result is that of
   distorting, mirroring, expanding, zooming, cropping and resizing whole arrays in turn, without
   their cost, and with one resize per array, whose factors (the flow's too) are those from the
@@ -68,7 +69,7 @@ def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, 
   mirror = rng.random() < aug_cfg.mirror_prob
   if mirror:
     boxes = np.stack([w - boxes[:, 2], boxes[:, 1], w - boxes[:, 0], boxes[:, 3]], axis=1)
-  kept = np.arange(len(boxes))                                      # instances still in
+  kept = np.arange(len(boxes))                     # the numbers of the instances still in
   canvas_h, canvas_w, left, top = h, w, 0, 0
   if rng.random() < aug_cfg.expand_prob:
     ratio = rng.uniform(1, aug_cfg.expand_max_ratio)
@@ -81,6 +82,9 @@ def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, 
     left, top = left - x0, top - y0
     boxes = np.clip(boxes - np.array([x0, y0, x0, y0], np.float32), 0,
                     np.array([canvas_w, canvas_h, canvas_w, canvas_h], np.float32))
+    # Kept while any of the box is in the window, not by the crop's centre rule: an object left in
+    # sight without its label would teach the heads it is background. The rules after the resize
+    # (min_box_px, empty mask) drop the slivers.
     inside = (boxes[:, 2:] > boxes[:, :2]).all(axis=1)
     kept, boxes = kept[inside], boxes[inside]
   window = (0, 0, canvas_w, canvas_h)
