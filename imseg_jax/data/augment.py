@@ -52,11 +52,11 @@ def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, 
 
   The random draws come first and only move boxes: the expand and the zoom define a canvas (mean
   colour, zero flow and masks around the frame; each side up to `expand_max_ratio` /
-  `scale_range[0]` times the frame's) that is never built, the crop picks a window of it, and each array is then made at
-  `out_hw` from just the part of the frame inside the window (`_render`): the result is that of
-  distorting, mirroring, expanding, zooming, cropping and resizing whole arrays in turn, without
-  their cost, and with one resize per array, whose factors (the flow's too) are those from the
-  window to `out_hw`. Output masks are uint8 {0, 1}.
+  `scale_range[0]` times the frame's) that is never built, the crop picks a window of it, and
+  each array is then made at `out_hw` from just the part of the frame inside the window
+  (`_render`): the result is that of distorting, mirroring, expanding, zooming, cropping and
+  resizing whole arrays in turn, without their cost, and with one resize per array, whose factors
+  (the flow's too) are those from the window to `out_hw`. Output masks are uint8 {0, 1}.
   """
   if not aug_cfg.enabled:
     return resize_sample(sample, out_hw)
