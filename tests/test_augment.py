@@ -535,3 +535,18 @@ def test_bad_augment_keys_are_refused(key, value, message):
     config_lib.check_config(cfg)
   with pytest.raises(ValueError, match=f'^data.augment.{message}'):
     augment_lib.augment(make_sample(), np.random.default_rng(0), cfg.data.augment, (H, W))
+
+
+def test_zoom_in_keeps_an_instance_whose_centre_it_cuts_off():
+  # One instance on the frame's left 20 columns; s = 2 keeps a 32 x 24 window at a random column
+  # x0 in [0, 32]. For 10 < x0 < 20 the instance's centre is outside but 20 - x0 columns are in:
+  # it stays, clipped (output width 2 (20 - x0) < 20), unlike under the crop's centre rule.
+  s = make_sample(rects=((0, 0, 20, H),))
+  cfg = aug_cfg(scale_prob=1.0, scale_range=(2.0, 2.0))
+  widths = []
+  for seed in range(40):
+    out = augment_lib.augment(s, np.random.default_rng(seed), cfg, (H, W))
+    if len(out['boxes']):
+      np.testing.assert_allclose(mask_boxes(out['masks']), out['boxes'], atol=1)
+      widths.append(out['boxes'][0, 2] - out['boxes'][0, 0])
+  assert any(0 < width < 20 for width in widths) and len(widths) < 40
