@@ -1,7 +1,9 @@
 """Rendering a scene: per-pixel rays of the pinhole camera, the ground, walls and skyline cast
-analytically, every object box z-buffered over them (slab test), the hits shaded, and `render`,
-which casts both frames of a pair and derives the exact flow, the static (camera-only) flow and
-the pixels visible in the pair from the 3D point of every pixel.
+analytically, every object box z-buffered over them (slab test; an articulated part, such as a
+walker's leg, is cast in its own frame at its pose of that time), the hits shaded, and `render`,
+which casts both frames of a pair and derives the exact flow (each object part's own rigid motion
+between its two poses), the static (camera-only) flow and the pixels visible in the pair from the
+3D point of every pixel.
 """
 
 from __future__ import annotations
@@ -10,8 +12,9 @@ import math
 
 import numpy as np
 
-from imseg_jax.data.synthetic.camera import FOCAL, camera_origin, intrinsics, rotation, to_camera
-from imseg_jax.data.synthetic.scene import FAR_DISTANCE, _object_centre
+from imseg_jax.data.synthetic.camera import (FOCAL, camera_origin, camera_rotation, intrinsics,
+                                             pitch, rotation, to_camera)
+from imseg_jax.data.synthetic.scene import FAR_DISTANCE, _object_centre, _part_pose
 from imseg_jax.data.synthetic.shading import (_diffuse, _facade_colour, _ground_colour,
                                               _object_colour, _sky_colour, _skyline_colour)
 
@@ -20,12 +23,27 @@ OBJECT_BASE = 8                # label of object k is OBJECT_BASE + k
 
 
 def _rays(camera, height: int, width: int):
-  """Per-pixel world ray directions, separable: dx [1, W], dy [H, 1], dz [1, W] (camera z = 1)."""
+  """Per-pixel world ray directions (camera z = 1): separable dx [1, W], dy [H, 1], dz [1, W] for
+  a level camera, [H, W] each for a pitched one."""
   f, cx, cy = intrinsics(height, width)
   a = (np.arange(width, dtype=np.float32) - np.float32(cx)) / np.float32(f)
   b = (np.arange(height, dtype=np.float32) - np.float32(cy)) / np.float32(f)
-  c, s = np.float32(math.cos(camera[2])), np.float32(math.sin(camera[2]))
-  return (c * a + s)[None], b[:, None], (c - s * a)[None]
+  if pitch(camera) == 0.0:
+    c, s = np.float32(math.cos(camera[2])), np.float32(math.sin(camera[2]))
+    return (c * a + s)[None], b[:, None], (c - s * a)[None]
+  r = camera_rotation(camera).astype(np.float32)
+  return tuple(r[i, 0] * a[None] + r[i, 1] * b[:, None] + r[i, 2] for i in range(3))
+
+
+def _window(ray: np.ndarray, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
+  """The rows y0:y1 and columns x0:x1 of a ray component, on the axes it has (not length 1)."""
+  return ray[slice(y0, y1) if ray.shape[0] > 1 else slice(None),
+             slice(x0, x1) if ray.shape[1] > 1 else slice(None)]
+
+
+def _at(ray: np.ndarray, ys: np.ndarray, xs: np.ndarray) -> np.ndarray:
+  """A ray component at pixels (ys, xs), on the axes it has."""
+  return ray[ys if ray.shape[0] > 1 else 0, xs if ray.shape[1] > 1 else 0]
 
 
 def _cast_background(scene: dict, camera, dx, dy, dz, height: int, width: int):
@@ -73,6 +91,9 @@ def _cast_objects(scene: dict, camera, time: float, dx, dy, dz, depth, labels):
       lo, hi = part['lo'], part['hi']
       corners = np.array([(x, y, z) for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
                           for z in (lo[2], hi[2])])
+      pose = _part_pose(obj, part, time)
+      if pose is not None:
+        corners = corners @ pose[0].T + pose[1]
       cam = to_camera(camera, corners @ rot.T + _object_centre(obj, time))
       if cam[:, 2].min() <= 0.05:
         x0, y0, x1, y1 = 0, 0, width, height
@@ -82,13 +103,19 @@ def _cast_objects(scene: dict, camera, time: float, dx, dy, dz, depth, labels):
         y0, y1 = max(int(math.floor(v.min())), 0), min(int(math.ceil(v.max())) + 1, height)
         if x0 >= x1 or y0 >= y1:
           continue
-      rdx, rdz = dx[:, x0:x1], dz[:, x0:x1]
-      local_dir = (c * rdx - s * rdz, dy[y0:y1], s * rdx + c * rdz)  # [1, w], [h, 1], [1, w]
+      rdx, rdz = _window(dx, y0, y1, x0, x1), _window(dz, y0, y1, x0, x1)
+      local_dir = (c * rdx - s * rdz, _window(dy, y0, y1, x0, x1), s * rdx + c * rdz)
+      part_o = o
+      if pose is not None:                                           # into the part's rest frame
+        r = pose[0].astype(np.float32)
+        part_o = (o - pose[1]) @ pose[0]
+        local_dir = tuple(r[0, i] * local_dir[0] + r[1, i] * local_dir[1] + r[2, i] * local_dir[2]
+                          for i in range(3))
       axis_near, axis_far = [], []                                   # slab test per axis
       with np.errstate(divide='ignore', invalid='ignore'):
         for a in range(3):
-          t1 = np.float32(lo[a] - o[a]) / local_dir[a]
-          t2 = np.float32(hi[a] - o[a]) / local_dir[a]
+          t1 = np.float32(lo[a] - part_o[a]) / local_dir[a]
+          t2 = np.float32(hi[a] - part_o[a]) / local_dir[a]
           axis_near.append(np.minimum(t1, t2))
           axis_far.append(np.maximum(t1, t2))
       near = np.maximum(np.maximum(axis_near[0], axis_near[1]), axis_near[2])   # [h, w]
@@ -120,7 +147,7 @@ def _shade(scene: dict, camera, time: float, dx, dy, dz, depth, labels, part_buf
   found, starts = np.unique(flat[order], return_index=True)
   for label, pixels in zip(found, np.split(order, starts[1:])):
     ys, xs = np.divmod(pixels, width)
-    rx, ry, rz = dx[0, xs], dy[ys, 0], dz[0, xs]
+    rx, ry, rz = _at(dx, ys, xs), _at(dy, ys, xs), _at(dz, ys, xs)
     norm = np.sqrt(rx * rx + ry * ry + rz * rz)
     t = depth.reshape(-1)[pixels]
     if label == SKY:
@@ -143,14 +170,21 @@ def _shade(scene: dict, camera, time: float, dx, dy, dz, depth, labels, part_buf
       rot = rotation(obj['heading']).astype(np.float32)
       world = np.stack([px, py, pz], 1)
       local = (world - _object_centre(obj, time).astype(np.float32)) @ rot
-      face = face_buf[ys, xs]
+      face, part = face_buf[ys, xs], part_buf[ys, xs]
       axis, sign = face // 2, np.where(face % 2 == 1, np.float32(1), np.float32(-1))
       normal = np.zeros((len(ys), 3), np.float32)
       normal[np.arange(len(ys)), axis] = sign
+      for p, part_box in enumerate(obj['parts']):                    # articulated parts: rest frame
+        pose = _part_pose(obj, part_box, time)
+        if pose is not None:
+          r, b = pose[0].astype(np.float32), pose[1].astype(np.float32)
+          on = part == p
+          local[on] = (local[on] - b) @ r
+          normal[on] = normal[on] @ r.T
       normal = normal @ rot.T
       facing = np.abs(rx * normal[:, 0] + ry * normal[:, 1] + rz * normal[:, 2]) / norm
       cos = np.maximum(facing, 0.2)
-      colour = _object_colour(scene, obj, local, part_buf[ys, xs], axis, sign, spread / cos)
+      colour = _object_colour(scene, obj, local, part, axis, sign, spread / cos)
       colour = colour * _diffuse(sun, normal[:, 0], normal[:, 1], normal[:, 2])[:, None]
     rgb[pixels] = colour
   return rgb.reshape(height, width, 3) * np.float32(scene['exposure'])
@@ -187,8 +221,19 @@ def render(scene: dict, height: int, width: int) -> dict:
   velocity = np.zeros((OBJECT_BASE + len(scene['objects']), 3), np.float32)
   for k, obj in enumerate(scene['objects']):
     velocity[OBJECT_BASE + k] = (obj['velocity'][0], 0.0, obj['velocity'][1])
+  moved = points - velocity[labels]                                  # the points at t-1
+  part_ids = surface % 8
+  for k, obj in enumerate(scene['objects']):
+    for p, part in enumerate(obj['parts']):                          # articulated parts
+      now, before = _part_pose(obj, part, 0.0), _part_pose(obj, part, -1.0)
+      if now is None:
+        continue
+      on = (labels == OBJECT_BASE + k) & (part_ids == p)
+      rot = rotation(obj['heading'])
+      local = ((points[on] - _object_centre(obj, 0.0)) @ rot - now[1]) @ now[0]
+      moved[on] = (local @ before[0].T + before[1]) @ rot.T + _object_centre(obj, -1.0)
   prev_origin = camera_origin(scene['camera_prev'], np.float32)
-  rot_prev = rotation(scene['camera_prev'][2]).astype(np.float32)
+  rot_prev = camera_rotation(scene['camera_prev']).astype(np.float32)
   xs = np.arange(width, dtype=np.float32)[None]
   ys = np.arange(height, dtype=np.float32)[:, None]
 
@@ -197,7 +242,7 @@ def render(scene: dict, height: int, width: int) -> dict:
     z = np.maximum(q[..., 2], 1e-6)
     return np.stack([f * q[..., 0] / z + cx - xs, f * q[..., 1] / z + cy - ys], -1), q[..., 2]
 
-  flow, z_prev = project(points - velocity[labels])
+  flow, z_prev = project(moved)
   static_flow, _ = project(points)
   tx, ty = xs + flow[..., 0], ys + flow[..., 1]
   inside = (tx >= 0) & (tx <= width - 1) & (ty >= 0) & (ty <= height - 1) & (z_prev > 0.05)

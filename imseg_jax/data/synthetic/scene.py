@@ -4,6 +4,14 @@ of negative frames in `is_negative`), the street, buildings, skyline, light and 
 world, each class's boxes and colours, the motion kinds and speeds, and placements that are
 checked (ahead of the camera, not hidden, movers visibly moving relative to the ground) before an
 object joins the scene (`sample_scene`).
+
+`realism` r in [0, 1] (0: the original scenes, drawn from the same random numbers) makes a share
+of the scenes closer to real footage: a fixed camera (share r/2; half of those a pole camera
+raised 3-7 m and pitched down 8-22 degrees) or slow ego-motion (share r/4); walkers and riders
+with articulated legs and arms swinging with a gait phase (`_part_pose`); walkers in groups; slow
+movers (a share 0.3 r of the movers draws a speed under the usual range; the min_separation
+rule still decides whether they move); occluders allowed to hide more of an object; more facade,
+pavement, asphalt and sky colours.
 """
 
 from __future__ import annotations
@@ -43,6 +51,13 @@ _SKIN = ((0.86, 0.68, 0.56), (0.62, 0.44, 0.32), (0.36, 0.25, 0.18))
 _FACADES = ((0.78, 0.7, 0.58), (0.6, 0.3, 0.22), (0.62, 0.62, 0.6), (0.45, 0.36, 0.3),
             (0.85, 0.84, 0.8), (0.7, 0.6, 0.45), (0.5, 0.52, 0.55))
 _TYRE = (0.05, 0.05, 0.05)
+# Realism: more facade colours (render, brick, painted), pavement and asphalt tints, overcast skies.
+_MORE_FACADES = ((0.82, 0.78, 0.66), (0.55, 0.22, 0.16), (0.38, 0.3, 0.26), (0.9, 0.88, 0.7),
+                 (0.66, 0.72, 0.7), (0.3, 0.32, 0.36), (0.74, 0.5, 0.36), (0.92, 0.9, 0.92),
+                 (0.52, 0.58, 0.48))
+_PAVEMENT_TINTS = ((1.0, 1.0, 1.03), (1.08, 0.92, 0.86), (1.06, 1.02, 0.9), (0.96, 0.98, 1.04))
+_ASPHALT_TINTS = ((1.0, 1.0, 1.03), (1.04, 1.0, 0.96), (0.97, 0.99, 1.04))
+_OVERCAST = (0.7, 0.72, 0.76)
 
 _STATIC_KINDS = {'car': (('parked', 0.6), ('stopped', 0.4)),
                  'van': (('parked', 0.6), ('stopped', 0.4)),
@@ -59,6 +74,10 @@ _MOVING_KINDS = {'car': _VEHICLE_MOTIONS, 'van': _VEHICLE_MOTIONS,
 _SPEEDS = {'vehicle': {'along': (0.2, 1.6), 'oncoming': (0.4, 1.4), 'crossing': (0.3, 1.0)},
            'pedestrian': {'walking': (0.08, 0.18), 'crossing': (0.08, 0.2)},
            'cyclist': {'along': (0.25, 0.7), 'oncoming': (0.25, 0.7), 'crossing': (0.25, 0.6)}}
+# Realism's slow movers: speeds (m per frame) below the usual range, from these lows.
+_SLOW = {'vehicle': 0.05, 'pedestrian': 0.03, 'cyclist': 0.1}
+_STRIDE = 1.4                  # m walked per gait cycle (two steps)
+_CRANK = 4.5                   # m ridden per pedal revolution
 # Distance ahead of the camera (m), log-uniform.
 _AHEAD = {'vehicle': (3.5, 32.0), 'pedestrian': (3.0, 22.0), 'cyclist': (3.0, 25.0)}
 
@@ -80,6 +99,20 @@ def _object_corners(obj: dict, time: float) -> np.ndarray:
 def _object_centre(obj: dict, time: float) -> np.ndarray:
   x, z = obj['position'] + time * obj['velocity']
   return np.array([x, 0.0, z])
+
+
+def _part_pose(obj: dict, part: dict, time: float) -> tuple[np.ndarray, np.ndarray] | None:
+  """(R [3, 3], b [3]) placing an articulated part at `time`: a point q of its rest box is at
+  R q + b in the object's frame, R a swing about the x axis through the part's pivot (hip or
+  shoulder) by `amplitude sin(phase + gait time)`, `gait` the object's phase advance per frame
+  (0 for a static object, whose limbs keep one pose); None for a rigid part."""
+  if part.get('swing') is None:
+    return None
+  amplitude, phase = part['swing']
+  angle = amplitude * math.sin(phase + obj['gait'] * time)
+  c, s = math.cos(angle), math.sin(angle)
+  r = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+  return r, part['pivot'] - r @ part['pivot']
 
 
 def _footprint(obj: dict, time: float) -> np.ndarray:
@@ -167,6 +200,43 @@ def _part(lo, hi, colour, glass=None, lamps=None) -> dict:
           'colour': np.asarray(colour, np.float64), 'glass': glass, 'lamps': lamps}
 
 
+def _limb(lo, hi, colour, pivot_y: float, amplitude: float, phase: float) -> dict:
+  """An articulated part: a box swinging about the x axis through (0, pivot_y, 0)."""
+  return {**_part(lo, hi, colour), 'pivot': np.array([0.0, pivot_y, 0.0]),
+          'swing': (amplitude, phase)}
+
+
+def _articulated_parts(rng: np.random.Generator, category: str) -> tuple[tuple, list[dict]]:
+  """A walker (two legs, torso, two arms, head) or a rider (bicycle, two legs, torso, head) whose
+  limbs swing in opposite phases; size, colours, swing amplitude and phase are drawn alike for
+  static and moving objects (only the gait rate, set with the motion, differs)."""
+  u = rng.uniform
+  phase = u(0.0, 2 * math.pi)
+  if category == 'pedestrian':
+    h = u(1.5, 1.92)
+    s = h / 1.75
+    legs, top, skin = _colour(rng, _CLOTHES), _colour(rng, _CLOTHES), _colour(rng, _SKIN)
+    leg, arm = u(0.25, 0.45), u(0.2, 0.4)
+    hip, shoulder = -0.47 * h, -0.8 * h
+    parts = [_limb((-0.16 * s, hip, -0.08), (-0.02 * s, 0, 0.08), legs, hip, leg, phase),
+             _limb((0.02 * s, hip, -0.08), (0.16 * s, 0, 0.08), legs, hip, leg, phase + math.pi),
+             _part((-0.22 * s, -0.83 * h, -0.13), (0.22 * s, -0.45 * h, 0.13), top),
+             _limb((-0.31 * s, -0.82 * h, -0.05), (-0.23 * s, -0.47 * h, 0.05), top, shoulder,
+                   arm, phase + math.pi),
+             _limb((0.23 * s, -0.82 * h, -0.05), (0.31 * s, -0.47 * h, 0.05), top, shoulder,
+                   arm, phase),
+             _part((-0.09 * s, -h, -0.1), (0.09 * s, -0.85 * h, 0.1), _colour(rng, _SKIN))]
+    return (0.62 * s, h, 0.4), parts
+  h, l = u(1.6, 1.9), u(1.6, 1.8)
+  legs, leg = _colour(rng, _CLOTHES), u(0.35, 0.55)
+  parts = [_part((-0.06, -0.68, -l / 2), (0.06, 0, l / 2), _colour(rng, _CLOTHES[:3] + (_TYRE,))),
+           _limb((-0.16, -0.95, -0.08), (-0.03, -0.35, 0.08), legs, -0.95, leg, phase),
+           _limb((0.03, -0.95, -0.08), (0.16, -0.35, 0.08), legs, -0.95, leg, phase + math.pi),
+           _part((-0.22, -(h - 0.24), -0.25), (0.22, -0.95, 0.15), _colour(rng, _CLOTHES)),
+           _part((-0.1, -h, -0.1), (0.1, -(h - 0.25), 0.1), _colour(rng, _SKIN))]
+  return (0.44, h, l), parts
+
+
 def _object_parts(rng: np.random.Generator, category: str) -> tuple[tuple, list[dict]]:
   """Class-specific size (w, h, l) and boxes; drawn before, and independently of, the motion."""
   u = rng.uniform
@@ -216,16 +286,16 @@ def _object_parts(rng: np.random.Generator, category: str) -> tuple[tuple, list[
   return (w, h, l), parts
 
 
-def _facades(rng: np.random.Generator) -> dict:
+def _facades(rng: np.random.Generator, palette=_FACADES) -> dict:
   """Buildings along one side of the street: segments along z with a height (0: a gap), colour
-  and a window grid."""
+  (from `palette`) and a window grid."""
   edges = [-40.0]
   while edges[-1] < FAR_DISTANCE + 10:
     edges.append(edges[-1] + rng.uniform(6.0, 22.0))
   n = len(edges) - 1
   heights = np.where(rng.random(n) < 0.15, 0.0, rng.uniform(5.0, 22.0, n))
   return {'edges': np.array(edges), 'heights': heights,
-          'colours': np.stack([_colour(rng, _FACADES, jitter=0.12)
+          'colours': np.stack([_colour(rng, palette, jitter=0.12)
                                for _ in range(n)]).astype(np.float32),
           'period': rng.uniform(2.4, 4.0, n), 'floor': rng.uniform(2.8, 3.5, n),
           'duty_x': rng.uniform(0.4, 0.65, n), 'duty_y': rng.uniform(0.4, 0.6, n),
@@ -233,12 +303,21 @@ def _facades(rng: np.random.Generator) -> dict:
                               for _ in range(n)]).astype(np.float32)}
 
 
-def _sample_world(rng: np.random.Generator) -> dict:
-  """Street layout, ego-motion (camera poses at t and t-1), buildings, skyline, light, texture."""
-  stationary = rng.random() < STATIONARY_FRACTION
-  forward = 0.0 if stationary else rng.uniform(0.3, 1.2)
-  yaw_rate = 0.0 if stationary else float(np.clip(rng.normal(0.0, math.radians(0.8)),
-                                                  -math.radians(2.5), math.radians(2.5)))
+def _sample_world(rng: np.random.Generator, realism: float = 0.0) -> dict:
+  """Street layout, ego-motion (camera poses at t and t-1), buildings, skyline, light, texture;
+  with `realism`, the fixed, pole and slow cameras and the extra colours (module docstring)."""
+  view = 'road'
+  if realism > 0:
+    view = _pick(rng, (('fixed', realism / 2), ('slow', realism / 4),
+                       ('road', 1 - 3 * realism / 4)))
+  stationary = view == 'fixed' or (view == 'road' and rng.random() < STATIONARY_FRACTION)
+  if view == 'slow':
+    forward = rng.uniform(0.03, 0.3)
+    yaw_rate = float(np.clip(rng.normal(0.0, math.radians(0.3)), -math.radians(1), math.radians(1)))
+  else:
+    forward = 0.0 if stationary else rng.uniform(0.3, 1.2)
+    yaw_rate = 0.0 if stationary else float(np.clip(rng.normal(0.0, math.radians(0.8)),
+                                                    -math.radians(2.5), math.radians(2.5)))
   lanes = int(rng.choice([2, 3, 4], p=[0.4, 0.35, 0.25]))
   lane_width = rng.uniform(3.2, 3.8)
   oncoming = lanes // 2                        # the leftmost lanes carry oncoming traffic
@@ -256,7 +335,7 @@ def _sample_world(rng: np.random.Generator) -> dict:
   ego = forward * np.array([math.sin(mid), math.cos(mid)])   # world displacement t-1 -> t
   skyline_edges = np.cumsum(np.concatenate([[-300.0], rng.uniform(6.0, 25.0, 60)]))
   azimuth, elevation = rng.uniform(0, 2 * math.pi), rng.uniform(math.radians(25), math.radians(65))
-  return {
+  world = {
       'camera': (x, 0.0, yaw), 'camera_prev': (x - ego[0], -ego[1], yaw - yaw_rate),
       'ego': {'forward': forward, 'yaw_rate': yaw_rate, 'displacement': ego},
       'road': road, 'facades': (_facades(rng), _facades(rng)),
@@ -270,12 +349,35 @@ def _sample_world(rng: np.random.Generator) -> dict:
                       np.float32),
       'noise': np.pad(rng.random((_NOISE_SIZE, _NOISE_SIZE), dtype=np.float32), ((0, 1), (0, 1)),
                       mode='wrap'),
-      'objects': [],
+      'objects': [], 'realism': realism,
   }
+  if realism > 0:
+    _realistic_world(rng, world, view)
+  return world
 
 
-def _motion(rng: np.random.Generator, scene: dict, category: str, kind: str, width: float):
-  """Lateral position, heading and velocity [2] (m per frame) of a motion kind."""
+def _realistic_world(rng: np.random.Generator, world: dict, view: str) -> None:
+  """Realism's additions to a drawn world (in place): half the fixed cameras on a pole on the
+  right pavement, raised and pitched down towards the street; facades from the larger palette;
+  asphalt and pavement tints; an overcast sky in 30% of the worlds."""
+  road = world['road']
+  if view == 'fixed' and rng.random() < 0.5:
+    x = road['right'] + rng.uniform(0.5, min(2.0, road['wall_right'] - road['right'] - 0.3))
+    yaw = world['camera'][2] - rng.uniform(0.0, math.radians(12))
+    pose = (x, 0.0, yaw, rng.uniform(3.0, 7.0), math.radians(rng.uniform(8.0, 22.0)))
+    world['camera'] = world['camera_prev'] = pose
+  world['facades'] = tuple(_facades(rng, _FACADES + _MORE_FACADES) for _ in range(2))
+  for key, tints in (('tint', _ASPHALT_TINTS), ('pavement_tint', _PAVEMENT_TINTS)):
+    tint = np.array(tints[rng.integers(len(tints))]) * rng.uniform(0.97, 1.03, 3)
+    road[key] = tint.astype(np.float32)
+  if rng.random() < 0.3:
+    world['sky'] = (np.array(_OVERCAST) * rng.uniform(0.95, 1.05)).astype(np.float32)
+
+
+def _motion(rng: np.random.Generator, scene: dict, category: str, kind: str, width: float,
+            slow: bool = False):
+  """Lateral position, heading and velocity [2] (m per frame) of a motion kind; `slow` draws the
+  speed from realism's range under the usual one."""
   road = scene['road']
   lane_x = lambda i: road['left'] + (i + 0.5) * road['lane_width']
   own_lane = lane_x(int(rng.integers(road['oncoming'], road['lanes'])))
@@ -306,7 +408,8 @@ def _motion(rng: np.random.Generator, scene: dict, category: str, kind: str, wid
   if kind == 'with_ego':
     ego = scene['ego']['displacement']
     return own_lane + rng.normal(0, 0.3), math.atan2(ego[0], ego[1]), rng.uniform(0.9, 1.1) * ego
-  speed = rng.uniform(*_SPEEDS[family][kind])
+  low, high = _SPEEDS[family][kind]
+  speed = rng.uniform(_SLOW[family], low) if slow else rng.uniform(low, high)
   if kind == 'along':
     x = (road['right'] - rng.uniform(0.5, 1.0) if family == 'cyclist' else
          own_lane + rng.normal(0, 0.3))
@@ -351,7 +454,7 @@ def _acceptable(scene: dict, obj: dict, others: list[dict], min_separation: floa
     rect_a, rect_b = obj['rect'], other['rect']
     farther = rect_a if centre[2] > other['depth'] else rect_b
     area = (farther[2] - farther[0]) * (farther[3] - farther[1])
-    if _rect_overlap(rect_a, rect_b) > 0.6 * area:
+    if _rect_overlap(rect_a, rect_b) > (0.8 if scene['realism'] > 0 else 0.6) * area:
       return False
   if obj['moving']:
     separation, flow = _separation(scene, obj)
@@ -369,9 +472,15 @@ def _place_object(rng: np.random.Generator, scene: dict, others: list[dict], cat
   (which must show a visible separation, easier when near) are not much nearer than static
   objects: size on the image says little about motion.
   """
-  size, parts = _object_parts(rng, category)
-  texture = rng.uniform(0.0, _NOISE_SIZE, 2)
+  realism = scene['realism']
   family = _family(category)
+  articulated = realism > 0 and family != 'vehicle'
+  size, parts = (_articulated_parts if articulated else _object_parts)(rng, category)
+  texture = rng.uniform(0.0, _NOISE_SIZE, 2)
+  if articulated and moving and category == 'pedestrian':
+    obj = _companion(rng, scene, others, category, size, parts, texture, min_separation)
+    if obj is not None:
+      return obj
   kinds = _MOVING_KINDS[category] if moving else _STATIC_KINDS[category]
   if scene['ego']['forward'] == 0.0:
     kinds = tuple(k for k in kinds if k[0] != 'with_ego')
@@ -381,28 +490,67 @@ def _place_object(rng: np.random.Generator, scene: dict, others: list[dict], cat
     if i % _TRIES_PER_DEPTH == 0:
       ahead = lo * (hi / lo) ** rng.random()
     kind = _pick(rng, kinds)
-    x, heading, velocity = _motion(rng, scene, category, kind, size[0])
+    slow = realism > 0 and moving and rng.random() < 0.3 * realism
+    x, heading, velocity = _motion(rng, scene, category, kind, size[0], slow)
     z = camera[1] + ahead * math.cos(camera[2]) + (x - camera[0]) * math.tan(camera[2])
-    obj = {'category': category, 'moving': moving, 'motion': kind, 'size': size, 'parts': parts,
-           'texture': texture, 'position': np.array([x, z]), 'heading': float(heading),
-           'velocity': velocity}
-    obj['rect'] = _image_rect(camera, _object_corners(obj, 0.0))
-    obj['depth'] = float(to_camera(camera, _object_centre(obj, 0.0)[None])[0, 2])
+    obj = _candidate(scene, category, moving, kind, size, parts, texture, np.array([x, z]),
+                     heading, velocity)
+    if _acceptable(scene, obj, others, min_separation):
+      return obj
+  return None
+
+
+def _candidate(scene: dict, category: str, moving: bool, kind: str, size, parts, texture,
+               position: np.ndarray, heading: float, velocity: np.ndarray) -> dict:
+  """An object dict at a placement, with its image rectangle, depth and (with realism) its gait:
+  the limbs' phase advance per frame, one cycle per _STRIDE walked or _CRANK ridden."""
+  obj = {'category': category, 'moving': moving, 'motion': kind, 'size': size, 'parts': parts,
+         'texture': texture, 'position': position, 'heading': float(heading),
+         'velocity': velocity}
+  if scene['realism'] > 0:
+    cycle = _STRIDE if category == 'pedestrian' else _CRANK
+    obj['gait'] = 2 * math.pi * float(np.linalg.norm(velocity)) / cycle
+  camera = scene['camera']
+  obj['rect'] = _image_rect(camera, _object_corners(obj, 0.0))
+  obj['depth'] = float(to_camera(camera, _object_centre(obj, 0.0)[None])[0, 2])
+  return obj
+
+
+def _companion(rng: np.random.Generator, scene: dict, others: list[dict], category: str, size,
+               parts, texture, min_separation: float) -> dict | None:
+  """Realism's groups: a walker placed (in 60% of the cases where a walker is already there)
+  beside or just behind one, with its heading and nearly its velocity; None when there is no
+  walker to join or no acceptable place beside one."""
+  walkers = [o for o in others if o['category'] == 'pedestrian' and o['moving']]
+  if not walkers or rng.random() >= 0.6:
+    return None
+  leader = walkers[int(rng.integers(len(walkers)))]
+  heading = leader['heading']
+  across = np.array([math.cos(heading), -math.sin(heading)])
+  along = np.array([math.sin(heading), math.cos(heading)])
+  for _ in range(_TRIES_PER_DEPTH):
+    offset = (rng.choice([-1.0, 1.0]) * rng.uniform(0.9, 1.3) * across
+              + rng.uniform(-0.6, 0.6) * along)
+    obj = _candidate(scene, category, True, leader['motion'], size, parts, texture,
+                     leader['position'] + offset, heading,
+                     leader['velocity'] * rng.uniform(0.95, 1.05))
     if _acceptable(scene, obj, others, min_separation):
       return obj
   return None
 
 
 def sample_scene(rng: np.random.Generator, negative: bool, negative_fraction: float = 0.2,
-                 min_separation: float = MIN_SEPARATION) -> dict:
-  """A scene without rendering it: world, camera poses, ego-motion and the object list.
+                 min_separation: float = MIN_SEPARATION, realism: float = 0.0) -> dict:
+  """A scene without rendering it: world, camera poses, ego-motion and the object list (with
+  `realism`, the module docstring's additions).
 
   Objects are dicts: `category`, `moving`, `motion` (kind, e.g. 'parked', 'crossing',
   'with_ego'), `size` (w, h, l), `position` [2] (x, z of the footprint centre at frame t),
   `heading`, `velocity` [2] (world displacement from t-1 to t), `parts` (boxes), `rect` and
-  `depth` (normalised image rectangle and camera depth at frame t).
+  `depth` (normalised image rectangle and camera depth at frame t); with realism, walkers and riders
+  have articulated `parts` and a `gait`.
   """
-  scene = _sample_world(rng)
+  scene = _sample_world(rng, realism)
   first, rest, static = cell_probabilities(float(negative_fraction))
   low, high = OBJECTS_PER_FRAME
   n = low + int(rng.binomial(high - low, _OBJECTS_P))

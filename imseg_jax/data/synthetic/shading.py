@@ -1,8 +1,8 @@
 """Colours of the ray-cast surfaces, free of aliasing so that both frames of a pair look alike:
 periodic value noise and band-limited fractal noise (`_fbm`), box-filtered coverage of intervals and
-stripes (painted edges), the asphalt, pavements and lane markings of the ground, building facades
-with windows, the skyline, the sky, object paint with windows and lamps, and ambient plus Lambert
-lighting (`_diffuse`).
+stripes (painted edges), the asphalt, pavements (tinted with realism) and lane markings of the
+ground, building facades with windows, the skyline, the sky, object paint with windows and lamps,
+and ambient plus Lambert lighting (`_diffuse`).
 """
 
 from __future__ import annotations
@@ -89,8 +89,10 @@ def _ground_colour(scene: dict, x, z, fx, fz) -> np.ndarray:
       line = line * _stripe_coverage(z, fz, 9.0, 1 / 3, road['dash_phase'])
     marks.append(line)
   lum = lum + np.maximum.reduce(marks) * (_MARKING - lum)
-  tint = np.array([1.0, 1.0, 1.03], np.float32)
-  return lum[:, None] * tint
+  if 'tint' not in road:
+    return lum[:, None] * np.array([1.0, 1.0, 1.03], np.float32)
+  on_road = on_road[:, None]                                   # realism's asphalt and pavement tints
+  return lum[:, None] * (on_road * road['tint'] + (1 - on_road) * road['pavement_tint'])
 
 
 def _facade_colour(scene: dict, side: int, z, height, fz, fy) -> np.ndarray:
