@@ -86,6 +86,9 @@ def base_config() -> ml_collections.ConfigDict:
   # Flow files: 'exact' (the renderer's) or a method infer computes flow with on real frames
   # ('dis-medium', infer's default, 'dis-fast', ...), run on the rendered (frame, previous) pair.
   c.datasets.main.synthetic.flow = 'exact'
+  # 0..1: scenes closer to real footage (fixed/pole/slow cameras, articulated walkers in groups,
+  # sensor noise, blur, gain change, vignetting, JPEG); 0 = the original scenes (docs/datasets.md).
+  c.datasets.main.synthetic.realism = 0.0
 
   # Model.
   c.model = ml_collections.ConfigDict()

@@ -30,10 +30,14 @@ def resolve_datasets(cfg, progress: bool = True) -> ml_collections.ConfigDict:
     s = ds.synthetic
     key = (f'{s.num_train}-{s.num_val}-{s.height}x{s.width}-seed{s.seed}-neg{s.negative_fraction}'
            f'-sep{s.min_separation}-flow{s.flow}')
+    realism = s.get('realism', 0.0)
+    if realism:                                  # off: the cache name from before the key
+      key += f'-realism{realism}'
     root = os.path.join(config_lib.cache_dir(), 'synthetic', key)
     synthetic.ensure_synthetic(root, num_train=s.num_train, num_val=s.num_val, height=s.height,
                                width=s.width, seed=s.seed, negative_fraction=s.negative_fraction,
-                               min_separation=s.min_separation, flow=s.flow, progress=progress)
+                               min_separation=s.min_separation, flow=s.flow, realism=realism,
+                               progress=progress)
     ds.root = root
   return cfg
 

@@ -20,7 +20,12 @@ at a 256 px wide image.
 
   python -m imseg_jax.data.synthetic --out ROOT --num-train 1000 --num-val 200 \
       --height 256 --width 256 --seed 0 [--negative-fraction 0.2] [--flow exact|dis-medium|...] \
-      [--workers 2]
+      [--realism 0..1] [--workers 2]
+
+`realism` (default 0: these scenes, byte for byte) makes a share of the scenes closer to real
+footage: fixed, pole-mounted and slow cameras, walkers and riders with swinging limbs (exact flow
+per part) in groups, slow and more occluded movers, more colours, and camera effects on both
+frames (blur, vignetting, gain change, sensor noise, JPEG); docs/datasets.md.
 
 The root is in the canonical format of docs/datasets.md: `images/<seq>/000001.png` (frame t),
 `pairs/<seq>/000000.png` (frame t-1), `flow/<seq>/000001.flo`, one sequence per frame, and
@@ -29,8 +34,8 @@ whatever the worker count.
 
 Modules, each importing only those before it: `camera` (the pinhole camera and poses), `shading`
 (noise, textures and lighting), `scene` (the statistics and the sampling of a scene), `raycast`
-(casting, shading and `render`), `dataset` (`make_frame`, `generate`, `ensure_synthetic`) and `cli`
-(the command line, run by `__main__`).
+(casting, shading and `render`), `sensor` (realism's camera effects), `dataset` (`make_frame`,
+`generate`, `ensure_synthetic`) and `cli` (the command line, run by `__main__`).
 """
 
 from imseg_jax.data.synthetic.camera import CAMERA_HEIGHT, FOCAL, HORIZON

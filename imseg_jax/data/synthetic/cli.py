@@ -28,13 +28,17 @@ def main(argv=None) -> int:
   parser.add_argument('--flow', default='exact', choices=FLOWS,
                       help='flow files: the renderer\'s exact flow, or the flow the method '
                       '(python -m imseg_jax.infer --flow) estimates on the rendered pair')
+  parser.add_argument('--realism', type=float, default=0.0,
+                      help='0-1: scenes and camera closer to real footage (fixed, pole and slow '
+                      'cameras, articulated walkers, groups, sensor noise, blur, gain, vignetting, '
+                      'JPEG); 0 = the original scenes')
   parser.add_argument('--workers', type=int, default=_default_workers())
   parser.add_argument('--no-progress', action='store_true')
   a = parser.parse_args(argv)
   try:
     summary = generate(a.out, a.num_train, a.num_val, a.height, a.width, a.seed,
                        a.negative_fraction, a.workers, progress=not a.no_progress,
-                       min_separation=a.min_separation, flow=a.flow)
+                       min_separation=a.min_separation, flow=a.flow, realism=a.realism)
   except (ValueError, FileExistsError) as e:
     print(f'error: {e}', file=sys.stderr)
     return 2

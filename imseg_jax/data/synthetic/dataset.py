@@ -4,6 +4,9 @@
 reuses while its recorded arguments and VERSION match. A root stores the renderer's exact flow or,
 with `flow` set to a method of `flow_lib.FLOW_METHODS`, the flow that method estimates on the
 rendered pair (`stored_flow`): the flow `python -m imseg_jax.infer` gives a model on real video.
+`realism` > 0 draws scenes closer to real footage (`scene`) and passes both frames through a
+camera (`sensor.degrade`); at 0 (the default) the frames, files and recorded arguments are those
+of the generator before the key existed, so older roots and caches stay valid.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from imseg_jax.data import flow as flow_lib
 from imseg_jax.data import format as fmt
 from imseg_jax.data.synthetic.raycast import OBJECT_BASE, render
 from imseg_jax.data.synthetic.scene import MIN_SEPARATION, is_negative, sample_scene
+from imseg_jax.data.synthetic.sensor import degrade
 
 VERSION = 1  # bump whenever the output changes, so cached roots are regenerated
 
@@ -52,23 +56,26 @@ def annotations(scene: dict, labels: np.ndarray) -> list[dict]:
 
 
 def make_frame(seed: int, split: str, index: int, height: int, width: int,
-               negative_fraction: float = 0.2,
-               min_separation: float = MIN_SEPARATION) -> tuple[dict, dict, list[dict]]:
+               negative_fraction: float = 0.2, min_separation: float = MIN_SEPARATION,
+               realism: float = 0.0) -> tuple[dict, dict, list[dict]]:
   """(scene, render(...), annotations) of frame `index` of `split`, from its own RNG stream.
 
   A positive frame whose movers all end up hidden (or under MIN_AREA) is drawn again, up to
-  _MAX_ATTEMPTS scenes; the last one is kept whatever it holds.
+  _MAX_ATTEMPTS scenes; the last one is kept whatever it holds. With `realism` the returned
+  `image` and `pair` are the camera's (`sensor.degrade`), the rest the renderer's.
   """
   if split not in SPLITS:
     raise ValueError(f'synthetic data: split must be one of {SPLITS}, got {split!r}')
   rng = np.random.default_rng([seed, SPLITS.index(split), index])
   negative = is_negative(index, negative_fraction)
   for _ in range(_MAX_ATTEMPTS):
-    scene = sample_scene(rng, negative, negative_fraction, min_separation)
+    scene = sample_scene(rng, negative, negative_fraction, min_separation, realism)
     views = render(scene, height, width)
     anns = annotations(scene, views['labels'])
     if negative or any(a['moving'] for a in anns):
       break
+  if realism > 0:
+    views = degrade(rng, views, realism)
   return scene, views, anns
 
 
@@ -86,8 +93,9 @@ def stored_flow(views: dict, flow: str = 'exact') -> np.ndarray:
 
 def _frame_task(task: tuple) -> tuple:
   """Renders and writes one frame (worker side); returns (split, index, image entry, anns)."""
-  root, split, index, seed, height, width, negative_fraction, min_separation, flow = task
-  _, views, anns = make_frame(seed, split, index, height, width, negative_fraction, min_separation)
+  root, split, index, seed, height, width, negative_fraction, min_separation, flow, realism = task
+  _, views, anns = make_frame(seed, split, index, height, width, negative_fraction, min_separation,
+                              realism)
   sequence = f'{split}_{index:06d}'
   image = {'id': index + 1, 'file_name': f'{sequence}/000001.png',
            'pair_file_name': f'{sequence}/000000.png', 'flow_file_name': f'{sequence}/000001.flo',
@@ -102,7 +110,9 @@ def _frame_task(task: tuple) -> tuple:
 
 
 def _arguments(num_train, num_val, height, width, seed, negative_fraction, min_separation,
-               flow) -> dict:
+               flow, realism=0.0) -> dict:
+  """The checked, recorded arguments of a root; `realism` is recorded only when on, so a root
+  made with it off has the arguments (and cache key) of the generator before the key existed."""
   for name, value, low in (('num_train', num_train, 0), ('num_val', num_val, 0),
                            ('height', height, 16), ('width', width, 16), ('seed', seed, 0)):
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
@@ -116,9 +126,15 @@ def _arguments(num_train, num_val, height, width, seed, negative_fraction, min_s
     raise ValueError(f'synthetic data: min_separation must be > 0, got {min_separation}')
   if flow not in FLOWS:
     raise ValueError(f'synthetic data: flow must be one of {", ".join(FLOWS)}, got {flow!r}')
-  return {'num_train': int(num_train), 'num_val': int(num_val), 'height': int(height),
+  if (isinstance(realism, bool) or not isinstance(realism, (int, float, np.number))
+      or not 0.0 <= float(realism) <= 1.0):
+    raise ValueError(f'synthetic data: realism must be a number in [0, 1], got {realism!r}')
+  args = {'num_train': int(num_train), 'num_val': int(num_val), 'height': int(height),
           'width': int(width), 'seed': int(seed), 'negative_fraction': float(negative_fraction),
           'min_separation': float(min_separation), 'flow': flow}
+  if realism > 0:
+    args['realism'] = float(realism)
+  return args
 
 
 def _counts(images: list[dict], anns: list[dict]) -> dict:
@@ -144,7 +160,7 @@ def _default_workers() -> int:
 def generate(root, num_train: int, num_val: int, height: int, width: int, seed: int,
              negative_fraction: float = 0.2, workers: int | None = None,
              progress: bool = True, min_separation: float = MIN_SEPARATION,
-             flow: str = 'exact') -> dict:
+             flow: str = 'exact', realism: float = 0.0) -> dict:
   """Writes a canonical synthetic root (replacing an older synthetic root there) and returns its
   summary: `arguments`, per-split `splits` counts, `seconds`, `frames_per_second`.
 
@@ -154,7 +170,7 @@ def generate(root, num_train: int, num_val: int, height: int, width: int, seed: 
   `if __name__ == '__main__':` guard.
   """
   args = _arguments(num_train, num_val, height, width, seed, negative_fraction, min_separation,
-                    flow)
+                    flow, realism)
   workers = _default_workers() if workers is None else int(workers)
   if workers < 1:
     raise ValueError(f'synthetic data: workers must be >= 1, got {workers}')
@@ -166,7 +182,8 @@ def generate(root, num_train: int, num_val: int, height: int, width: int, seed: 
   try:
     sizes = {'train': args['num_train'], 'val': args['num_val']}
     tasks = [(str(tmp), split, i, args['seed'], args['height'], args['width'],
-              args['negative_fraction'], args['min_separation'], args['flow'])
+              args['negative_fraction'], args['min_separation'], args['flow'],
+              args.get('realism', 0.0))
              for split in SPLITS for i in range(sizes[split])]
     results = {split: [] for split in SPLITS}
     bar = tqdm.tqdm(total=len(tasks), desc='synthetic frames', unit='frame', disable=not progress)
@@ -211,11 +228,11 @@ def generate(root, num_train: int, num_val: int, height: int, width: int, seed: 
 def ensure_synthetic(root, num_train: int, num_val: int, height: int, width: int, seed: int,
                      negative_fraction: float = 0.2, workers: int | None = None,
                      progress: bool = True, min_separation: float = MIN_SEPARATION,
-                     flow: str = 'exact') -> dict:
+                     flow: str = 'exact', realism: float = 0.0) -> dict:
   """Generates the root unless `root/synthetic.json` records these arguments and this VERSION;
   returns the summary (`generated` False when the root was already there)."""
   args = _arguments(num_train, num_val, height, width, seed, negative_fraction, min_separation,
-                    flow)
+                    flow, realism)
   try:
     info = json.loads(pathlib.Path(root, 'synthetic.json').read_text())
   except (OSError, ValueError):

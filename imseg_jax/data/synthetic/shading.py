@@ -91,7 +91,7 @@ def _ground_colour(scene: dict, x, z, fx, fz) -> np.ndarray:
   lum = lum + np.maximum.reduce(marks) * (_MARKING - lum)
   if 'tint' not in road:
     return lum[:, None] * np.array([1.0, 1.0, 1.03], np.float32)
-  on_road = on_road[:, None]                                   # realism's asphalt and pavement tints
+  on_road = on_road[:, None]                              # realism: asphalt and pavement tints
   return lum[:, None] * (on_road * road['tint'] + (1 - on_road) * road['pavement_tint'])
 
 
