@@ -104,14 +104,19 @@ def test_camera_effects_change_the_images_not_the_exact_flow():
   assert centre.mean() > corner.mean()                   # vignetting darkens the corners
 
 
-def test_class_and_moving_frequencies_follow_the_paper_with_realism():
-  counts = collections.Counter()
+def test_class_and_moving_frequencies_follow_the_paper_with_realism_and_walkers_pair_up():
+  counts, pairs = collections.Counter(), 0
   for i in range(300):
     negative = synthetic.is_negative(i, 0.2)
     scene = synthetic.sample_scene(np.random.default_rng([6, i]), negative, 0.2, realism=1.0)
     moving = [o['moving'] for o in scene['objects']]
     assert not any(moving) if negative else any(moving)
+    assert len(moving) <= synthetic.OBJECTS_PER_FRAME[1]
     counts.update((o['category'], o['moving']) for o in scene['objects'])
+    walkers = [o for o in scene['objects'] if o['category'] == 'pedestrian' and o['moving']]
+    pairs += any(np.linalg.norm(a['position'] - b['position']) < 1.6
+                 and a['heading'] == b['heading'] for a in walkers for b in walkers if a is not b)
+  assert pairs >= 3                                      # walkers walking together
   total = sum(counts.values())
   paper_total = sum(sum(c) for c in synthetic.PAPER_COUNTS.values())
   for name, (static, moving) in synthetic.PAPER_COUNTS.items():

@@ -51,7 +51,7 @@ _SKIN = ((0.86, 0.68, 0.56), (0.62, 0.44, 0.32), (0.36, 0.25, 0.18))
 _FACADES = ((0.78, 0.7, 0.58), (0.6, 0.3, 0.22), (0.62, 0.62, 0.6), (0.45, 0.36, 0.3),
             (0.85, 0.84, 0.8), (0.7, 0.6, 0.45), (0.5, 0.52, 0.55))
 _TYRE = (0.05, 0.05, 0.05)
-# Realism: more facade colours (render, brick, painted), pavement and asphalt tints, overcast skies.
+# Realism: more facade colours (plaster, brick, paint), pavement and asphalt tints, overcast skies.
 _MORE_FACADES = ((0.82, 0.78, 0.66), (0.55, 0.22, 0.16), (0.38, 0.3, 0.26), (0.9, 0.88, 0.7),
                  (0.66, 0.72, 0.7), (0.3, 0.32, 0.36), (0.74, 0.5, 0.36), (0.92, 0.9, 0.92),
                  (0.52, 0.58, 0.48))
@@ -362,7 +362,7 @@ def _realistic_world(rng: np.random.Generator, world: dict, view: str) -> None:
   asphalt and pavement tints; an overcast sky in 30% of the worlds."""
   road = world['road']
   if view == 'fixed' and rng.random() < 0.5:
-    x = road['right'] + rng.uniform(0.5, min(2.0, road['wall_right'] - road['right'] - 0.3))
+    x = road['right'] + rng.uniform(0.5, 2.0)              # the wall is 2.5 m or more away
     yaw = world['camera'][2] - rng.uniform(0.0, math.radians(12))
     pose = (x, 0.0, yaw, rng.uniform(3.0, 7.0), math.radians(rng.uniform(8.0, 22.0)))
     world['camera'] = world['camera_prev'] = pose
@@ -465,7 +465,8 @@ def _acceptable(scene: dict, obj: dict, others: list[dict], min_separation: floa
 
 
 def _place_object(rng: np.random.Generator, scene: dict, others: list[dict], category: str,
-                  moving: bool, tries: int, min_separation: float) -> dict | None:
+                  moving: bool, tries: int, min_separation: float,
+                  follow: bool = False) -> dict | None:
   """Draws the object's appearance once, then placements until one is acceptable.
 
   The distance ahead is kept for `_TRIES_PER_DEPTH` motions before it is redrawn, so that movers
@@ -477,8 +478,8 @@ def _place_object(rng: np.random.Generator, scene: dict, others: list[dict], cat
   articulated = realism > 0 and family != 'vehicle'
   size, parts = (_articulated_parts if articulated else _object_parts)(rng, category)
   texture = rng.uniform(0.0, _NOISE_SIZE, 2)
-  if articulated and moving and category == 'pedestrian':
-    obj = _companion(rng, scene, others, category, size, parts, texture, min_separation)
+  if follow:
+    obj = _companion(rng, scene, others, size, parts, texture, min_separation)
     if obj is not None:
       return obj
   kinds = _MOVING_KINDS[category] if moving else _STATIC_KINDS[category]
@@ -516,22 +517,22 @@ def _candidate(scene: dict, category: str, moving: bool, kind: str, size, parts,
   return obj
 
 
-def _companion(rng: np.random.Generator, scene: dict, others: list[dict], category: str, size,
-               parts, texture, min_separation: float) -> dict | None:
-  """Realism's groups: a walker placed (in 60% of the cases where a walker is already there)
-  beside or just behind one, with its heading and nearly its velocity; None when there is no
-  walker to join or no acceptable place beside one."""
+def _companion(rng: np.random.Generator, scene: dict, others: list[dict], size, parts, texture,
+               min_separation: float) -> dict | None:
+  """Realism's groups: a moving walker beside or just behind the last one placed, with its heading
+  and nearly its velocity; None when there is none to join or no acceptable place beside it (the
+  walker is then placed on its own)."""
   walkers = [o for o in others if o['category'] == 'pedestrian' and o['moving']]
-  if not walkers or rng.random() >= 0.6:
+  if not walkers:
     return None
-  leader = walkers[int(rng.integers(len(walkers)))]
+  leader = walkers[-1]
   heading = leader['heading']
   across = np.array([math.cos(heading), -math.sin(heading)])
   along = np.array([math.sin(heading), math.cos(heading)])
   for _ in range(_TRIES_PER_DEPTH):
     offset = (rng.choice([-1.0, 1.0]) * rng.uniform(0.9, 1.3) * across
               + rng.uniform(-0.6, 0.6) * along)
-    obj = _candidate(scene, category, True, leader['motion'], size, parts, texture,
+    obj = _candidate(scene, 'pedestrian', True, leader['motion'], size, parts, texture,
                      leader['position'] + offset, heading,
                      leader['velocity'] * rng.uniform(0.95, 1.05))
     if _acceptable(scene, obj, others, min_separation):
@@ -559,9 +560,34 @@ def sample_scene(rng: np.random.Generator, negative: bool, negative_fraction: fl
   else:
     cells = [(int(rng.choice(5, p=first)), True)]
     cells += [(int(c) // 2, bool(c % 2)) for c in rng.choice(10, n - 1, p=rest.reshape(-1))]
-  for i, (c, moving) in enumerate(cells):
+  follows = [False] * len(cells)
+  if realism > 0:
+    cells, follows = _groups(rng, cells, realism)
+  for i, ((c, moving), follow) in enumerate(zip(cells, follows)):
     obj = _place_object(rng, scene, scene['objects'], CATEGORIES[c], moving, 60 if i == 0 else 30,
-                        min_separation)
+                        min_separation, follow)
     if obj is not None:
       scene['objects'].append(obj)
   return scene
+
+
+def _groups(rng: np.random.Generator, cells: list, realism: float) -> tuple[list, list[bool]]:
+  """Realism's pairs of walkers, keeping the expected number of every (class, moving) cell: each
+  moving-pedestrian cell after the first is dropped with probability r / (1 + r), else followed,
+  with probability r, by a second walker that joins it (`follows` True), while the frame has room.
+  """
+  pedestrian = CATEGORIES.index('pedestrian')
+  out, follows = cells[:1], [False]
+  for i, cell in enumerate(cells[1:], 2):
+    if cell != (pedestrian, True):
+      out.append(cell)
+      follows.append(False)
+      continue
+    if rng.random() < realism / (1 + realism):
+      continue
+    out.append(cell)
+    follows.append(False)
+    if rng.random() < realism and len(out) + len(cells) - i < OBJECTS_PER_FRAME[1]:
+      out.append(cell)
+      follows.append(True)
+  return out, follows
