@@ -50,6 +50,15 @@ def test_fixed_and_pole_cameras_see_a_still_world():
     world = views['labels'] < synthetic.OBJECT_BASE
     assert np.abs(views['flow'][world]).max() < 1e-3
     assert np.abs(views['static_flow']).max() < 1e-3
+  # The pitched camera's ground: a ray (a, b, 1) tilted down by p falls (b cos p + sin p) per unit
+  # of camera depth, so it meets the ground at depth height / (b cos p + sin p).
+  views = synthetic.render(pole[0], H, W)
+  height, tilt = pole[0]['camera'][3:]
+  b = (np.arange(H)[:, None] - synthetic.HORIZON * (H - 1)) / (synthetic.FOCAL * W)
+  expected = np.broadcast_to(height / (b * math.cos(tilt) + math.sin(tilt)), (H, W))
+  ground = views['labels'] == synthetic.GROUND
+  assert ground.mean() > 0.2
+  assert np.allclose(views['depth'][ground], expected[ground], rtol=1e-4)
 
 
 def _walker_scene(gait: bool) -> dict:
