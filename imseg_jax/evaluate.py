@@ -18,6 +18,9 @@ counts, with or without ground truth or detections.
   of moving non-crowd instances. IoU = TP / (TP + FP + FN) per class, mIoU their mean.
 - moving/static breakdown per class: how many static objects the motion head fires on (a motion
   instance scoring >= `eval.moving_score` with mask IoU >= 0.5) and how many moving ones it finds.
+- `recall_at_50`: moving-object instance recall at mask IoU 0.5 per ground-truth category (every
+  category of the root, also those the semantic head was not trained on) and over all: at
+  `eval.moving_score`, and at any score post-processing keeps (a low score, or no mask at all).
 - latency: milliseconds per frame of the jitted network + post-processing + masks at the
   evaluation batch size (compile excluded).
 
@@ -196,8 +199,8 @@ class _Accumulator:
     self.results = {head: [] for head in self.heads}
     self.confusion = np.zeros((2, 2), np.int64)
     self.names = {c['id']: c['name'] for c in split.categories}
-    self.breakdown = {c['name']: {'static': 0, 'static_fired': 0, 'moving': 0, 'moving_found': 0}
-                      for c in split.categories}
+    self.breakdown = {c['name']: {'static': 0, 'static_fired': 0, 'moving': 0, 'moving_found': 0,
+                                  'moving_found_any': 0} for c in split.categories}
     self.image_ids = []
 
   def add(self, image: dict, dets: dict) -> None:
@@ -225,13 +228,13 @@ class _Accumulator:
     confusion_update(self.confusion, gt_union[counted], pred_union[counted])
     if not anns:
       return
-    fired_rles = [r for r, f in zip(rles, fired) if f]
-    if fired_rles:
-      gt_rles = predict_lib.encode_masks(gt_masks)
-      best = mask_util.iou(fired_rles, gt_rles, [0] * len(gt_rles)).max(0)  # [N] per GT
-    else:
-      best = np.zeros(len(anns))
-    for ann, is_moving, iou in zip(anns, moving_gt, best):
+    best = best_any = np.zeros(len(anns))       # per GT: best mask IoU of a fired / any instance
+    if rles:
+      iou = mask_util.iou(rles, predict_lib.encode_masks(gt_masks), [0] * len(anns))  # [D, N]
+      best_any = iou.max(0)
+      if fired.any():
+        best = iou[fired].max(0)
+    for ann, is_moving, iou, iou_any in zip(anns, moving_gt, best, best_any):
       if ann.get('iscrowd', 0):
         continue
       counts = self.breakdown[self.names[ann['category_id']]]
@@ -239,6 +242,7 @@ class _Accumulator:
       if is_moving:
         counts['moving'] += 1
         counts['moving_found'] += hit
+        counts['moving_found_any'] += bool(iou_any >= BREAKDOWN_IOU)
       else:
         counts['static'] += 1
         counts['static_fired'] += hit
@@ -266,6 +270,7 @@ class _Accumulator:
       out['motion']['num_gt'] = len(gt['annotations'])
       out['pixel'] = {**confusion_iou(self.confusion), 'confusion': self.confusion.tolist()}
       out['moving_static'] = {name: _rates(c) for name, c in self.breakdown.items()}
+      out['recall_at_50'] = recall_at_50(self.breakdown, self.moving_score)
     category_ids = {i for i in self.semantic_ids if i is not None}
     if 'semantic' in self.heads and category_ids:
       out['semantic'] = self._semantic(category_ids)
@@ -291,6 +296,24 @@ def _rates(c: dict) -> dict:
   return {**c,
           'static_fired_rate': c['static_fired'] / c['static'] * 100.0 if c['static'] else -1.0,
           'moving_recall': c['moving_found'] / c['moving'] * 100.0 if c['moving'] else -1.0}
+
+
+def _recall(moving: int, found: int, found_any: int) -> dict:
+  percent = lambda n: n / moving * 100.0 if moving else -1.0
+  return {'moving': moving, 'found': found, 'recall': percent(found), 'found_any_score': found_any,
+          'recall_any_score': percent(found_any)}
+
+
+def recall_at_50(breakdown: dict, moving_score: float) -> dict:
+  """Moving-object instance recall at mask IoU `BREAKDOWN_IOU` from the per-category counts of
+  `_Accumulator`: `per_class` (the categories with moving ground truth) and `all`; `found` counts
+  the moving objects some motion instance scoring >= `moving_score` covers, `found_any_score`
+  those any kept instance covers (not one-to-one, as in the breakdown)."""
+  keys = ('moving', 'moving_found', 'moving_found_any')
+  per_class = {name: _recall(*(c[k] for k in keys)) for name, c in breakdown.items()
+               if c['moving']}
+  total = _recall(*(sum(c[k] for c in breakdown.values()) for k in keys))
+  return {'iou': BREAKDOWN_IOU, 'score': moving_score, 'all': total, 'per_class': per_class}
 
 
 def evaluate_model(model, variables, cfg, root: str, split: str, *, max_images: int = 0,
@@ -438,11 +461,16 @@ def format_tables(results: dict) -> str:
     parts.append('Pixel-level motion segmentation\n' + _table(
         ['Moving IoU', 'Background IoU', 'mIoU', 'FPS'],
         [[_fmt(p['moving_iou']), _fmt(p['background_iou']), _fmt(p['miou']), fps]]))
-    rows = [[name, c['static'], c['static_fired'], _fmt(c['static_fired_rate']), c['moving'],
-             c['moving_found'], _fmt(c['moving_recall'])]
+    rows = [[name, c['static'], c['static_fired'], _fmt(c['static_fired_rate'])]
             for name, c in results['moving_static'].items()]
-    parts.append('Motion head on static and moving objects per class\n' + _table(
-        ['Class', 'Static', 'Fired on', '%', 'Moving', 'Found', '%'], rows))
+    parts.append('Motion head on static objects per class (fired on: mask IoU >= 0.5)\n' + _table(
+        ['Class', 'Static', 'Fired on', '%'], rows))
+    recall = results['recall_at_50']
+    rows = [[name, r['moving'], r['found'], _fmt(r['recall']), r['found_any_score'],
+             _fmt(r['recall_any_score'])]
+            for name, r in [*recall['per_class'].items(), ('all', recall['all'])]]
+    parts.append('Moving objects found per class (mask IoU >= 0.5)\n' + _table(
+        ['Class', 'Moving', f'Score >= {recall["score"]:g}', '%', 'Any score', '%'], rows))
   if 'semantic' in results:
     sem = results['semantic']
     rows = [['all'] + ap_cells(sem)]
