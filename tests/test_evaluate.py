@@ -183,6 +183,11 @@ def test_evaluate_command_writes_every_metric(evaluated):
     assert counts['moving'] == sum(a['moving'] for a in anns if a['category_id'] == cat)
     assert counts['static'] == sum(1 - a['moving'] for a in anns if a['category_id'] == cat)
     assert 0 <= counts['static_fired'] <= counts['static']
+    assert counts['moving_found'] <= counts['moving_found_any'] <= counts['moving']
+  recall = results['recall_at_50']
+  assert recall['all']['moving'] == results['motion']['num_gt']
+  assert set(recall['per_class']) == {name for name, c in results['moving_static'].items()
+                                      if c['moving']}
   assert results['latency']['ms_per_frame'] > 0
   flat = evaluate.flatten_metrics(results)
   assert 'motion/mask_AP50' in flat and 'semantic/car/box_AP' in flat and 'pixel/miou' in flat
@@ -211,5 +216,5 @@ def test_evaluate_reads_a_tfds_dataset_like_its_root(evaluated, tmp_path):
                         '--no-progress']) == 0
   from_tfds = json.loads(out.read_text())
   assert from_tfds['data'] == dict(results['data'], root=data_dir)
-  for key in ('motion', 'semantic', 'pixel', 'moving_static'):
+  for key in ('motion', 'semantic', 'pixel', 'moving_static', 'recall_at_50'):
     assert from_tfds[key] == results[key], key
