@@ -67,7 +67,8 @@ CLASS_SHARE = {'car': 0.26, 'van': 0.14, 'truck': 0.12, 'pedestrian': 0.18, 'cyc
 MOVING_SHARE = {**{c: m / (s + m) for c, (s, m) in PAPER_COUNTS.items()}, UNSEEN: 0.5}
 _MAX_ATTEMPTS = 8              # scenes drawn for a positive frame before it gives up a mover
 _PLACEMENTS = 30               # placements (then motions) tried per sprite
-_FOCAL = 0.9                   # px per m at 1 m, in image widths: sprite size from distance
+_FOCAL = 0.9                   # focal length in widths: h m at d m are _FOCAL * width * h / d px
+_DISTANCE = (4.0, 35.0)        # m: a sprite's distance, log-uniform (its size and depth order)
 _MAX_WIDTH = 0.75              # of the image width: wider sprites (near trucks) are redrawn
 _CAMERA_HEIGHT = 1.5           # m: a sprite's foot lies this far below the horizon, at distance
 
@@ -186,7 +187,7 @@ def _shape(category: str, view: str, aspect: float) -> list[tuple]:
   """The sprite's primitives in box coordinates (u right, v down, both 0..1; v = 1 the ground),
   painted in order: (kind, parameters, colour role). Kinds: 'box' (u0, v0, u1, v1, corner
   radius in v units), 'ellipse' (cu, cv, ru, rv), 'ring' (cu, cv, ru, rv, inner share) and
-  'poly' (convex, counter-clockwise on screen). Wheels and heads are circles on screen: their u
+  'poly' (convex, corners in either order around it). Wheels and heads are circles on screen: their u
   radius is their v radius over the aspect."""
   r = lambda rv: rv / aspect
   if category == 'car' and view == 'side':
@@ -278,9 +279,11 @@ def _inside(kind: str, p: tuple, u: np.ndarray, v: np.ndarray, aspect: float) ->
     return (d <= 1.0) & (d >= p[4] ** 2) if kind == 'ring' else d <= 1.0
   if kind == 'poly':
     corners = np.array(p)
+    edges = list(zip(corners, np.roll(corners, -1, 0)))
+    orientation = np.sign(sum(a * d - c * b for (a, b), (c, d) in edges))
     inside = np.ones(u.shape, bool)
-    for (a, b), (c, d) in zip(corners, np.roll(corners, -1, 0)):
-      inside &= (c - a) * (v - b) - (d - b) * (u - a) <= 0.0
+    for (a, b), (c, d) in edges:                 # on the inner side of every edge
+      inside &= orientation * ((c - a) * (v - b) - (d - b) * (u - a)) >= 0.0
     return inside
   raise ValueError(f'layered data: unknown primitive {kind!r}')
 
@@ -424,7 +427,8 @@ def sample_scene(rng: np.random.Generator, negative: bool, height: int, width: i
       category = names[rng.choice(len(names), p=share)]
       moving = bool(rng.random() < MOVING_SHARE[category])
     for _ in range(_PLACEMENTS):
-      sprite = _draw_sprite(rng, category, 4.0 * (35.0 / 4.0) ** rng.random(), scene['horizon'],
+      near, far = _DISTANCE
+      sprite = _draw_sprite(rng, category, near * (far / near) ** rng.random(), scene['horizon'],
                             height, width)
       if (sprite['size'][0] <= _MAX_WIDTH * width and
           not any(_overlaps(sprite, other) for other in scene['sprites'])):
@@ -463,7 +467,7 @@ def render(scene: dict) -> dict:
   grid = _pixel_grid(height, width)
   image = _plane_colour(scene['plane'], grid)
   pair = _plane_colour(scene['plane'], apply_homography(np.linalg.inv(ego), grid))
-  flow = apply_homography(ego, grid) - grid
+  flow = plane_flow(scene)
   labels = np.zeros((height, width), np.int32)
   pair_labels = np.zeros((height, width), np.int32)
   for k, sprite in enumerate(scene['sprites']):
