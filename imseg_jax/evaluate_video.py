@@ -4,7 +4,7 @@ a pseudo ground truth from background subtraction, beside a thresholded-flow bas
   python -m imseg_jax.evaluate_video VIDEO [--workdir DIR [--checkpoint STEP] | --model FILE
       [--runtime R]] [--start K] [--frames N] [--score S] [--out DIR] [--flow dis-medium]
       [--diff-threshold 30] [--flow-threshold 1.0] [--min-area 0.001] [--overlays 4]
-      [--no-progress]
+      [--size HxW|auto] [--no-progress]
 
 The pseudo ground truth ASSUMES A FIXED CAMERA (a moving camera makes the whole frame differ from
 the median background; nothing here detects that, the numbers are then meaningless):
@@ -230,14 +230,16 @@ def evaluate_video(predictor: Predictor, video: str, out: str | None = None, *, 
                    frames: int = DEFAULT_FRAMES, score: float | None = None,
                    flow: str = 'dis-medium', diff_threshold: float = DIFF_THRESHOLD,
                    flow_threshold: float = FLOW_THRESHOLD, min_area: float = MIN_AREA,
-                   num_overlays: int = NUM_OVERLAYS, progress: bool = True) -> dict:
+                   num_overlays: int = NUM_OVERLAYS, size=None, progress: bool = True) -> dict:
   """Scores the baseline and `predictor` against the pseudo ground truth of `video`'s frames
-  start..start+frames-1; writes OUT/video_metrics.json and overlays when `out` is given."""
+  start..start+frames-1; writes OUT/video_metrics.json and overlays when `out` is given. `size`
+  is the network input (`infer.parse_size`: None for the training size, 'auto', or (h, w))."""
   if 'motion' not in predictor.heads:
     raise UserError('evaluate_video scores the motion head; this model has none')
   flow_lib.check_method(flow)
   score = float(predictor.cfg.eval.moving_score if score is None else score)
   names, rgb, pairs = read_frames(video, start, frames, progress)
+  predictor = infer.at_input_size(predictor, size, rgb[0].shape[:2])
   background = median_background(rgb)
   scores = {m: Score() for m in METHODS}
   shown = (set(np.linspace(0, len(rgb) - 1, num_overlays).round().astype(int)) if num_overlays
@@ -263,7 +265,8 @@ def evaluate_video(predictor: Predictor, video: str, out: str | None = None, *, 
   result = {
       'video': video, 'first_frame': names[0], 'frames': len(rgb), 'width': w, 'height': h,
       'assumes': 'fixed camera (pseudo ground truth = difference to the median background)',
-      'settings': {'score': score, 'flow': flow, 'diff_threshold': diff_threshold,
+      'settings': {'score': score, 'flow': flow, 'input_size': list(predictor.input_hw),
+                   'diff_threshold': diff_threshold,
                    'flow_threshold': flow_threshold, 'min_area': min_area,
                    'open_kernel': OPEN_KERNEL, 'close_kernel': CLOSE_KERNEL,
                    'median_frames': min(len(rgb), MEDIAN_FRAMES), 'match_iou': MATCH_IOU},
@@ -316,6 +319,9 @@ def parse_args(argv):
                       help=f'smallest instance, a share of the frame (default {MIN_AREA})')
   parser.add_argument('--overlays', type=int, default=NUM_OVERLAYS,
                       help=f'overlay PNGs written to --out (default {NUM_OVERLAYS})')
+  parser.add_argument('--size', default=None,
+                      help='network input HxW (multiples of 32) or auto, as infer; default: the '
+                      'training size')
   parser.add_argument('--no-progress', action='store_true', help='no progress bar')
   return parser.parse_args(argv)
 
@@ -323,12 +329,13 @@ def parse_args(argv):
 @errors.command
 def main(argv=None) -> int:
   args = parse_args(sys.argv[1:] if argv is None else argv)
+  size = infer.parse_size(args.size)
   predictor = export.load_predictor(args.workdir, args.checkpoint, args.model, args.runtime,
                                     not args.no_progress)
   result = evaluate_video(predictor, args.video, args.out, start=args.start, frames=args.frames,
                           score=args.score, flow=args.flow, diff_threshold=args.diff_threshold,
                           flow_threshold=args.flow_threshold, min_area=args.min_area,
-                          num_overlays=args.overlays, progress=not args.no_progress)
+                          num_overlays=args.overlays, size=size, progress=not args.no_progress)
   print(format_table(result))
   if args.out:
     print(f"wrote {result['json']} and {len(result['overlays'])} overlays")

@@ -141,6 +141,7 @@ def test_command_end_to_end(tmp_path, video, workdir, capsys):
   assert '| method | moving IoU |' in printed and 'model (score >= 0.05)' in printed
   result = json.loads((out / 'video_metrics.json').read_text())
   assert result['frames'] == 16 and result['first_frame'] == 'frame_000002'
+  assert result['settings']['input_size'] == [64, 64]           # --size left out: training size
   assert result['baseline']['pseudo_instances'] == 2 * 16
   assert result['model']['pseudo_instances'] == 2 * 16
   assert result['baseline']['pixel']['moving_iou'] > 50
@@ -164,3 +165,5 @@ def test_bad_inputs_exit_2_naming_the_file(tmp_path, video, workdir, capsys):
     assert err.startswith('error: ') and str(path) in err and err.count('\n') == 1, err
   assert ev.main([video, '--workdir', workdir, '--start', '20', '--no-progress']) == 2
   assert video in capsys.readouterr().err
+  assert ev.main([video, '--workdir', workdir, '--size', '50x70', '--no-progress']) == 2
+  assert 'nearest: 64x64' in capsys.readouterr().err
