@@ -21,8 +21,8 @@ with its gradient, the optimiser update and the whole jitted train step.
   python -m imseg_jax.benchmark --config configs/kitti/rgbof_mobilenet_v2.py --prepare
 
 `--prepare` times the training input preparation instead (`run_prepare_benchmark`): decoding,
-augmenting and fixing the shapes of one training sample (`pipeline._prepare`, what each loader
-thread does per sample) on a synthetic root of `--frame-size` frames (default KITTI's 375x1242)
+augmenting and fixing the shapes of one training sample, masks at the losses' sizes
+(`pipeline._prepare`, what each training loader thread does per sample) on a synthetic root of `--frame-size` frames (default KITTI's 375x1242)
 made on the fly, to the config's data.height x data.width (`--size` overrides), single-threaded;
 it prints samples per second of CPU time (per core) and of wall time.
 
@@ -318,7 +318,8 @@ def run_prepare_benchmark(cfg, frame_hw: tuple[int, int], frames: int, repeats: 
       source = pipeline.open_mode_source(root, 'train', cfg.data, mode)
       prepare = functools.partial(pipeline._prepare, source=source, data_cfg=cfg.data,
                                   motion_mode=mode, train=True, seed=cfg.seed,
-                                  epoch_length=frames)
+                                  epoch_length=frames,
+                                  mask_sizes=losses.mask_sizes(cfg.data.height, cfg.data.width))
       for position in range(frames):
         prepare(position, position)
       count = frames * repeats
