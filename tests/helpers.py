@@ -57,3 +57,14 @@ def iou_np(a, b) -> float:
   inter = iw * ih
   union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
   return inter / union if union > 0 else 0.0
+
+
+def assert_paper_proportions(counts) -> None:
+  """Counts {(category, moving): n} of sampled scenes follow PAPER_COUNTS: each class's share of
+  the objects within 0.03, its moving share within 0.15."""
+  total = sum(counts.values())
+  paper_total = sum(sum(c) for c in synthetic.PAPER_COUNTS.values())
+  for name, (static, moving) in synthetic.PAPER_COUNTS.items():
+    n = counts[(name, False)] + counts[(name, True)]
+    assert abs(n / total - (static + moving) / paper_total) < 0.03, name
+    assert abs(counts[(name, True)] / n - moving / (static + moving)) < 0.15, name

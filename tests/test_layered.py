@@ -203,7 +203,7 @@ def test_estimated_flow_roots_and_bad_arguments(tmp_path, capsys):
   other.mkdir()
   (other / 'keep.txt').write_text('not a layered root')
   assert layered.main(['--out', str(other), '--num-val', '1', '--no-progress']) == 2
-  assert 'not a layered root' in capsys.readouterr().err and (other / 'keep.txt').exists()
+  assert 'no layered.json' in capsys.readouterr().err and (other / 'keep.txt').exists()
 
 
 # ----------------------------------------------------------------------------- recall_at_50

@@ -11,12 +11,14 @@ import os
 import numpy as np
 import pytest
 
+import helpers
 from imseg_jax import config as config_lib
 from imseg_jax import infer
 from imseg_jax.data import datasets
 from imseg_jax.data import flow as flow_lib
 from imseg_jax.data import format as fmt
 from imseg_jax.data import synthetic
+from imseg_jax.errors import UserError
 from imseg_jax.data import validate
 from imseg_jax.data.synthetic import dataset
 from imseg_jax.data.synthetic.scene import _separation
@@ -184,12 +186,7 @@ def test_class_and_moving_frequencies_follow_the_paper():
     assert not any(moving) if negative else any(moving)
     assert len(moving) <= synthetic.OBJECTS_PER_FRAME[1]
     counts.update((o['category'], o['moving']) for o in scene['objects'])
-  total = sum(counts.values())
-  paper_total = sum(sum(c) for c in synthetic.PAPER_COUNTS.values())
-  for name, (static, moving) in synthetic.PAPER_COUNTS.items():
-    n = counts[(name, False)] + counts[(name, True)]
-    assert abs(n / total - (static + moving) / paper_total) < 0.03, name
-    assert abs(counts[(name, True)] / n - moving / (static + moving)) < 0.15, name
+  helpers.assert_paper_proportions(counts)
   car_moving = counts[('car', True)] / (counts[('car', True)] + counts[('car', False)])
   assert abs(car_moving - 8788 / (29656 + 8788)) < 0.05
 
@@ -285,7 +282,7 @@ def test_interrupted_generation_leaves_no_root(tmp_path, monkeypatch):
 def test_refuses_to_replace_other_data_and_bad_arguments(tmp_path):
   (tmp_path / 'mine').mkdir()
   (tmp_path / 'mine' / 'notes.txt').write_text('keep')
-  with pytest.raises(FileExistsError, match='not a synthetic root'):
+  with pytest.raises(UserError, match='no synthetic.json'):
     synthetic.generate(tmp_path / 'mine', 1, 1, 32, 40, 0, workers=1, progress=False)
   with pytest.raises(ValueError, match='negative_fraction'):
     synthetic.generate(tmp_path / 'x', 1, 1, 32, 40, 0, negative_fraction=1.5)

@@ -12,6 +12,7 @@ import os
 import numpy as np
 import pytest
 
+import helpers
 from imseg_jax.data import flow as flow_lib
 from imseg_jax.data import synthetic
 from imseg_jax.data.synthetic import dataset, scene as scene_lib, sensor
@@ -126,12 +127,7 @@ def test_class_and_moving_frequencies_follow_the_paper_with_realism_and_walkers_
     pairs += any(np.linalg.norm(a['position'] - b['position']) < 1.6
                  and a['heading'] == b['heading'] for a in walkers for b in walkers if a is not b)
   assert pairs >= 3                                      # walkers walking together
-  total = sum(counts.values())
-  paper_total = sum(sum(c) for c in synthetic.PAPER_COUNTS.values())
-  for name, (static, moving) in synthetic.PAPER_COUNTS.items():
-    n = counts[(name, False)] + counts[(name, True)]
-    assert abs(n / total - (static + moving) / paper_total) < 0.03, name
-    assert abs(counts[(name, True)] / n - moving / (static + moving)) < 0.15, name
+  helpers.assert_paper_proportions(counts)
 
 
 def _files(root):

@@ -8,6 +8,7 @@ leaves a half-written file where a reader looks.
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import pathlib
 import threading
@@ -129,3 +130,14 @@ def decode_image(data: bytes, what) -> np.ndarray:
 def read_image(path) -> np.ndarray:
   """Reads an 8-bit 3-channel image (alpha dropped) as RGB uint8 [H, W, 3]."""
   return decode_image(read_bytes(path), path)
+
+
+def ordered_map(fn, tasks: list, workers: int):
+  """Yields `fn(task)` for every task, in order: in this process when `workers` is 1, else in
+  `workers` spawned processes (spawned, not forked: safe beside JAX's threads; a calling script
+  needs the `if __name__ == '__main__':` guard)."""
+  if workers == 1:
+    yield from map(fn, tasks)
+    return
+  with multiprocessing.get_context('spawn').Pool(workers) as pool:
+    yield from pool.imap(fn, tasks, chunksize=4)

@@ -17,10 +17,14 @@ Flow convention: `flow[y, x] = (dx, dy)` means pixel (x, y) of the annotated fra
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
 import pathlib
+import shutil
+import tempfile
+from typing import Iterator
 
 import cv2
 import numpy as np
@@ -29,6 +33,7 @@ from pycocotools import mask as mask_util
 from imseg_jax.data import files
 from imseg_jax.data import flow as flow_lib
 from imseg_jax.errors import DataError
+from imseg_jax.errors import UserError
 
 IMAGE_DIR = 'images'
 PAIR_DIR = 'pairs'
@@ -358,6 +363,47 @@ def write_split(root, split: str, images: list[dict], annotations: list[dict],
   _check_keys(path, 'categories', categories, CATEGORY_KEYS)
   return write_split_json(root, split, {
       'images': list(images), 'annotations': list(annotations), 'categories': list(categories)})
+
+
+def write_frame_splits(root, frames: dict, categories: list[dict]) -> dict:
+  """Writes each split of `frames` ({split: [(image, its annotations without ids), ...]}) with
+  `write_split`, numbering the annotations from 1 in order; returns {split: (images, anns)}."""
+  written = {}
+  for split, items in frames.items():
+    images, anns = [], []
+    for image, frame_anns in items:
+      images.append(image)
+      anns += [{'id': len(anns) + j + 1, 'image_id': image['id'], **ann}
+               for j, ann in enumerate(frame_anns)]
+    write_split(root, split, images, anns, categories)
+    written[split] = images, anns
+  return written
+
+
+@contextlib.contextmanager
+def new_root(root, marker: str) -> Iterator[pathlib.Path]:
+  """A folder beside `root` to write a whole new root into, renamed onto `root` when the block
+  ends (replacing an older root there) or removed if it raises: an interrupted writer never
+  leaves a half-written root. A non-empty `root` without the file `marker` (the writer's own
+  summary, e.g. synthetic.json) is other data: UserError, nothing touched."""
+  root = pathlib.Path(root)
+  if root.exists() and not (root / marker).is_file() and any(root.iterdir()):
+    raise UserError(f'{root}: exists and is not a root of this kind (no {marker}); refusing to '
+                    'replace it')
+  root.parent.mkdir(parents=True, exist_ok=True)
+  tmp = pathlib.Path(tempfile.mkdtemp(prefix=f'.{root.name}.tmp-', dir=root.parent))
+  try:
+    yield tmp
+    if root.exists():
+      old = pathlib.Path(tempfile.mkdtemp(prefix=f'.{root.name}.old-', dir=root.parent))
+      os.replace(root, old / 'root')
+      os.replace(tmp, root)
+      shutil.rmtree(old)
+    else:
+      os.replace(tmp, root)
+  except BaseException:
+    shutil.rmtree(tmp, ignore_errors=True)
+    raise
 
 
 def read_split(root, split: str) -> Split:

@@ -34,12 +34,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import multiprocessing
 import os
-import pathlib
-import shutil
 import sys
-import tempfile
 
 import numpy as np
 import tqdm
@@ -50,7 +46,7 @@ from imseg_jax.data import files
 from imseg_jax.data import flow as flow_lib
 from imseg_jax.data import format as fmt
 from imseg_jax.data.synthetic import (FLOWS, MIN_AREA, PAPER_COUNTS, REFERENCE_WIDTH, is_negative,
-                                      stored_flow)
+                                      split_counts, stored_flow)
 
 VERSION = 1                    # bump whenever the output changes
 SPLITS = ('train', 'val')
@@ -543,15 +539,6 @@ def _frame_task(task: tuple) -> tuple:
   return split, image, anns
 
 
-def _run(tasks: list[tuple], workers: int):
-  """`_frame_task` of every task, in order: in this process, or in `workers` spawned ones."""
-  if workers == 1:
-    yield from map(_frame_task, tasks)
-    return
-  with multiprocessing.get_context('spawn').Pool(workers) as pool:
-    yield from pool.imap(_frame_task, tasks, chunksize=4)
-
-
 def check_arguments(num_train, num_val, height, width, seed, negative_fraction, min_separation,
                     flow) -> dict:
   """The generator's arguments as layered.json records them; ValueError naming a bad one."""
@@ -572,17 +559,6 @@ def check_arguments(num_train, num_val, height, width, seed, negative_fraction, 
           'min_separation': float(min_separation), 'flow': flow}
 
 
-def _counts(images: list[dict], anns: list[dict]) -> dict:
-  classes = {name: {'static': 0, 'moving': 0} for name in LAYERED_CATEGORIES}
-  for ann in anns:
-    classes[LAYERED_CATEGORIES[ann['category_id'] - 1]]['moving' if ann['moving'] else
-                                                        'static'] += 1
-  with_moving = {ann['image_id'] for ann in anns if ann['moving']}
-  return {'frames': len(images), 'annotations': len(anns),
-          'moving': sum(c['moving'] for c in classes.values()),
-          'negative_frames': len(images) - len(with_moving), 'classes': classes}
-
-
 def generate(root, num_train: int = 0, num_val: int = 200, height: int = 128, width: int = 160,
              seed: int = 0, negative_fraction: float = 0.2,
              min_separation: float = MIN_SEPARATION, flow: str = 'exact', workers: int = 1,
@@ -595,45 +571,20 @@ def generate(root, num_train: int = 0, num_val: int = 200, height: int = 128, wi
                          min_separation, flow)
   if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
     raise ValueError(f'layered data: workers must be an integer >= 1, got {workers!r}')
-  root = pathlib.Path(root)
-  if root.exists() and not (root / 'layered.json').is_file() and any(root.iterdir()):
-    raise errors.UserError(f'{root}: exists and is not a layered root (no layered.json); '
-                           'refusing to replace it')
-  root.parent.mkdir(parents=True, exist_ok=True)
-  tmp = pathlib.Path(tempfile.mkdtemp(prefix=f'.{root.name}.tmp-', dir=root.parent))
-  try:
+  with fmt.new_root(root, 'layered.json') as tmp:
     sizes = {'train': args['num_train'], 'val': args['num_val']}
     tasks = [(str(tmp), split, i, args) for split in SPLITS for i in range(sizes[split])]
     results = {split: [] for split in SPLITS}
     with tqdm.tqdm(total=len(tasks), desc='layered frames', unit='frame',
                    disable=not progress) as bar:
-      for split, image, anns in _run(tasks, workers):
+      for split, image, anns in files.ordered_map(_frame_task, tasks, workers):
         results[split].append((image, anns))
         bar.update()
     categories = [{'id': i + 1, 'name': name} for i, name in enumerate(LAYERED_CATEGORIES)]
-    splits = {}
-    for split, frames in results.items():
-      if not frames:
-        continue
-      images, anns = [], []
-      for image, frame_anns in frames:
-        images.append(image)
-        anns += [{'id': len(anns) + j + 1, 'image_id': image['id'], **ann}
-                 for j, ann in enumerate(frame_anns)]
-      fmt.write_split(tmp, split, images, anns, categories)
-      splits[split] = _counts(images, anns)
+    written = fmt.write_frame_splits(tmp, {s: f for s, f in results.items() if f}, categories)
+    splits = {split: split_counts(*w, LAYERED_CATEGORIES) for split, w in written.items()}
     info = {'version': VERSION, 'arguments': args, 'splits': splits}
     files.write_bytes(tmp / 'layered.json', json.dumps(info, indent=1, sort_keys=True).encode())
-    if root.exists():
-      old = pathlib.Path(tempfile.mkdtemp(prefix=f'.{root.name}.old-', dir=root.parent))
-      os.replace(root, old / 'root')
-      os.replace(tmp, root)
-      shutil.rmtree(old)
-    else:
-      os.replace(tmp, root)
-  except BaseException:
-    shutil.rmtree(tmp, ignore_errors=True)
-    raise
   return info
 
 

@@ -39,7 +39,7 @@ def main(argv=None) -> int:
     summary = generate(a.out, a.num_train, a.num_val, a.height, a.width, a.seed,
                        a.negative_fraction, a.workers, progress=not a.no_progress,
                        min_separation=a.min_separation, flow=a.flow, realism=a.realism)
-  except (ValueError, FileExistsError) as e:
+  except ValueError as e:
     print(f'error: {e}', file=sys.stderr)
     return 2
   for split, s in summary['splits'].items():

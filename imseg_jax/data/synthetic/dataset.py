@@ -12,11 +12,8 @@ of the generator before the key existed, so older roots and caches stay valid.
 from __future__ import annotations
 
 import json
-import multiprocessing
 import os
 import pathlib
-import shutil
-import tempfile
 import time
 
 import numpy as np
@@ -137,20 +134,16 @@ def _arguments(num_train, num_val, height, width, seed, negative_fraction, min_s
   return args
 
 
-def _counts(images: list[dict], anns: list[dict]) -> dict:
-  classes = {name: {'static': 0, 'moving': 0} for name in CATEGORIES}
+def split_counts(images: list[dict], anns: list[dict], categories=CATEGORIES) -> dict:
+  """A written split's counts for its summary file: frames, annotations, movers, negative frames
+  and static/moving objects per class (`categories`, in category-id order)."""
+  classes = {name: {'static': 0, 'moving': 0} for name in categories}
   for ann in anns:
-    classes[CATEGORIES[ann['category_id'] - 1]]['moving' if ann['moving'] else 'static'] += 1
+    classes[categories[ann['category_id'] - 1]]['moving' if ann['moving'] else 'static'] += 1
   with_moving = {ann['image_id'] for ann in anns if ann['moving']}
   return {'frames': len(images), 'annotations': len(anns),
           'moving': sum(c['moving'] for c in classes.values()),
           'negative_frames': len(images) - len(with_moving), 'classes': classes}
-
-
-def _check_replaceable(root: pathlib.Path) -> None:
-  if root.exists() and not (root / 'synthetic.json').is_file() and any(root.iterdir()):
-    raise FileExistsError(f'{root}: exists and is not a synthetic root (no synthetic.json); '
-                          'refusing to replace it')
 
 
 def _default_workers() -> int:
@@ -174,52 +167,24 @@ def generate(root, num_train: int, num_val: int, height: int, width: int, seed: 
   workers = _default_workers() if workers is None else int(workers)
   if workers < 1:
     raise ValueError(f'synthetic data: workers must be >= 1, got {workers}')
-  root = pathlib.Path(root)
-  _check_replaceable(root)
-  root.parent.mkdir(parents=True, exist_ok=True)
-  tmp = pathlib.Path(tempfile.mkdtemp(prefix=f'.{root.name}.tmp-', dir=root.parent))
   start = time.perf_counter()
-  try:
+  with fmt.new_root(root, 'synthetic.json') as tmp:
     sizes = {'train': args['num_train'], 'val': args['num_val']}
     tasks = [(str(tmp), split, i, args['seed'], args['height'], args['width'],
               args['negative_fraction'], args['min_separation'], args['flow'],
               args.get('realism', 0.0))
              for split in SPLITS for i in range(sizes[split])]
     results = {split: [] for split in SPLITS}
-    bar = tqdm.tqdm(total=len(tasks), desc='synthetic frames', unit='frame', disable=not progress)
-    if workers == 1:
-      for task in tasks:
-        split, _, image, anns = _frame_task(task)
+    with tqdm.tqdm(total=len(tasks), desc='synthetic frames', unit='frame',
+                   disable=not progress) as bar:
+      for split, _, image, anns in files.ordered_map(_frame_task, tasks, workers):
         results[split].append((image, anns))
         bar.update()
-    else:
-      with multiprocessing.get_context('spawn').Pool(workers) as pool:
-        for split, _, image, anns in pool.imap(_frame_task, tasks, chunksize=4):
-          results[split].append((image, anns))
-          bar.update()
-    bar.close()
     categories = [{'id': i + 1, 'name': name} for i, name in enumerate(CATEGORIES)]
-    splits = {}
-    for split, frames in results.items():
-      images, anns = [], []
-      for image, frame_anns in frames:
-        images.append(image)
-        for ann in frame_anns:
-          anns.append({'id': len(anns) + 1, 'image_id': image['id'], **ann})
-      fmt.write_split(tmp, split, images, anns, categories)
-      splits[split] = _counts(images, anns)
+    splits = {split: split_counts(*written) for split, written in
+              fmt.write_frame_splits(tmp, results, categories).items()}
     info = {'version': VERSION, 'arguments': args, 'splits': splits}
     files.write_bytes(tmp / 'synthetic.json', json.dumps(info, indent=1, sort_keys=True).encode())
-    if root.exists():
-      old = pathlib.Path(tempfile.mkdtemp(prefix=f'.{root.name}.old-', dir=root.parent))
-      os.replace(root, old / 'root')
-      os.replace(tmp, root)
-      shutil.rmtree(old)
-    else:
-      os.replace(tmp, root)
-  except BaseException:
-    shutil.rmtree(tmp, ignore_errors=True)
-    raise
   seconds = time.perf_counter() - start
   return {'root': str(root), **info, 'generated': True, 'seconds': seconds,
           'frames_per_second': len(tasks) / seconds}

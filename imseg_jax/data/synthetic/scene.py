@@ -225,7 +225,7 @@ def _articulated_parts(rng: np.random.Generator, category: str) -> tuple[tuple, 
                    arm, phase + math.pi),
              _limb((0.23 * s, -0.82 * h, -0.05), (0.31 * s, -0.47 * h, 0.05), top, shoulder,
                    arm, phase),
-             _part((-0.09 * s, -h, -0.1), (0.09 * s, -0.85 * h, 0.1), _colour(rng, _SKIN))]
+             _part((-0.09 * s, -h, -0.1), (0.09 * s, -0.85 * h, 0.1), skin)]
     return (0.62 * s, h, 0.4), parts
   h, l = u(1.6, 1.9), u(1.6, 1.8)
   legs, leg = _colour(rng, _CLOTHES), u(0.35, 0.55)
