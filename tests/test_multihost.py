@@ -50,6 +50,8 @@ EQUALITY_SCRIPT = textwrap.dedent('''
     state, metrics = runner.step(runner.replicate(fresh()), runner.shard_batch(local), rng,
                                  'motion')
     two = jax.device_get((state.params, state.batch_stats, metrics['loss']))
+    if i:                  # only process 0 compares (the test reads its line): no reference here
+      sys.exit(0)
     alone = trainer.Runner(setup, jax.sharding.Mesh(np.array(jax.local_devices()[:1]), ('data',)))
     state, metrics = alone.step(alone.replicate(fresh()), alone.shard_batch(batch), rng, 'motion')
     one = jax.device_get((state.params, state.batch_stats, metrics['loss']))
