@@ -22,9 +22,10 @@ with its gradient, the optimiser update and the whole jitted train step.
 
 `--prepare` times the training input preparation instead (`run_prepare_benchmark`): decoding,
 augmenting and fixing the shapes of one training sample, masks at the losses' sizes
-(`pipeline._prepare`, what each training loader thread does per sample) on a synthetic root of `--frame-size` frames (default KITTI's 375x1242)
-made on the fly, to the config's data.height x data.width (`--size` overrides), single-threaded;
-it prints samples per second of CPU time (per core) and of wall time.
+(`pipeline._prepare`, what each training loader thread does per sample) on a synthetic root of
+`--frame-size` frames (default KITTI's 375x1242) made on the fly, to the config's data.height x
+data.width (`--size` overrides), single-threaded; it prints samples per second of CPU time (per
+core) and of wall time.
 
 `--exported` times files of `python -m imseg_jax.export` under every runtime of their format
 (XLA for .stablehlo; onnxruntime and OpenVINO for .onnx) beside the project's own jitted predict

@@ -61,8 +61,9 @@ def base_config() -> ml_collections.ConfigDict:
   c.data.flow_scale = 8.0                  # model sees flow (px at input resolution) / flow_scale
   c.data.max_instances = 32                # instances padded/truncated to this per frame
   c.data.flow_source = 'file'              # 'file' (flow_file_name) or a compute method, e.g. 'dis-medium'
-  c.data.num_workers = -1                  # grain worker processes: -1 auto (none on a CPU-only run,
-                                           # else half the cores up to 8), 0 in-process, or a count
+  # Grain worker processes: -1 auto (none on a CPU-only run, else half the cores up to 8), 0
+  # in-process, or a count.
+  c.data.num_workers = -1
   c.data.augment = ml_collections.ConfigDict()
   c.data.augment.enabled = True
   c.data.augment.photometric_prob = 0.5    # each photometric change (RGB only) with this probability

@@ -57,10 +57,11 @@ def task_targets(batch, head: str) -> dict:
 
   Returns boxes [B, N, 4], labels [B, N] int32, masks [B, N, H, W] (the mask loss's; at any
   size), segm_masks (the segmentation loss's: the batch's `segm_masks` if it has them, else
-  `masks`), valid [B, N] bool and crowd [B, N] bool. 'motion': label 1 for moving objects; static objects (and static crowds) are
-  background, so valid = valid & moving; a moving crowd stays a crowd. 'semantic': labels are the
-  classes 1..C, valid as given; an object of a category outside data.categories (class 0) is an
-  ignore region (crowd). `crowd` is always a subset of `valid`.
+  `masks`), valid [B, N] bool and crowd [B, N] bool. 'motion': label 1 for moving objects;
+  static objects (and static crowds) are background, so valid = valid & moving; a moving crowd
+  stays a crowd. 'semantic': labels are the classes 1..C, valid as given; an object of a category
+  outside data.categories (class 0) is an ignore region (crowd). `crowd` is always a subset of
+  `valid`.
   """
   valid = jnp.asarray(batch['valid']).astype(bool)
   if head == 'motion':

@@ -263,10 +263,10 @@ class BatchIterator:
 
   `get_state()` is `{'next_index': n}` whatever the number of worker processes (grain's own
   state of a worker pool has one entry per worker), so a training run resumes exactly with
-  another `data.num_workers` (another machine, or auto on another backend); it is also the state grain gives without
-  workers, which older checkpoints hold. `set_state` restarts the stream at batch n: the batches
-  are a random-access grain dataset (`_prepare` depends only on the position), sliced there.
-  Workers start at the first `next`.
+  another `data.num_workers` (another machine, or auto on another backend); it is also the state
+  grain gives without workers, which older checkpoints hold. `set_state` restarts the stream at
+  batch n: the batches are a random-access grain dataset (`_prepare` depends only on the
+  position), sliced there. Workers start at the first `next`.
   """
 
   def __init__(self, batches: grain.MapDataset, num_workers: int):
