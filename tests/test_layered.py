@@ -16,7 +16,7 @@ from imseg_jax.data import format as fmt
 from imseg_jax.data import layered
 from imseg_jax.data import pipeline
 from imseg_jax.data import validate
-from imseg_jax.data.synthetic import REFERENCE_WIDTH, is_negative
+from imseg_jax.data.synthetic import MIN_AREA, REFERENCE_WIDTH, is_negative
 
 H, W = 96, 128
 PX = W / REFERENCE_WIDTH
@@ -111,7 +111,7 @@ def test_the_unseen_class_is_annotated_like_the_others(frames):
       mask = fmt.decode_segmentation(ann['segmentation'], H, W)
       np.testing.assert_array_equal(mask, views['labels'] == ann['object_index'] + 1)
       x, y, w, h = ann['bbox']
-      assert ann['area'] == mask.sum() == mask[y:y + h, x:x + w].sum() >= layered.MIN_AREA
+      assert ann['area'] == mask.sum() == mask[y:y + h, x:x + w].sum() >= MIN_AREA
       if ann['category_id'] == ANIMAL_ID:
         assert sprite['category'] == 'animal' and sprite['view'] == 'side'
         assert 0.3 < h / w < 1.0            # a quadruped: wider than tall

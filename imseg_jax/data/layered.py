@@ -45,8 +45,8 @@ from imseg_jax.config import CATEGORIES
 from imseg_jax.data import files
 from imseg_jax.data import flow as flow_lib
 from imseg_jax.data import format as fmt
-from imseg_jax.data.synthetic import (FLOWS, MIN_AREA, PAPER_COUNTS, REFERENCE_WIDTH, is_negative,
-                                      split_counts, stored_flow)
+from imseg_jax.data.synthetic import (FLOWS, PAPER_COUNTS, REFERENCE_WIDTH, is_negative,
+                                      object_annotations, split_counts, stored_flow)
 
 VERSION = 1                    # bump whenever the output changes
 SPLITS = ('train', 'val')
@@ -183,8 +183,8 @@ def _shape(category: str, view: str, aspect: float) -> list[tuple]:
   """The sprite's primitives in box coordinates (u right, v down, both 0..1; v = 1 the ground),
   painted in order: (kind, parameters, colour role). Kinds: 'box' (u0, v0, u1, v1, corner
   radius in v units), 'ellipse' (cu, cv, ru, rv), 'ring' (cu, cv, ru, rv, inner share) and
-  'poly' (convex, corners in either order around it). Wheels and heads are circles on screen: their u
-  radius is their v radius over the aspect."""
+  'poly' (convex, corners in either order around it). Wheels and heads are circles on screen:
+  their u radius is their v radius over the aspect."""
   r = lambda rv: rv / aspect
   if category == 'car' and view == 'side':
     return [('box', (0.0, 0.36, 1.0, 0.84, 0.12), 'body'),
@@ -481,24 +481,6 @@ def render(scene: dict) -> dict:
           'labels': labels, 'pair_labels': pair_labels, 'valid': valid}
 
 
-def annotations(scene: dict, labels: np.ndarray) -> list[dict]:
-  """COCO annotations (without ids) of the sprites with at least MIN_AREA visible pixels;
-  `object_index` is the sprite's index in `scene['sprites']`."""
-  out = []
-  for k, sprite in enumerate(scene['sprites']):
-    mask = labels == k + 1
-    area = int(mask.sum())
-    if area < MIN_AREA:
-      continue
-    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
-    out.append({'category_id': LAYERED_CATEGORIES.index(sprite['category']) + 1,
-                'bbox': [int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1),
-                         int(rows[-1] - rows[0] + 1)],
-                'area': area, 'iscrowd': 0, 'segmentation': fmt.mask_to_rle(mask),
-                'moving': int(sprite['moving']), 'object_index': k})
-  return out
-
-
 def make_frame(seed: int, split: str, index: int, height: int, width: int,
                negative_fraction: float = 0.2,
                min_separation: float = MIN_SEPARATION) -> tuple[dict, dict, list[dict]]:
@@ -511,7 +493,7 @@ def make_frame(seed: int, split: str, index: int, height: int, width: int,
   for _ in range(_MAX_ATTEMPTS):
     scene = sample_scene(rng, negative, height, width, min_separation)
     views = render(scene)
-    anns = annotations(scene, views['labels'])
+    anns = object_annotations(scene['sprites'], views['labels'], 1, LAYERED_CATEGORIES)
     if negative or any(a['moving'] for a in anns):
       break
   return scene, views, anns

@@ -35,16 +35,19 @@ MIN_AREA = 20                  # px: less visible objects are not annotated (the
 _MAX_ATTEMPTS = 8              # scenes drawn for a frame before a positive frame gives up a mover
 
 
-def annotations(scene: dict, labels: np.ndarray) -> list[dict]:
-  """COCO annotations (without ids) of the objects with at least MIN_AREA visible pixels."""
+def object_annotations(objects: list[dict], labels: np.ndarray, first_label: int,
+                       categories=CATEGORIES) -> list[dict]:
+  """COCO annotations (without ids) of the `objects` (each with `category` and `moving`) with at
+  least MIN_AREA visible pixels, object k being label `first_label + k` of the `labels` image;
+  `object_index` is k. Both synthetic families annotate their renders with it."""
   out = []
-  for k, obj in enumerate(scene['objects']):
-    mask = labels == OBJECT_BASE + k
+  for k, obj in enumerate(objects):
+    mask = labels == first_label + k
     area = int(mask.sum())
     if area < MIN_AREA:
       continue
     rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
-    out.append({'category_id': CATEGORIES.index(obj['category']) + 1,
+    out.append({'category_id': categories.index(obj['category']) + 1,
                 'bbox': [int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1),
                          int(rows[-1] - rows[0] + 1)],
                 'area': area, 'iscrowd': 0, 'segmentation': fmt.mask_to_rle(mask),
@@ -68,7 +71,7 @@ def make_frame(seed: int, split: str, index: int, height: int, width: int,
   for _ in range(_MAX_ATTEMPTS):
     scene = sample_scene(rng, negative, negative_fraction, min_separation, realism)
     views = render(scene, height, width)
-    anns = annotations(scene, views['labels'])
+    anns = object_annotations(scene['objects'], views['labels'], OBJECT_BASE)
     if negative or any(a['moving'] for a in anns):
       break
   if realism > 0:
