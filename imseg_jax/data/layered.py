@@ -46,7 +46,8 @@ from imseg_jax.data import files
 from imseg_jax.data import flow as flow_lib
 from imseg_jax.data import format as fmt
 from imseg_jax.data.synthetic import (FLOWS, PAPER_COUNTS, REFERENCE_WIDTH, is_negative,
-                                      object_annotations, split_counts, stored_flow)
+                                      object_annotations, root_arguments, split_counts,
+                                      stored_flow)
 
 VERSION = 1                    # bump whenever the output changes
 SPLITS = ('train', 'val')
@@ -523,22 +524,10 @@ def _frame_task(task: tuple) -> tuple:
 
 def check_arguments(num_train, num_val, height, width, seed, negative_fraction, min_separation,
                     flow) -> dict:
-  """The generator's arguments as layered.json records them; ValueError naming a bad one."""
-  for name, value, low in (('num_train', num_train, 0), ('num_val', num_val, 0),
-                           ('height', height, 16), ('width', width, 16), ('seed', seed, 0)):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-      raise ValueError(f'layered data: {name} must be an integer >= {low}, got {value!r}')
-  if num_train + num_val == 0:
-    raise ValueError('layered data: num_train + num_val must be positive')
-  if not 0.0 <= float(negative_fraction) <= 1.0:
-    raise ValueError(f'layered data: negative_fraction must be in [0, 1], got {negative_fraction}')
-  if not float(min_separation) > 0.0:
-    raise ValueError(f'layered data: min_separation must be > 0, got {min_separation}')
-  if flow not in FLOWS:
-    raise ValueError(f'layered data: flow must be one of {", ".join(FLOWS)}, got {flow!r}')
-  return {'num_train': int(num_train), 'num_val': int(num_val), 'height': int(height),
-          'width': int(width), 'seed': int(seed), 'negative_fraction': float(negative_fraction),
-          'min_separation': float(min_separation), 'flow': flow}
+  """The generator's arguments as layered.json records them (`synthetic.root_arguments`, the
+  road scenes' checks); ValueError naming a bad one."""
+  return root_arguments('layered', num_train, num_val, height, width, seed, negative_fraction,
+                        min_separation, flow)
 
 
 def generate(root, num_train: int = 0, num_val: int = 200, height: int = 128, width: int = 160,

@@ -42,7 +42,7 @@ from imseg_jax.data.synthetic.camera import CAMERA_HEIGHT, FOCAL, HORIZON
 from imseg_jax.data.synthetic.cli import main
 from imseg_jax.data.synthetic.dataset import (FLOWS, MIN_AREA, VERSION, ensure_synthetic,
                                               generate, make_frame, object_annotations,
-                                              split_counts, stored_flow)
+                                              root_arguments, split_counts, stored_flow)
 from imseg_jax.data.synthetic.raycast import (FAR, GROUND, OBJECT_BASE, SKY, WALL_LEFT,
                                               WALL_RIGHT, render)
 from imseg_jax.data.synthetic.scene import (MIN_SEPARATION, MIN_SEPARATION_WITH_EGO,
@@ -53,5 +53,5 @@ __all__ = ['CAMERA_HEIGHT', 'FAR', 'FLOWS', 'FOCAL', 'GROUND', 'HORIZON', 'MIN_A
            'MIN_SEPARATION', 'MIN_SEPARATION_WITH_EGO', 'OBJECTS_PER_FRAME', 'OBJECT_BASE',
            'PAPER_COUNTS', 'REFERENCE_WIDTH', 'SKY', 'VERSION', 'WALL_LEFT', 'WALL_RIGHT',
            'cell_probabilities', 'ensure_synthetic', 'generate', 'is_negative', 'main',
-           'make_frame', 'object_annotations', 'render', 'sample_scene', 'split_counts',
-           'stored_flow']
+           'make_frame', 'object_annotations', 'render', 'root_arguments', 'sample_scene',
+           'split_counts', 'stored_flow']

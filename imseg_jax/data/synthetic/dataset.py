@@ -109,29 +109,37 @@ def _frame_task(task: tuple) -> tuple:
   return split, index, image, anns
 
 
-def _arguments(num_train, num_val, height, width, seed, negative_fraction, min_separation,
-               flow, realism=0.0) -> dict:
-  """The checked, recorded arguments of a root; `realism` is recorded only when on, so a root
-  made with it off has the arguments (and cache key) of the generator before the key existed."""
+def root_arguments(family: str, num_train, num_val, height, width, seed, negative_fraction,
+                   min_separation, flow) -> dict:
+  """The checked arguments a synthetic root records (both families: `family` is 'synthetic' or
+  'layered', the start of every error); ValueError naming a bad one."""
   for name, value, low in (('num_train', num_train, 0), ('num_val', num_val, 0),
                            ('height', height, 16), ('width', width, 16), ('seed', seed, 0)):
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-      raise ValueError(f'synthetic data: {name} must be an integer >= {low}, got {value!r}')
+      raise ValueError(f'{family} data: {name} must be an integer >= {low}, got {value!r}')
   if num_train + num_val == 0:
-    raise ValueError('synthetic data: num_train + num_val must be positive')
+    raise ValueError(f'{family} data: num_train + num_val must be positive')
   if not 0.0 <= float(negative_fraction) <= 1.0:
-    raise ValueError(f'synthetic data: negative_fraction must be in [0, 1], '
+    raise ValueError(f'{family} data: negative_fraction must be in [0, 1], '
                      f'got {negative_fraction}')
   if not float(min_separation) > 0.0:
-    raise ValueError(f'synthetic data: min_separation must be > 0, got {min_separation}')
+    raise ValueError(f'{family} data: min_separation must be > 0, got {min_separation}')
   if flow not in FLOWS:
-    raise ValueError(f'synthetic data: flow must be one of {", ".join(FLOWS)}, got {flow!r}')
+    raise ValueError(f'{family} data: flow must be one of {", ".join(FLOWS)}, got {flow!r}')
+  return {'num_train': int(num_train), 'num_val': int(num_val), 'height': int(height),
+          'width': int(width), 'seed': int(seed), 'negative_fraction': float(negative_fraction),
+          'min_separation': float(min_separation), 'flow': flow}
+
+
+def _arguments(num_train, num_val, height, width, seed, negative_fraction, min_separation,
+               flow, realism=0.0) -> dict:
+  """`root_arguments` of a road-scene root; `realism` is recorded only when on, so a root made
+  with it off has the arguments (and cache key) of the generator before the key existed."""
+  args = root_arguments('synthetic', num_train, num_val, height, width, seed, negative_fraction,
+                        min_separation, flow)
   if (isinstance(realism, bool) or not isinstance(realism, (int, float, np.number))
       or not 0.0 <= float(realism) <= 1.0):
     raise ValueError(f'synthetic data: realism must be a number in [0, 1], got {realism!r}')
-  args = {'num_train': int(num_train), 'num_val': int(num_val), 'height': int(height),
-          'width': int(width), 'seed': int(seed), 'negative_fraction': float(negative_fraction),
-          'min_separation': float(min_separation), 'flow': flow}
   if realism > 0:
     args['realism'] = float(realism)
   return args
