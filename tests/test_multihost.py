@@ -1,8 +1,8 @@
 """Two processes training one model on the CPU (jax.distributed with gloo collectives).
 
 Each test launches two local processes that find each other through JAX_COORDINATOR_ADDRESS /
-JAX_NUM_PROCESSES / JAX_PROCESS_ID, as two hosts would: a step on a global batch split over them
-equals the one-process step; `python -m imseg_jax.train` run by both writes one set of logs,
+JAX_NUM_PROCESSES / JAX_PROCESS_ID, as two hosts would: a step on a global batch split over their
+four devices (two each) equals the one-device step and the `jax.pmap` step; `python -m imseg_jax.train` run by both writes one set of logs,
 evaluates over the whole split (the same AP as a one-process `evaluate`), and a SIGINT to one of
 them stops both with one checkpoint.
 """
@@ -26,10 +26,12 @@ from imseg_jax.data import datasets
 TINY = 'configs/synthetic/tiny.py'
 
 EQUALITY_SCRIPT = textwrap.dedent('''
-    import json, sys
+    import functools, json, sys
+    import jax
+    jax.config.update('jax_num_cpu_devices', 2)           # two devices per process: four in all
     from imseg_jax import hosts
     hosts.initialize_from_env()
-    import jax
+    import jax.numpy as jnp
     import numpy as np
     from imseg_jax import config as config_lib, train_state, trainer
     from imseg_jax.data import datasets, pipeline
@@ -42,28 +44,33 @@ EQUALITY_SCRIPT = textwrap.dedent('''
     loader = pipeline.make_loader(ds.root, ds.train_split, cfg.data, cfg.model.motion_mode, 4,
                                   train=True, seed=1, shard_index=0, shard_count=1)
     batch = trainer.model_batch(next(iter(loader)))       # the global batch, on both processes
-    fresh = lambda: train_state.init_state(setup, jax.random.key(0))
+    fresh = lambda: train_state.init_state(setup, jax.random.key(0))   # steps donate their state
     rng = jax.random.key(3)
     i = jax.process_index()
-    runner = trainer.Runner(setup)                         # both processes' devices
+    result = lambda state, metrics: jax.device_get((state.params, state.batch_stats,
+                                                    metrics['loss']))
+    runner = trainer.Runner(setup)                         # the four devices of both processes
     local = {k: v[2 * i:2 * i + 2] for k, v in batch.items()}
-    state, metrics = runner.step(runner.replicate(fresh()), runner.shard_batch(local), rng,
-                                 'motion')
-    two = jax.device_get((state.params, state.batch_stats, metrics['loss']))
-    if i:                  # only process 0 compares (the test reads its line): no reference here
-      sys.exit(0)
-    alone = trainer.Runner(setup, jax.sharding.Mesh(np.array(jax.local_devices()[:1]), ('data',)))
-    state, metrics = alone.step(alone.replicate(fresh()), alone.shard_batch(batch), rng, 'motion')
-    one = jax.device_get((state.params, state.batch_stats, metrics['loss']))
-    start = jax.device_get(fresh().params)
+    four = result(*runner.step(runner.replicate(fresh()), runner.shard_batch(local), rng, 'motion'))
+    if i == 0:         # the whole batch on one device
+      alone = trainer.Runner(setup, jax.sharding.Mesh(np.array(jax.local_devices()[:1]), ('data',)))
+      other = result(*alone.step(alone.replicate(fresh()), alone.shard_batch(batch), rng, 'motion'))
+    else:              # meanwhile, the whole batch over this process's two devices with jax.pmap
+      step = jax.pmap(functools.partial(trainer.train_step, setup, task='motion', axis_name='data'),
+                      axis_name='data', devices=jax.local_devices())
+      stack = lambda t: jax.tree_util.tree_map(lambda x: jnp.stack([x] * 2), t)
+      halves = jax.tree_util.tree_map(lambda x: x.reshape((2, -1) + x.shape[1:]), batch)
+      other = jax.tree_util.tree_map(lambda x: x[0], result(*step(stack(fresh()), halves,
+                                                                  jnp.stack([rng] * 2))))
     # Largest difference relative to the largest value, over leaves.
     leaves = jax.tree_util.tree_leaves
     err = lambda a, b: max(float(np.max(np.abs(np.asarray(x) - np.asarray(y)))
                                  / max(float(np.max(np.abs(np.asarray(x)))), 1.0))
                            for x, y in zip(leaves(a), leaves(b)))
     print(json.dumps({'devices': jax.device_count(), 'processes': jax.process_count(),
-                      'params': err(one[0], two[0]), 'batch_stats': err(one[1], two[1]),
-                      'loss': err(one[2], two[2]), 'moved': err(one[0], start)}))
+                      'params': err(other[0], four[0]), 'batch_stats': err(other[1], four[1]),
+                      'loss': err(other[2], four[2]),
+                      'moved': err(other[0], jax.device_get(fresh().params))}))
 ''')
 
 
@@ -108,18 +115,21 @@ def tiny_data(cache, repo_root):
   return cache
 
 
-def test_a_step_over_two_processes_equals_one_process(repo_root, tiny_data, tmp_path):
+def test_a_step_over_two_processes_equals_one_device_and_pmap(repo_root, tiny_data, tmp_path):
+  """Four devices in two processes take one step on a global batch. Process 0 compares it with
+  the step on one device and process 1 with `jax.pmap` over its two devices, at the same time."""
   script = tmp_path / 'equality.py'
   script.write_text(EQUALITY_SCRIPT)
   results = _wait(_launch([sys.executable, str(script), str(repo_root / TINY)], repo_root,
                           tiny_data, tmp_path))
   for rc, out in results:
     assert rc == 0, out[-3000:]
-  result = json.loads(results[0][1].strip().splitlines()[-1])
-  assert result['devices'] == 2 and result['processes'] == 2
-  assert result['moved'] > 1e-4, result          # the step really changed the parameters
-  assert result['params'] < 1e-5 and result['batch_stats'] < 1e-5, result
-  assert result['loss'] < 1e-5, result
+  for _, out in results:
+    result = json.loads(out.strip().splitlines()[-1])
+    assert result['devices'] == 4 and result['processes'] == 2
+    assert result['moved'] > 1e-4, result          # the step really changed the parameters
+    assert result['params'] < 1e-5 and result['batch_stats'] < 1e-5, result
+    assert result['loss'] < 1e-5, result
 
 
 def _train_argv(workdir, *extra):

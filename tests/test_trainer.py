@@ -1,5 +1,6 @@
-"""Training: loss goes down, task alternation and head isolation, NaN skipping, exact resume,
-checkpoint robustness, and data-parallel equality (4 fake CPU devices, jit sharding and pmap)."""
+"""Training: loss goes down, task alternation and head isolation, NaN skipping, exact resume and
+checkpoint robustness (a checkpoint of 4 fake CPU devices restores on one). Data-parallel
+equality, jit sharding and pmap, is in test_multihost: four devices over two processes."""
 
 import json
 import os
@@ -199,56 +200,6 @@ def test_interrupted_save_leaves_previous_checkpoint_loadable(repo_root, cache, 
 def test_load_for_inference_errors(tmp_path):
   with pytest.raises(FileNotFoundError, match='config.json'):
     checkpoints.load_for_inference(str(tmp_path))
-
-
-DATA_PARALLEL_SCRIPT = textwrap.dedent('''
-    import functools, json, sys
-    import jax
-    jax.config.update('jax_num_cpu_devices', 4)
-    import jax.numpy as jnp
-    import numpy as np
-    from imseg_jax import config as config_lib, train_state, trainer
-    from imseg_jax.data import datasets
-    cfg = config_lib.load_config(sys.argv[1])
-    cfg.train.batch_size = 4
-    assert not cfg.model.frozen_bn   # BatchNorm trains: its statistics must be the global batch's
-    cfg = datasets.resolve_datasets(cfg)
-    setup = train_state.make_setup(cfg)
-    local = trainer.model_batch(next(trainer.make_train_iterators(cfg)['motion']))
-    fresh = lambda: train_state.init_state(setup, jax.random.key(0))   # steps donate their state
-    rng = jax.random.key(3)
-    results = {}
-    for n in (1, 4):
-      runner = trainer.Runner(setup, jax.sharding.Mesh(np.array(jax.devices()[:n]), ('data',)))
-      state, _ = runner.step(runner.replicate(fresh()), runner.shard_batch(local), rng, 'motion')
-      results[n] = jax.device_get(state.params)
-    step = jax.pmap(functools.partial(trainer.train_step, setup, task='motion',
-                                      axis_name='data'), axis_name='data')
-    stack = lambda t: jax.tree_util.tree_map(lambda x: jnp.stack([x] * 4), t)
-    shards = jax.tree_util.tree_map(lambda x: x.reshape((4, -1) + x.shape[1:]), local)
-    state, _ = step(stack(fresh()), shards, jnp.stack([rng] * 4))
-    results['pmap'] = jax.tree_util.tree_map(lambda x: x[0], jax.device_get(state.params))
-    err = lambda a, b: max(float(np.max(np.abs(x - y))) for x, y in zip(
-        jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
-    moved = err(results[1], jax.device_get(fresh().params))
-    print(json.dumps({'devices': len(jax.devices()), 'sharded': err(results[1], results[4]),
-                      'pmap': err(results[1], results['pmap']), 'moved': moved}))
-''')
-
-
-def test_data_parallel_equals_single_device(repo_root, cache, tmp_path):
-  datasets.resolve_datasets(tiny_config(repo_root))   # generated here: the script has no main guard
-  script = tmp_path / 'dp.py'
-  script.write_text(DATA_PARALLEL_SCRIPT)
-  env = dict(os.environ, IMSEG_JAX_CACHE=str(cache), PYTHONPATH=str(repo_root))
-  out = subprocess.run([sys.executable, str(script), str(repo_root / TINY) + ':rgb_of'],
-                       capture_output=True, text=True, env=env, cwd=repo_root, timeout=600)
-  assert out.returncode == 0, out.stderr[-3000:]
-  result = json.loads(out.stdout.strip().splitlines()[-1])
-  assert result['devices'] == 4
-  assert result['moved'] > 1e-4            # the step really changed the parameters
-  assert result['sharded'] < 1e-5, result
-  assert result['pmap'] < 1e-5, result
 
 
 SAVE_ON_FOUR_DEVICES = textwrap.dedent('''
