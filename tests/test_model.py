@@ -318,7 +318,7 @@ def test_benchmark_cli_prints_json(tiny_multitask, capsys):
 
 
 def test_train_benchmark_cli_prints_json(capsys):
-  assert benchmark.main(['--config', TINY, '--train', '--size', '32x32', '--batch', '4',
+  assert benchmark.main(['--config', TINY + ':rgb', '--train', '--size', '32x32', '--batch', '2',
                          '--repeats', '1', '--json']) == 0
   result = json.loads(capsys.readouterr().out)
   ms = result['median_ms']

@@ -20,6 +20,7 @@ import pytest
 
 from imseg_jax import config as config_lib
 from imseg_jax import errors
+from imseg_jax import evaluate
 from imseg_jax import hosts
 from imseg_jax.data import datasets
 
@@ -172,12 +173,8 @@ def test_two_processes_stop_together_log_once_and_evaluate_the_whole_split(repo_
   final = json.loads((workdir / 'final_metrics.json').read_text())
 
   # The AP is over the whole validation split: a one-process evaluation gives the same.
-  out = tmp_path / 'eval.json'
-  env = dict(os.environ, IMSEG_JAX_CACHE=str(cache))
-  done = subprocess.run([sys.executable, '-m', 'imseg_jax.evaluate', '--workdir', str(workdir),
-                         '--out', str(out), '--no-progress'], capture_output=True, text=True,
-                        env=env, cwd=repo_root, timeout=600)
-  assert done.returncode == 0, done.stderr[-3000:]
+  out = tmp_path / 'eval.json'        # in this process: no interpreter to start
+  assert evaluate.main(['--workdir', str(workdir), '--out', str(out), '--no-progress']) == 0
   alone = json.loads(out.read_text())
   assert alone['data']['num_images'] == 8
   for key in ('mask', 'box'):
