@@ -105,6 +105,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.model.motion_mode = 'rgb_of'           # 'rgb' (RGB-only) | 'rgb_rgb' (frame + paired frame) | 'rgb_of'
   c.model.shared_streams = False           # WS: both inputs through one backbone and FPN
   c.model.fusion = 'sum_fpn'               # 'sum_fpn' | 'concat_fpn' | 'sum_features' | 'concat_features'
+  c.model.ego_motion = 'none'              # 'planar': the flow stream sees flow minus the camera's motion
   c.model.heads = ('motion',)              # subset of HEADS, in training order
   c.model.fpn_channels = 256
   c.model.num_prototypes = 32

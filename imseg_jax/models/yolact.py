@@ -10,7 +10,8 @@ Parameter tree (top level):
 - `fusion`: the 1x1 projections of the concatenation fusions;
 - `protonet`;
 - `motion_head`, `semantic_head`: everything of each head, its auxiliary segmentation conv too.
-Everything but the heads is the shared trunk. Motion inputs: `motion_channels(model_cfg)`; a WS
+Everything but the heads is the shared trunk. Motion inputs: `motion_channels(model_cfg)`; with
+`model.ego_motion = 'planar'` the flow first loses its robust planar fit (`ego_motion.py`); a WS
 model extends a 2-channel flow with its magnitude internally (`two_stream.with_magnitude`).
 `batch_stats` mirrors the backbones; a WS model with trainable BatchNorm adds
 `motion_stream_statistics`, the motion stream's own statistics of the shared backbone
@@ -29,6 +30,7 @@ import jax.numpy as jnp
 from imseg_jax import anchors
 from imseg_jax import config as config_lib
 from imseg_jax.models import backbones
+from imseg_jax.models import ego_motion as ego_motion_lib
 from imseg_jax.models import layers
 from imseg_jax.models import two_stream
 from imseg_jax.models.fpn import FPN
@@ -77,6 +79,7 @@ class Yolact(nn.Module):
   num_anchors: int
   segm_aux: bool
   layer_impl: str = 'auto'   # `layers.layer_impl` of every layer (same parameters either way)
+  ego_motion: str = 'none'   # 'planar': flow minus its robust planar fit (`ego_motion.py`)
   dtype: str = 'float32'     # what every layer computes in (config.DTYPES); parameters stay float32
 
   def setup(self):
@@ -108,6 +111,8 @@ class Yolact(nn.Module):
     if self.motion_mode == 'rgb':
       return self.fpn(self.backbone(image, train))
     _, point = two_stream.parse_fusion(self.fusion_name)
+    if self.ego_motion == 'planar':
+      motion = ego_motion_lib.compensate(motion)
     if self.shared_streams:
       if motion.shape[-1] == 2:
         motion = two_stream.with_magnitude(motion)
@@ -157,6 +162,11 @@ def build_model(model_cfg, num_semantic_classes: int) -> Yolact:
       or len(set(heads)) != len(heads)):
     raise ValueError(f'imseg_jax/models/yolact.py: model.heads must be distinct names from '
                      f'{config_lib.HEADS}, got {heads}')
+  if (ego_motion_lib.check_ego_motion(model_cfg.get('ego_motion', 'none')) != 'none'
+      and model_cfg.motion_mode != 'rgb_of'):
+    raise ValueError(f'imseg_jax/models/yolact.py: model.ego_motion '
+                     f'{model_cfg.ego_motion!r} compensates optical flow: it needs '
+                     f"model.motion_mode 'rgb_of', got {model_cfg.motion_mode!r}")
   if 'semantic' in heads and num_semantic_classes < 1:
     raise ValueError(f'imseg_jax/models/yolact.py: the semantic head needs at least one class, '
                      f'got num_semantic_classes={num_semantic_classes}')
@@ -178,6 +188,7 @@ def build_model(model_cfg, num_semantic_classes: int) -> Yolact:
       segm_aux=bool(model_cfg.segm_aux),
       # Configs written before the key existed (a workdir's config.json) mean the default.
       layer_impl=layers.check_layer_impl(model_cfg.get('layer_impl', 'auto')),
+      ego_motion=model_cfg.get('ego_motion', 'none'),
       dtype=config_lib.check_dtype(model_cfg.get('dtype', 'float32')))
 
 

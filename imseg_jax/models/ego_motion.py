@@ -1,0 +1,91 @@
+"""Ego-motion compensation of the flow input: the flow minus a robust fit of the camera's motion.
+
+A static scene seen by a moving camera, or the ground plane of any scene, moves in the image as
+a planar flow field, the 8-parameter model of a plane's instantaneous motion (x, y in [-1, 1]):
+
+  u = a0 + a1 x + a2 y + a6 x^2 + a7 x y
+  v = a3 + a4 x + a5 y + a6 x y + a7 y^2
+
+It is linear in a0..a7, so iteratively reweighted least squares fits it: a plain least-squares
+fit on a grid of pixels, then `iterations` refits with Cauchy weights 1 / (1 + r^2 / c^2), c^2
+the mean squared residual of the previous fit, which push the independently moving pixels out.
+With `model.ego_motion = 'planar'` the motion stream sees the residual flow - fit: independent
+movers stand out whatever the camera does (zero for a fixed camera, a homography-like field for
+a driving one), and the background's flow, which differs between renderers and real video, is
+mostly gone. Parallax of structure off the dominant plane (buildings, poles) stays in the
+residual: the model learns that it is static from the labels.
+
+Pure jnp, float32, no linear-algebra primitives (the 8x8 normal equations are solved by an
+unrolled Cholesky factorisation), so it jits, shards and exports like the rest of the network.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+EGO_MOTIONS = ('none', 'planar')
+NUM_PARAMS = 8
+
+
+def check_ego_motion(name: str) -> str:
+  """`name` if it is one of EGO_MOTIONS; ValueError naming the valid ones otherwise."""
+  if name not in EGO_MOTIONS:
+    raise ValueError(f'model.ego_motion must be one of {", ".join(EGO_MOTIONS)}, got {name!r}')
+  return name
+
+
+def _design(height: int, width: int, stride: int = 1):
+  """The planar model's rows at pixel centres (every `stride`-th pixel): [N, 2, 8] (u row, v row)."""
+  ys = (jnp.arange(height, dtype=jnp.float32)[::stride] + 0.5) / height * 2 - 1
+  xs = (jnp.arange(width, dtype=jnp.float32)[::stride] + 0.5) / width * 2 - 1
+  y, x = [a.reshape(-1) for a in jnp.meshgrid(ys, xs, indexing='ij')]
+  one, zero = jnp.ones_like(x), jnp.zeros_like(x)
+  u_row = jnp.stack([one, x, y, zero, zero, zero, x * x, x * y], axis=-1)
+  v_row = jnp.stack([zero, zero, zero, one, x, y, x * y, y * y], axis=-1)
+  return jnp.stack([u_row, v_row], axis=1)
+
+
+def _cholesky_solve(a: jax.Array, b: jax.Array) -> jax.Array:
+  """x of a x = b for symmetric positive definite a [B, n, n], b [B, n], n small (unrolled)."""
+  n = a.shape[-1]
+  low = [[None] * n for _ in range(n)]
+  for j in range(n):
+    diag = a[:, j, j] - sum(low[j][k] ** 2 for k in range(j))
+    low[j][j] = jnp.sqrt(jnp.maximum(diag, 1e-12))
+    for i in range(j + 1, n):
+      low[i][j] = (a[:, i, j] - sum(low[i][k] * low[j][k] for k in range(j))) / low[j][j]
+  z = []
+  for i in range(n):                                   # L z = b
+    z.append((b[:, i] - sum(low[i][k] * z[k] for k in range(i))) / low[i][i])
+  x = [None] * n
+  for i in reversed(range(n)):                         # L^T x = z
+    x[i] = (z[i] - sum(low[k][i] * x[k] for k in range(i + 1, n))) / low[i][i]
+  return jnp.stack(x, axis=-1)
+
+
+def planar_fit(flow: jax.Array, *, stride: int = 4, iterations: int = 4) -> jax.Array:
+  """The robust planar fit of flow [B, H, W, 2]: the fitted field [B, H, W, 2] (module doc).
+
+  The fit uses every `stride`-th pixel in each direction; the field is evaluated at every pixel.
+  """
+  batch, height, width, _ = flow.shape
+  flow = flow.astype(jnp.float32)
+  design = _design(height, width, stride)                             # [N, 2, 8]
+  target = flow[:, ::stride, ::stride].reshape(batch, -1, 2)          # [B, N, 2]
+  ridge = 1e-6 * jnp.eye(NUM_PARAMS, dtype=jnp.float32)
+  weights = jnp.ones(target.shape[:2], jnp.float32)                    # [B, N]
+  for i in range(iterations + 1):
+    normal = jnp.einsum('bn,nci,ncj->bij', weights, design, design) + ridge
+    params = _cholesky_solve(normal, jnp.einsum('bn,nci,bnc->bi', weights, design, target))
+    if i < iterations:
+      residual2 = jnp.sum((target - jnp.einsum('nci,bi->bnc', design, params)) ** 2, axis=-1)
+      scale2 = jnp.mean(residual2, axis=1, keepdims=True) + 1e-12
+      weights = 1.0 / (1.0 + residual2 / scale2)
+  field = jnp.einsum('nci,bi->bnc', _design(height, width), params)
+  return field.reshape(batch, height, width, 2)
+
+
+def compensate(flow: jax.Array, **fit_options) -> jax.Array:
+  """flow [B, H, W, 2] minus its robust planar fit: the motion the camera does not explain."""
+  return (flow.astype(jnp.float32) - planar_fit(flow, **fit_options)).astype(flow.dtype)
