@@ -2,9 +2,9 @@
 
 Each test launches two local processes that find each other through JAX_COORDINATOR_ADDRESS /
 JAX_NUM_PROCESSES / JAX_PROCESS_ID, as two hosts would: a step on a global batch split over their
-four devices (two each) equals the one-device step and the `jax.pmap` step; `python -m imseg_jax.train` run by both writes one set of logs,
-evaluates over the whole split (the same AP as a one-process `evaluate`), and a SIGINT to one of
-them stops both with one checkpoint.
+four devices (two each) equals the one-device step and the `jax.pmap` step; `python -m
+imseg_jax.train` run by both writes one set of logs, evaluates over the whole split (the same AP
+as a one-process `evaluate`), and a SIGINT to one of them stops both with one checkpoint.
 """
 
 import json

@@ -36,7 +36,8 @@ def check_ego_motion(name: str) -> str:
 
 
 def _design(height: int, width: int, stride: int = 1):
-  """The planar model's rows at pixel centres (every `stride`-th pixel): [N, 2, 8] (u row, v row)."""
+  """The planar model's rows at the pixel centres of every `stride`-th pixel: [N, 2, 8], the u
+  row then the v row of each."""
   ys = (jnp.arange(height, dtype=jnp.float32)[::stride] + 0.5) / height * 2 - 1
   xs = (jnp.arange(width, dtype=jnp.float32)[::stride] + 0.5) / width * 2 - 1
   y, x = [a.reshape(-1) for a in jnp.meshgrid(ys, xs, indexing='ij')]
