@@ -13,7 +13,9 @@ With `model.ego_motion = 'planar'` the motion stream sees the residual flow - fi
 movers stand out whatever the camera does (zero for a fixed camera, a homography-like field for
 a driving one), and the background's flow, which differs between renderers and real video, is
 mostly gone. Parallax of structure off the dominant plane (buildings, poles) stays in the
-residual: the model learns that it is static from the labels.
+residual: the model learns that it is static from the labels. Padding of a letterboxed input
+has zero flow and enters the fit like any pixel; the reweighting discounts it when it is a small
+part of the frame.
 
 Pure jnp, float32, no linear-algebra primitives (the 8x8 normal equations are solved by an
 unrolled Cholesky factorisation), so it jits, shards and exports like the rest of the network.
