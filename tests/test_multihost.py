@@ -96,7 +96,12 @@ def _launch(argv, repo_root, cache, log_dir, count=2):
   return procs
 
 
-def _wait(procs, timeout=600):
+# Generous: a guard against a hung job, not a speed check. Sharing the two cores of a Xeon with
+# the other pytest worker, the equality launch took 213 s; slower machines need a margin.
+LAUNCH_TIMEOUT = 1500
+
+
+def _wait(procs, timeout=LAUNCH_TIMEOUT):
   """The processes' (return code, output) once all have ended."""
   deadline = time.time() + timeout
   for proc, _ in procs:
@@ -145,7 +150,7 @@ def test_two_processes_stop_together_log_once_and_evaluate_the_whole_split(repo_
   # A SIGINT to process 1 alone, once training runs, stops both at one step with one checkpoint.
   procs = _launch(_train_argv(workdir, '--config.train.num_steps=1000',
                               '--config.train.ckpt_every=1000'), repo_root, cache, tmp_path)
-  deadline = time.time() + 600
+  deadline = time.time() + LAUNCH_TIMEOUT
   while not (workdir / 'metrics.jsonl').exists() and time.time() < deadline:
     assert all(p.poll() is None for p, _ in procs), [log.read_text()[-2000:] for _, log in procs]
     time.sleep(0.5)
