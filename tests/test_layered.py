@@ -16,7 +16,7 @@ from imseg_jax.data import format as fmt
 from imseg_jax.data import layered
 from imseg_jax.data import pipeline
 from imseg_jax.data import validate
-from imseg_jax.data.synthetic import MIN_AREA, REFERENCE_WIDTH, is_negative
+from imseg_jax.data.synthetic import MIN_AREA, REFERENCE_WIDTH, is_negative, root_arguments
 
 H, W = 96, 128
 PX = W / REFERENCE_WIDTH
@@ -154,8 +154,8 @@ def test_root_validates_and_records_its_arguments_and_counts(roots):
   report = validate.validate_root(root)
   assert not report.errors, report.errors
   info = json.loads((root / 'layered.json').read_text())
-  assert info['arguments'] == layered.check_arguments(2, 5, 48, 64, 3, 0.2,
-                                                      layered.MIN_SEPARATION, 'exact')
+  assert info['arguments'] == root_arguments('layered', 2, 5, 48, 64, 3, 0.2,
+                                             layered.MIN_SEPARATION, 'exact')
   for name in ('train', 'val'):
     split = fmt.read_split(root, name)
     assert [c['name'] for c in split.categories] == list(layered.LAYERED_CATEGORIES)

@@ -522,14 +522,6 @@ def _frame_task(task: tuple) -> tuple:
   return split, image, anns
 
 
-def check_arguments(num_train, num_val, height, width, seed, negative_fraction, min_separation,
-                    flow) -> dict:
-  """The generator's arguments as layered.json records them (`synthetic.root_arguments`, the
-  road scenes' checks); ValueError naming a bad one."""
-  return root_arguments('layered', num_train, num_val, height, width, seed, negative_fraction,
-                        min_separation, flow)
-
-
 def generate(root, num_train: int = 0, num_val: int = 200, height: int = 128, width: int = 160,
              seed: int = 0, negative_fraction: float = 0.2,
              min_separation: float = MIN_SEPARATION, flow: str = 'exact', workers: int = 1,
@@ -538,8 +530,8 @@ def generate(root, num_train: int = 0, num_val: int = 200, height: int = 128, wi
   returns layered.json's content. Frames are written into a folder beside `root` renamed into
   place at the end; `workers` > 1 renders in spawned processes (callers need the
   `if __name__ == '__main__':` guard)."""
-  args = check_arguments(num_train, num_val, height, width, seed, negative_fraction,
-                         min_separation, flow)
+  args = root_arguments('layered', num_train, num_val, height, width, seed, negative_fraction,
+                        min_separation, flow)           # the road scenes' checks and record
   if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
     raise ValueError(f'layered data: workers must be an integer >= 1, got {workers!r}')
   with fmt.new_root(root, 'layered.json') as tmp:
