@@ -162,11 +162,12 @@ def build_model(model_cfg, num_semantic_classes: int) -> Yolact:
       or len(set(heads)) != len(heads)):
     raise ValueError(f'imseg_jax/models/yolact.py: model.heads must be distinct names from '
                      f'{config_lib.HEADS}, got {heads}')
-  if (ego_motion_lib.check_ego_motion(model_cfg.get('ego_motion', 'none')) != 'none'
-      and model_cfg.motion_mode != 'rgb_of'):
-    raise ValueError(f'imseg_jax/models/yolact.py: model.ego_motion '
-                     f'{model_cfg.ego_motion!r} compensates optical flow: it needs '
-                     f"model.motion_mode 'rgb_of', got {model_cfg.motion_mode!r}")
+  # Configs written before a key existed (a workdir's config.json) mean its default.
+  ego_motion = ego_motion_lib.check_ego_motion(model_cfg.get('ego_motion', 'none'))
+  if ego_motion != 'none' and model_cfg.motion_mode != 'rgb_of':
+    raise ValueError(f'imseg_jax/models/yolact.py: model.ego_motion {ego_motion!r} compensates '
+                     f"optical flow: it needs model.motion_mode 'rgb_of', got "
+                     f'{model_cfg.motion_mode!r}')
   if 'semantic' in heads and num_semantic_classes < 1:
     raise ValueError(f'imseg_jax/models/yolact.py: the semantic head needs at least one class, '
                      f'got num_semantic_classes={num_semantic_classes}')
@@ -186,9 +187,8 @@ def build_model(model_cfg, num_semantic_classes: int) -> Yolact:
       head_channels=int(model_cfg.head_channels),
       num_anchors=len(model_cfg.anchors.aspect_ratios),
       segm_aux=bool(model_cfg.segm_aux),
-      # Configs written before the key existed (a workdir's config.json) mean the default.
       layer_impl=layers.check_layer_impl(model_cfg.get('layer_impl', 'auto')),
-      ego_motion=model_cfg.get('ego_motion', 'none'),
+      ego_motion=ego_motion,
       dtype=config_lib.check_dtype(model_cfg.get('dtype', 'float32')))
 
 
