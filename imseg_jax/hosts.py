@@ -13,15 +13,24 @@ where the hosts must agree or divide work: only the primary (process 0) prints, 
 files; evaluation gathers every host's detections (`allgather_json`) before scoring; a stop signal
 on any host stops all of them at the same step (`any_process`); the primary writes shared files
 first (`primary_first`). On one process every function is the trivial case and runs no collective.
+
+On the CPU the collectives run over gloo, whose connection for a new set of devices (at the first
+collective over it) fails unless every process joins within 30 s. A process that compiles a step
+minutes after another (only process 0 reads JAX's persistent compilation cache) would fail it,
+so every process waits at a barrier of the coordination service (`barrier`: no gloo, an hour's
+timeout) before such a collective: after compiling each train step (`trainer.Runner`) and before
+each gather here.
 """
 
 from __future__ import annotations
 
+import collections
 import json
 import os
 
 import jax
 import numpy as np
+from jax._src import distributed       # the coordination service client (as orbax uses it)
 from jax.experimental import multihost_utils
 
 from imseg_jax.errors import UserError
@@ -51,10 +60,6 @@ def initialize_from_env(environ=None) -> bool:
     jax.distributed.initialize()
   else:
     return False
-  # The first collective over all devices also sets up the CPU collectives (gloo), which fails
-  # unless every process joins within 30 s; here, just after start-up, they are in step, so a
-  # later skew (one host compiling the train step minutes after the other) cannot fail it.
-  barrier('imseg_jax.hosts.start')
   return True
 
 
@@ -63,10 +68,18 @@ def is_primary() -> bool:
   return jax.process_index() == 0
 
 
+# An hour: process 0 may be generating a synthetic data set while the others wait.
+BARRIER_TIMEOUT_MS = 3_600_000
+_barrier_calls = collections.Counter()
+
+
 def barrier(name: str) -> None:
-  """Waits until every process reaches the barrier `name`."""
+  """Waits until every process reaches the barrier `name` (its n-th call waits for the others'
+  n-th call), through the coordination service rather than a device collective."""
   if jax.process_count() > 1:
-    multihost_utils.sync_global_devices(name)
+    _barrier_calls[name] += 1
+    distributed.global_state.client.wait_at_barrier(f'{name}/{_barrier_calls[name]}',
+                                                    BARRIER_TIMEOUT_MS)
 
 
 def primary_first(fn):
@@ -86,6 +99,7 @@ def allgather_json(value) -> list:
   if jax.process_count() == 1:
     return [value]
   data = np.frombuffer(json.dumps(value).encode(), np.uint8)
+  barrier('imseg_jax.hosts.allgather_json')
   sizes = multihost_utils.process_allgather(np.array([data.size], np.int64)).reshape(-1)
   padded = np.zeros(int(sizes.max()), np.uint8)
   padded[:data.size] = data
@@ -97,6 +111,7 @@ def any_process(flag: bool) -> bool:
   """Whether `flag` is true on any process (the same answer on every process)."""
   if jax.process_count() == 1:
     return bool(flag)
+  barrier('imseg_jax.hosts.any_process')
   return bool(multihost_utils.process_allgather(np.array([flag], np.int32)).any())
 
 

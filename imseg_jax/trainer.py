@@ -178,6 +178,10 @@ class Runner:
                              in_specs=(spec, data, spec), out_specs=(spec, spec),
                              check_vma=False)
       self._steps[task] = jax.jit(step, donate_argnums=(0,))
+      if not self.replicated.is_fully_addressable:   # the mesh spans processes: compiled
+        # first, then run together (gloo's 30 s, imseg_jax/hosts.py)
+        self._steps[task] = self._steps[task].lower(state, batch, rng).compile()
+        hosts.barrier(f'imseg_jax.trainer.step.{task}')
     return self._steps[task](state, batch, rng)
 
   def step_at(self, state, batches: 'DeviceBatches', step: int):

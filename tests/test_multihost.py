@@ -27,7 +27,7 @@ from imseg_jax.data import datasets
 TINY = 'configs/synthetic/tiny.py'
 
 EQUALITY_SCRIPT = textwrap.dedent('''
-    import functools, json, sys
+    import functools, json, sys, time
     import jax
     jax.config.update('jax_num_cpu_devices', 2)           # two devices per process: four in all
     from imseg_jax import hosts
@@ -50,6 +50,8 @@ EQUALITY_SCRIPT = textwrap.dedent('''
     i = jax.process_index()
     result = lambda state, metrics: jax.device_get((state.params, state.batch_stats,
                                                     metrics['loss']))
+    if i == 1:         # a host that starts its step later than gloo's 30 s connection timeout
+      time.sleep(35)
     runner = trainer.Runner(setup)                         # the four devices of both processes
     local = {k: v[2 * i:2 * i + 2] for k, v in batch.items()}
     four = result(*runner.step(runner.replicate(fresh()), runner.shard_batch(local), rng, 'motion'))
@@ -122,8 +124,9 @@ def tiny_data(cache, repo_root):
 
 
 def test_a_step_over_two_processes_equals_one_device_and_pmap(repo_root, tiny_data, tmp_path):
-  """Four devices in two processes take one step on a global batch. Process 0 compares it with
-  the step on one device and process 1 with `jax.pmap` over its two devices, at the same time."""
+  """Four devices in two processes take one step on a global batch, process 1 starting 35 s
+  after process 0. Process 0 compares it with the step on one device and process 1 with
+  `jax.pmap` over its two devices, at the same time."""
   script = tmp_path / 'equality.py'
   script.write_text(EQUALITY_SCRIPT)
   results = _wait(_launch([sys.executable, str(script), str(repo_root / TINY)], repo_root,
