@@ -10,6 +10,7 @@ training loop.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import subprocess
@@ -21,6 +22,7 @@ import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers
 
 from imseg_jax import config as config_lib
+from imseg_jax import presets
 from imseg_jax import train_state
 from imseg_jax.errors import RunError
 
@@ -108,15 +110,22 @@ def load_for_inference(workdir: str, step: int | None = None):
   return cfg, setup.model, train_state.variables(state)
 
 
+def default_model_dir() -> str:
+  """`config.cache_dir()/default_model-<hash>`, the hash (8 hex digits) of the embedded default's
+  config: a changed default trains a model of its own instead of reusing an older default's."""
+  digest = hashlib.sha256(presets.synthetic_default().to_json(sort_keys=True).encode())
+  return os.path.join(config_lib.cache_dir(), f'{DEFAULT_MODEL_DIR}-{digest.hexdigest()[:8]}')
+
+
 def default_model_workdir(progress: bool = True) -> str:
-  """The workdir of the embedded default model (`config.cache_dir()/default_model`), trained
-  first if it is not there yet: what `infer` and `evaluate_video` run without --workdir/--model.
+  """The workdir of the embedded default model (`default_model_dir`), trained first if it is
+  not there yet: what `infer` and `evaluate_video` run without --workdir/--model.
 
   Training is `python -m imseg_jax.train --workdir THAT` in a child process (its progress bar
   shows; 15 to 40 minutes on a 2-core CPU, measured); a run stopped halfway resumes the next time.
   A workdir counts as trained once it has `final_metrics.json`, which training writes last.
   """
-  workdir = os.path.join(config_lib.cache_dir(), DEFAULT_MODEL_DIR)
+  workdir = default_model_dir()
   if os.path.isfile(os.path.join(workdir, 'final_metrics.json')):
     return workdir
   command = [sys.executable, '-m', 'imseg_jax.train', '--workdir', workdir]

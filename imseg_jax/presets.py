@@ -5,7 +5,11 @@ each calls a function here with what its experiment changes, so the embedded def
 `python -m imseg_jax.train` runs without `--config` is found the same way from a source checkout
 and from an installed wheel.
 
-- `synthetic_default`: the embedded default (`configs/synthetic/default.py`).
+- `synthetic_default`: the embedded default (`configs/synthetic/default.py`): `road_scenes` on
+  the realism scenes, with ego-motion compensation.
+- `road_scenes`: the original road scenes with the renderer's exact flow
+  (`configs/synthetic/road_scenes.py`; the default until it moved toward real footage), the base
+  of `python -m imseg_jax.reproduce`.
 - `synthetic_tiny`: the tiny config of the tests and smoke runs (`configs/synthetic/tiny.py`).
 - `kitti_config`, `multitask_config`: the paper's KITTI InstanceMotSeg training setup, shared by
   every `configs/kitti/<row>.py`: input 550x550, batch 4, SGD (momentum 0.9, weight decay 5e-4),
@@ -58,7 +62,23 @@ TINY_VARIANTS = {
 
 
 def synthetic_default(motion_mode: str | None = None) -> ml_collections.ConfigDict:
-  """The embedded default: a small two-stream RGB+OF MobileNetV2 on the synthetic road scenes.
+  """The embedded default: `road_scenes`' model, schedule and budget, trained on the realism
+  scenes (`datasets.main.synthetic.realism = 1.0`: fixed, pole-mounted and slow cameras, walkers
+  with swinging limbs, camera effects), the RGB+OF model's motion stream seeing the flow minus
+  its robust planar fit (`model.ego_motion = 'planar'`). Against `road_scenes` it kept more of its
+  AP off its renderer and found the first movers in real video (docs/real_footage.md).
+  `motion_mode` 'rgb' or 'rgb_rgb' gives the baselines on the same scenes and budget.
+  """
+  c = road_scenes(motion_mode)
+  c.datasets.main.synthetic.realism = 1.0
+  if c.model.motion_mode == 'rgb_of':            # the compensation needs flow
+    c.model.ego_motion = 'planar'
+  return c
+
+
+def road_scenes(motion_mode: str | None = None) -> ml_collections.ConfigDict:
+  """A small two-stream RGB+OF MobileNetV2 on the original synthetic road scenes (exact flow,
+  a camera always driving) with the flow as it is: the base of the ablations in miniature.
 
   Input 128x160, MobileNetV2 x0.5, 64-channel FPN/protonet/heads, 16 prototypes, batch 8, 2,400
   AdamW steps. Trained from scratch (no ImageNet weights), so unlike the KITTI configs it uses
@@ -66,7 +86,7 @@ def synthetic_default(motion_mode: str | None = None) -> ml_collections.ConfigDi
   """
   mode = motion_mode or 'rgb_of'
   if mode not in inputs.MOTION_MODES:
-    raise ValueError(f'synthetic default: motion mode must be one of {inputs.MOTION_MODES}, '
+    raise ValueError(f'synthetic road scenes: motion mode must be one of {inputs.MOTION_MODES}, '
                      f'got {mode!r}')
   c = config_lib.base_config()
   c.data.height = 128

@@ -7,8 +7,10 @@ Trains one short run per ablation of the paper (`RUNS`): RGB-only vs RGB+RGB(t-1
 (and the weight-shared two-stream WS variant), the backbones (MobileNetV2, ShuffleNetV2,
 EfficientNet-B0, ResNet50) at small widths, false-positive suppression on and off, and the
 single-task (motion only, semantic only) vs multi-task models, each in `DIR/<run>` with
-`trainer.train_and_evaluate` from the base config `configs/synthetic/default.py` (`--tiny`:
-`configs/synthetic/tiny.py`, for smoke tests; both from `imseg_jax.presets`). Then it writes
+`trainer.train_and_evaluate` from the base config `configs/synthetic/road_scenes.py` (the original
+road scenes, exact flow, no ego-motion compensation, so that every motion input sees the same
+data; `--tiny`: `configs/synthetic/tiny.py`, for smoke tests; both from `imseg_jax.presets`).
+Then it writes
 `DIR/results.md` (one table per ablation: mask/box AP, AP50, AP75 and moving IoU of the motion
 head, semantic AP, parameters, latency) and two plots drawn with OpenCV, `DIR/ap_vs_latency.png` and `DIR/training_curves.png`
 (each run's training losses from its `metrics.jsonl`).
@@ -48,7 +50,7 @@ from imseg_jax.models import yolact
 from imseg_jax.train_state import init_state
 from imseg_jax.train_state import make_setup
 
-BASE_CONFIGS = {False: ('configs/synthetic/default.py', presets.synthetic_default),
+BASE_CONFIGS = {False: ('configs/synthetic/road_scenes.py', presets.road_scenes),
                 True: ('configs/synthetic/tiny.py', presets.synthetic_tiny)}
 TINY_STEPS = 4                    # tiny.py's own num_steps: its schedule stays as it is
 MIN_STEPS = 20                    # fewer steps than this teach nothing; the budget is overrun

@@ -95,14 +95,18 @@ def test_check_config_refuses_frozen_batch_norm_without_weights():
                                                      'default.py')))
 
 
-def test_the_real_footage_config_is_the_default_with_realism_and_ego_motion():
-  default = config_lib.load_config(str(ROOT / 'configs' / 'synthetic' / 'default.py'))
-  cfg = config_lib.load_config(str(ROOT / 'configs' / 'synthetic' / 'real_footage.py'))
-  config_lib.check_config(cfg)
-  assert cfg.datasets.main.synthetic.realism == 1.0 and cfg.model.ego_motion == 'planar'
-  cfg.datasets.main.synthetic.realism = default.datasets.main.synthetic.realism
-  cfg.model.ego_motion = default.model.ego_motion
-  assert cfg.to_dict() == default.to_dict()
+def test_the_default_is_the_road_scenes_config_with_realism_and_ego_motion():
+  synthetic = ROOT / 'configs' / 'synthetic'
+  for arg, ego in ((None, 'planar'), ('rgb', 'none'), ('rgb_rgb', 'none')):
+    spec = '' if arg is None else f':{arg}'
+    road = config_lib.load_config(str(synthetic / 'road_scenes.py') + spec)
+    cfg = config_lib.load_config(str(synthetic / 'default.py') + spec)
+    config_lib.check_config(cfg)
+    assert cfg.datasets.main.synthetic.realism == 1.0 and cfg.model.ego_motion == ego
+    assert road.datasets.main.synthetic.realism == 0.0 and road.model.ego_motion == 'none'
+    cfg.datasets.main.synthetic.realism = 0.0
+    cfg.model.ego_motion = 'none'
+    assert cfg.to_dict() == road.to_dict()
 
 
 def test_training_refuses_frozen_batch_norm_without_weights(repo_root, tmp_path, capsys):

@@ -6,6 +6,7 @@ import os
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -19,6 +20,7 @@ from imseg_jax import export
 from imseg_jax import head_fusion
 from imseg_jax import infer
 from imseg_jax import predict
+from imseg_jax import presets
 from imseg_jax.data import files
 from imseg_jax.data import flow as flow_lib
 from imseg_jax.data import format as fmt
@@ -304,7 +306,8 @@ def test_without_workdir_or_model_the_default_model_is_trained_once(tiny, frames
                                                                     monkeypatch, capsys):
   workdir, _, loaded, _ = tiny
   monkeypatch.setenv('IMSEG_JAX_CACHE', str(tmp_path / 'cache'))
-  default = tmp_path / 'cache' / checkpoints.DEFAULT_MODEL_DIR
+  default = Path(checkpoints.default_model_dir())
+  assert default.parent == tmp_path / 'cache'
   commands = []
 
   def train(command, check):                 # what `python -m imseg_jax.train` leaves behind
@@ -334,3 +337,7 @@ def test_without_workdir_or_model_the_default_model_is_trained_once(tiny, frames
   assert 'did not finish (exit code 130)' in err and 'resume' in err and 'Traceback' not in err
   assert infer.main(['--input', pair, '--output', str(tmp_path / 'x'), '--checkpoint', '3']) == 2
   assert '--checkpoint needs --workdir' in capsys.readouterr().err
+
+  # A changed default config is a model of its own, not the older default's.
+  monkeypatch.setattr(presets, 'synthetic_default', presets.road_scenes)
+  assert Path(checkpoints.default_model_dir()) != default

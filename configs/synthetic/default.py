@@ -4,11 +4,15 @@
   python -m imseg_jax.train --config configs/synthetic/default.py:rgb   # the RGB-only baseline
   python -m imseg_jax.train --config configs/synthetic/default.py:rgb_rgb
 
-The synthetic set (generated once, cached) is seen by a moving camera; only motion tells moving
-from static objects, so the RGB-only variant shows what motion input is worth. Sized to train,
+The synthetic set (generated once, cached) holds the realism scenes: fixed, pole-mounted, slow and
+driving cameras, walkers and riders with swinging limbs, camera effects. Only motion tells moving
+from static objects, so the RGB-only variant shows what motion input is worth; the RGB+OF model's
+motion stream sees the flow minus a robust fit of the camera's planar motion. Sized to train,
 evaluate and write overlays in under 20 minutes on 2 CPU cores. Trained from scratch (no ImageNet
 weights), so unlike the paper's KITTI configs it uses trainable BatchNorm and AdamW, and movers
 whose flow differs from the static world's by at least 3 px (at 256 px width).
+`configs/synthetic/road_scenes.py` is the same model on the original scenes, without the
+compensation.
 
 The settings live in `imseg_jax.presets.synthetic_default`, so `python -m imseg_jax.train` finds
 them in an installed package too.
