@@ -32,14 +32,16 @@ def random_tree(abstract, seed: int = 0):
   return jax.tree_util.tree_map_with_path(fill, abstract)
 
 
-def make_workdir(base, repo_root):
-  """(workdir, root): a synthetic root at ROOT_HW and a workdir with a random-weight checkpoint."""
+def make_workdir(base, repo_root, overrides=()):
+  """(workdir, root): a synthetic root at ROOT_HW and a workdir with a random-weight checkpoint
+  of the tiny multi-task config, with `overrides` ('key=value') applied."""
   root = os.path.join(base, 'root')
   synthetic.generate(root, num_train=1, num_val=NUM_VAL, height=ROOT_HW[0], width=ROOT_HW[1],
                      seed=0, workers=1, progress=False)
   cfg = config_lib.load_config(str(repo_root / 'configs/synthetic/tiny.py') + ':multitask')
   with cfg.unlocked():
     cfg.datasets.main.root = root
+  config_lib.apply_overrides(cfg, list(overrides))
   workdir = os.path.join(base, 'workdir')
   os.makedirs(workdir)
   checkpoints.write_config(workdir, cfg)

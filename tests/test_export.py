@@ -1,4 +1,5 @@
-"""Export: StableHLO and ONNX files of a tiny random-weight multi-task workdir, their parity with
+"""Export: StableHLO and ONNX files of a tiny random-weight multi-task workdir (with the embedded
+default's ego-motion compensation), their parity with
 the Flax model under every runtime, the standalone loader, inference and benchmarks on the files,
 and the command's errors."""
 
@@ -18,6 +19,7 @@ from imseg_jax import exported
 from imseg_jax import infer
 from imseg_jax import predict
 from imseg_jax.data import format as fmt
+from imseg_jax.models import ego_motion
 from imseg_jax.models import yolact
 
 TOLERANCE = 1e-4  # largest difference relative to the largest activation (docs/export.md)
@@ -26,7 +28,8 @@ TOLERANCE = 1e-4  # largest difference relative to the largest activation (docs/
 @pytest.fixture(scope='module')
 def tiny(tmp_path_factory, repo_root):
   """(workdir, root, (cfg, model, variables)) of a random-weight tiny multi-task checkpoint."""
-  workdir, root = make_workdir(tmp_path_factory.mktemp('export'), repo_root)
+  workdir, root = make_workdir(tmp_path_factory.mktemp('export'), repo_root,
+                               ['model.ego_motion=planar'])
   return workdir, root, checkpoints.load_for_inference(workdir)
 
 
@@ -85,9 +88,12 @@ def test_onnx_depthwise_convolutions_are_grouped_convs(tiny, files):
   # ReLU6 is one Clip (export.fuse_clips), not a Max/Min pair.
   assert any(n.op_type == 'Clip' for n in graph.node)
   # jax2onnx puts two Transposes around each Conv; export.optimize_graph cancels those between
-  # convolutions (and folds the batch norms' Mul/Add into them).
+  # convolutions (and folds the batch norms' Mul/Add into them: square roots are left only in the
+  # ego-motion fit's Cholesky factorisations, at most one per parameter of each of its five
+  # solves, where the model has one batch norm per convolution).
   ops = [n.op_type for n in graph.node]
-  assert ops.count('Transpose') < ops.count('Conv') and 'Sqrt' not in ops
+  assert ops.count('Transpose') < ops.count('Conv')
+  assert ops.count('Sqrt') <= ego_motion.NUM_PARAMS * 5 < ops.count('Conv')
 
 
 def test_loader_runs_stablehlo_without_flax_or_the_package(files):

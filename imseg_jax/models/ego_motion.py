@@ -44,9 +44,15 @@ def _design(height: int, width: int, stride: int = 1):
   xs = (jnp.arange(width, dtype=jnp.float32)[::stride] + 0.5) / width * 2 - 1
   y, x = [a.reshape(-1) for a in jnp.meshgrid(ys, xs, indexing='ij')]
   one, zero = jnp.ones_like(x), jnp.zeros_like(x)
-  u_row = jnp.stack([one, x, y, zero, zero, zero, x * x, x * y], axis=-1)
-  v_row = jnp.stack([zero, zero, zero, one, x, y, x * y, y * y], axis=-1)
-  return jnp.stack([u_row, v_row], axis=1)
+  u_row = _stack_last([one, x, y, zero, zero, zero, x * x, x * y])
+  v_row = _stack_last([zero, zero, zero, one, x, y, x * y, y * y])
+  return _stack_last([u_row, v_row]).transpose(0, 2, 1)
+
+
+def _stack_last(arrays) -> jax.Array:
+  """`jnp.stack(arrays, axis=-1)` as a concatenate: the ONNX exporter has no rule for the
+  `stack` primitive of recent JAX versions."""
+  return jnp.concatenate([a[..., None] for a in arrays], axis=-1)
 
 
 def _cholesky_solve(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -64,7 +70,7 @@ def _cholesky_solve(a: jax.Array, b: jax.Array) -> jax.Array:
   x = [None] * n
   for i in reversed(range(n)):                         # L^T x = z
     x[i] = (z[i] - sum(low[k][i] * x[k] for k in range(i + 1, n))) / low[i][i]
-  return jnp.stack(x, axis=-1)
+  return _stack_last(x)
 
 
 def planar_fit(flow: jax.Array, *, stride: int = 4, iterations: int = 4) -> jax.Array:
@@ -78,9 +84,16 @@ def planar_fit(flow: jax.Array, *, stride: int = 4, iterations: int = 4) -> jax.
   target = flow[:, ::stride, ::stride].reshape(batch, -1, 2)          # [B, N, 2]
   ridge = 1e-6 * jnp.eye(NUM_PARAMS, dtype=jnp.float32)
   weights = jnp.ones(target.shape[:2], jnp.float32)                    # [B, N]
+  # The products as explicit dot_generals, in the order jnp.einsum chose for the default's
+  # shapes (so its training is unchanged) at every shape: for others jnp.einsum would also make
+  # products without a contraction, which the ONNX exporter writes as invalid Einsum equations.
+  outer = jax.lax.dot_general(design, design, (((1,), (1,)), ((0,), (0,))))   # [N, 8, 8]
   for i in range(iterations + 1):
-    normal = jnp.einsum('bn,nci,ncj->bij', weights, design, design) + ridge
-    params = _cholesky_solve(normal, jnp.einsum('bn,nci,bnc->bi', weights, design, target))
+    normal = jax.lax.dot_general(outer, weights, (((0,), (1,)), ((), ())))     # [8, 8, B]
+    normal = normal.transpose(2, 1, 0) + ridge
+    weighted = weights[..., None] * target                                     # [B, N, 2]
+    params = _cholesky_solve(
+        normal, jax.lax.dot_general(weighted, design, (((2, 1), (1, 0)), ((), ()))))
     if i < iterations:
       residual2 = jnp.sum((target - jnp.einsum('nci,bi->bnc', design, params)) ** 2, axis=-1)
       scale2 = jnp.mean(residual2, axis=1, keepdims=True) + 1e-12
