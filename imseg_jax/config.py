@@ -78,6 +78,14 @@ def base_config() -> ml_collections.ConfigDict:
   # canvas 1/s its size. Not YOLACT's; off by default (prob 0 draws nothing: the same samples).
   c.data.augment.scale_range = (1.0, 1.0)  # (lo, hi), 0 < lo <= hi
   c.data.augment.scale_prob = 0.0
+  # Flow degradation (motion input 'rgb_of'; not YOLACT's): with probability flow_blur_prob the
+  # resized flow is smoothed by a Gaussian of sigma uniform in flow_blur_sigma (output px) and
+  # gets per-pixel Gaussian noise of std uniform in [0, flow_noise] px, as estimated flow (DIS)
+  # smooths small movers into their surroundings and is noisy where the frame lacks texture.
+  # Off by default (prob 0 draws nothing: the same samples).
+  c.data.augment.flow_blur_prob = 0.0
+  c.data.augment.flow_blur_sigma = (0.5, 2.0)  # (lo, hi), 0 < lo <= hi
+  c.data.augment.flow_noise = 0.3
   c.datasets = ml_collections.ConfigDict()
   c.datasets.main = ml_collections.ConfigDict()
   c.datasets.main.root = ''                # '' = generate the synthetic set into the cache dir
@@ -191,15 +199,18 @@ def check_augment(aug: ml_collections.ConfigDict) -> None:
   if aug.crop_iou_rule not in CROP_IOU_RULES:
     raise ValueError(f'data.augment.crop_iou_rule must be one of {CROP_IOU_RULES}, '
                      f'got {aug.crop_iou_rule!r}')
-  scale_range = aug.scale_range
-  if (not isinstance(scale_range, (tuple, list)) or len(scale_range) != 2
-      or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in scale_range)):
-    raise ValueError(f'data.augment.scale_range must be two numbers (lo, hi), got {scale_range!r}')
-  if not 0 < scale_range[0] <= scale_range[1]:
-    raise ValueError(f'data.augment.scale_range (lo, hi) must have 0 < lo <= hi, '
-                     f'got {tuple(scale_range)}')
-  if not 0 <= aug.scale_prob <= 1:
-    raise ValueError(f'data.augment.scale_prob must be in [0, 1], got {aug.scale_prob!r}')
+  for key in ('scale_range', 'flow_blur_sigma'):
+    value = aug[key]
+    if (not isinstance(value, (tuple, list)) or len(value) != 2
+        or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
+      raise ValueError(f'data.augment.{key} must be two numbers (lo, hi), got {value!r}')
+    if not 0 < value[0] <= value[1]:
+      raise ValueError(f'data.augment.{key} (lo, hi) must have 0 < lo <= hi, got {tuple(value)}')
+  for key in ('scale_prob', 'flow_blur_prob'):
+    if not 0 <= aug[key] <= 1:
+      raise ValueError(f'data.augment.{key} must be in [0, 1], got {aug[key]!r}')
+  if not aug.flow_noise >= 0:
+    raise ValueError(f'data.augment.flow_noise must be >= 0 (px), got {aug.flow_noise!r}')
 
 
 def check_config(cfg: ml_collections.ConfigDict) -> None:

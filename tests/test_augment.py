@@ -519,7 +519,37 @@ def test_zoom_off_is_the_default_and_draws_nothing():
     assert a.random() == b.random()
 
 
+def test_flow_degradation_blurs_and_adds_noise_and_is_off_by_default():
+  s = make_sample()
+  cfg = config_lib.base_config().data.augment
+  assert cfg.flow_blur_prob == 0.0
+  base = dict(photometric_prob=0.5, crop_prob=1.0, mirror_prob=0.5)
+  for seed in range(4):
+    a, b = np.random.default_rng(seed), np.random.default_rng(seed)
+    plain = augment_lib.augment(s, a, aug_cfg(**base), (H, W))
+    # Off: the same samples and draws as without the keys.
+    assert_samples_equal(plain, augment_lib.augment(
+        s, b, aug_cfg(**base, flow_blur_sigma=(1.0, 3.0), flow_noise=1.0), (H, W)))
+    assert a.random() == b.random()
+    # On, without noise: the flow is the Gaussian blur of the same sample's flow, nothing else
+    # changes.
+    blurred = augment_lib.augment(s, np.random.default_rng(seed), aug_cfg(
+        **base, flow_blur_prob=1.0, flow_blur_sigma=(1.5, 1.5), flow_noise=0.0), (H, W))
+    np.testing.assert_allclose(blurred['flow'], cv2.GaussianBlur(plain['flow'], (0, 0), 1.5),
+                               atol=1e-6)
+    assert_samples_equal({k: v for k, v in plain.items() if k != 'flow'},
+                         {k: v for k, v in blurred.items() if k != 'flow'})
+    # With noise: what is added has zero mean and a std below the largest one allowed.
+    noisy = augment_lib.augment(s, np.random.default_rng(seed), aug_cfg(
+        **base, flow_blur_prob=1.0, flow_blur_sigma=(1.5, 1.5), flow_noise=0.5), (H, W))
+    added = noisy['flow'] - blurred['flow']
+    assert 0 < added.std() < 0.55 and abs(added.mean()) < 0.05
+
+
 @pytest.mark.parametrize('key, value, message', [
+    ('flow_blur_sigma', (0.0, 1.0), r'flow_blur_sigma \(lo, hi\) must have 0 < lo <= hi'),
+    ('flow_blur_prob', 2.0, r'flow_blur_prob must be in \[0, 1\], got 2.0'),
+    ('flow_noise', -1.0, r'flow_noise must be >= 0 \(px\), got -1.0'),
     ('scale_range', (2.0, 1.0), r'scale_range \(lo, hi\) must have 0 < lo <= hi, got \(2.0, 1.0\)'),
     ('scale_range', (0.0, 1.0), r'scale_range \(lo, hi\) must have 0 < lo <= hi'),
     ('scale_range', (0.5,), r'scale_range must be two numbers \(lo, hi\), got \(0.5,\)'),

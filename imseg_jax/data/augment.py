@@ -48,7 +48,9 @@ def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, 
   sizes with 4/550 (a fraction meant for normalised boxes), so in effect it drops no box: the
   default 4/550 px does the same; 4.0 drops boxes under 4 px as intended. An instance whose mask
   vanished in the resize is always dropped (YOLACT would keep it with an empty mask target).
-  With `aug_cfg.enabled` False this is `resize_sample` alone.
+  With probability `flow_blur_prob` the resized flow is then blurred and made noisy
+  (`_degrade_flow`); with 0 it draws nothing. With `aug_cfg.enabled` False this is
+  `resize_sample` alone.
 
   The random draws come first and only move boxes: the expand and the zoom define a canvas (mean
   colour, zero flow and masks around the frame; each side up to `expand_max_ratio` /
@@ -107,6 +109,8 @@ def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, 
   if 'flow' in s:
     # The mirror's dx negation after the resize: bilinear weights commute with it exactly.
     s['flow'] = _scale_flow(_render(s['flow'], view, out_hw, (0, 0)), -sx if mirror else sx, sy)
+    if aug_cfg.flow_blur_prob and rng.random() < aug_cfg.flow_blur_prob:
+      s['flow'] = _degrade_flow(s['flow'], rng, aug_cfg.flow_blur_sigma, aug_cfg.flow_noise)
   s['masks'] = _render_masks(sample['masks'], kept, view, out_hw)
   s['boxes'] = boxes * np.array([sx, sy, sx, sy], np.float32)
   wh = s['boxes'][:, 2:] - s['boxes'][:, :2]                       # [N, 2]
@@ -222,6 +226,15 @@ def _scale_flow(flow: np.ndarray, sx: float, sy: float) -> np.ndarray:
   the values of NumPy's broadcast product, which on a last axis of 2 takes ten times as long."""
   flow = np.asarray(flow, np.float32)
   return cv2.multiply(flow, (float(np.float32(sx)), float(np.float32(sy)), 0, 0), dst=flow)
+
+
+def _degrade_flow(flow: np.ndarray, rng: np.random.Generator, sigma_range, noise_max: float):
+  """`flow` [H, W, 2] (px) smoothed by a Gaussian of sigma uniform in `sigma_range` plus
+  per-pixel Gaussian noise of std uniform in [0, `noise_max`]: the config's flow degradation."""
+  sigma = rng.uniform(*sigma_range)
+  noise = rng.uniform(0.0, noise_max)
+  blurred = cv2.GaussianBlur(flow, (0, 0), sigma)
+  return blurred + rng.normal(0.0, noise, blurred.shape).astype(np.float32)
 
 
 def resize_binary_masks(masks: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
