@@ -25,6 +25,7 @@ from imseg_jax import config as config_lib
 from imseg_jax import presets
 from imseg_jax import train_state
 from imseg_jax.errors import RunError
+from imseg_jax.errors import UserError
 
 # Where `default_model_workdir` keeps the embedded default model, under `config.cache_dir()`.
 DEFAULT_MODEL_DIR = 'default_model'
@@ -81,6 +82,42 @@ def write_config(workdir: str, cfg) -> str:
   with open(path, 'w') as f:
     f.write(cfg.to_json(indent=2, sort_keys=True))
   return path
+
+
+# What a resumed run may change (a key, or a prefix ending in '.'): how long it trains, how often
+# it logs, saves and evaluates, how it evaluates, its loader workers; the data sets' roots may
+# move too. Any other change would go on training the checkpoints under a config they were not
+# trained with.
+RESUMABLE_KEYS = ('train.num_steps', 'train.log_every', 'train.ckpt_every', 'train.eval_every',
+                  'train.eval_max_images', 'train.keep_checkpoints', 'train.num_overlays',
+                  'train.prefetch', 'train.max_nonfinite', 'data.num_workers', 'eval.')
+
+
+def _flat_config(cfg: ml_collections.ConfigDict) -> dict:
+  """{'a.b': value} of a config, values as JSON gives them back (tuples as lists)."""
+  def walk(tree, prefix):
+    for key, value in tree.items():
+      if isinstance(value, dict):
+        yield from walk(value, f'{prefix}{key}.')
+      else:
+        yield f'{prefix}{key}', value
+  return dict(walk(json.loads(cfg.to_json()), ''))
+
+
+def check_resume_config(workdir: str, cfg) -> None:
+  """UserError if `cfg` (resolved) differs from the config `workdir`'s checkpoints were trained
+  with (its config.json) in a key a resumed run may not change (RESUMABLE_KEYS), naming each."""
+  saved, new = _flat_config(read_config(workdir)), _flat_config(cfg)
+  changed = [key for key in sorted(set(saved) | set(new))
+             if saved.get(key) != new.get(key) and not key.startswith(RESUMABLE_KEYS)
+             and not (key.startswith('datasets.') and key.endswith('.root'))]
+  if changed:
+    shown = '; '.join(f'{key}: {saved.get(key)!r} -> {new.get(key)!r}' for key in changed[:5])
+    more = f' (and {len(changed) - 5} more)' if len(changed) > 5 else ''
+    raise UserError(f'{workdir} holds checkpoints trained with another config: {shown}{more}. '
+                    'Resume with the config it was trained with (only the training length, '
+                    'logging, checkpoint, evaluation and loader settings may change) or train '
+                    'in a new workdir')
 
 
 def read_config(workdir: str) -> ml_collections.ConfigDict:

@@ -6,9 +6,11 @@ With no `--config` it runs the embedded default (`imseg_jax.presets.synthetic_de
 `configs/synthetic/default.py`): it makes the synthetic road-scene data set (cached), trains a
 small RGB+OF model on the CPU, evaluates it and writes sample overlays. With no `--workdir` it uses
 `workdirs/<config folder>_<config name>[-<arg>]` (`workdirs/synthetic_default` for the default).
-Running again with the same workdir resumes from its latest checkpoint. With the
-JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID variables (or in a multi-task SLURM
-step) it is one of several processes training one model (`imseg_jax.hosts`, docs/multihost.md).
+Running again with the same workdir resumes from its latest checkpoint (a config changed in more
+than its length, logging, checkpoint, evaluation or loader settings is an error naming the keys).
+With the JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID variables (or in a
+multi-task SLURM step) it is one of several processes training one model (`imseg_jax.hosts`,
+docs/multihost.md).
 Bad input (a config key, a data file) ends with one error line and exit code 2, a run that cannot
 go on with exit code 1.
 """

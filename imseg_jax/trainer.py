@@ -396,6 +396,10 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
   progress = progress and primary
   os.makedirs(workdir, exist_ok=True)
   cfg = hosts.primary_first(lambda: datasets.resolve_datasets(cfg, progress))
+  manager = checkpoints.checkpoint_manager(workdir, cfg)
+  if manager.latest_step() is not None:
+    checkpoints.check_resume_config(workdir, cfg)
+  hosts.barrier('imseg_jax.trainer.config_checked')     # every process read it before it is new
   if primary:
     checkpoints.write_config(workdir, cfg)
   setup = make_setup(cfg)
@@ -403,7 +407,6 @@ def train_and_evaluate(cfg, workdir: str, *, progress: bool = True) -> dict:
   finite_inputs = []                           # per batch of this run: were its inputs finite?
   iterators = {head: _InputWatch(it, finite_inputs)
                for head, it in make_train_iterators(cfg).items()}
-  manager = checkpoints.checkpoint_manager(workdir, cfg)
   if manager.latest_step() is not None:
     state, saved_data = checkpoints.restore_checkpoint(manager, setup,
                                                        sharding=runner.replicated)

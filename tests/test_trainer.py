@@ -171,6 +171,16 @@ def test_sigint_checkpoints_and_resume_equals_uninterrupted(repo_root, cache, tm
   assert config['datasets']['main']['root'].startswith(str(cache))
   assert len(list((tmp_path / 'resumed' / 'overlays').glob('*.png'))) == 2
 
+  # Resuming under another learning rate and model is refused, naming the keys, before anything
+  # is written; a longer run with other logging is a resume.
+  changed = tiny_config(repo_root, **overrides, **{'train.lr': 0.5, 'model.num_prototypes': 4})
+  with pytest.raises(errors.UserError, match=r"trained with another config: "
+                     r"model.num_prototypes: 8 -> 4; train.lr: 0.001 -> 0.5\. Resume"):
+    trainer.train_and_evaluate(changed, str(tmp_path / 'resumed'), progress=False)
+  assert json.loads((tmp_path / 'resumed' / 'config.json').read_text()) == config
+  checkpoints.check_resume_config(str(tmp_path / 'resumed'), tiny_config(
+      repo_root, **dict(overrides, **{'train.num_steps': 9, 'train.log_every': 3})))
+
 
 def test_consecutive_nonfinite_losses_stop_the_run(repo_root, cache, tmp_path, monkeypatch):
   cfg = tiny_config(repo_root, **{'train.num_steps': 6, 'train.max_nonfinite': 2})
