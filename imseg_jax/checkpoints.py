@@ -93,7 +93,7 @@ RESUMABLE_KEYS = ('train.num_steps', 'train.log_every', 'train.ckpt_every', 'tra
                   'train.prefetch', 'train.max_nonfinite', 'data.num_workers', 'eval.')
 
 
-def _flat_config(cfg: ml_collections.ConfigDict) -> dict:
+def flat_config(cfg: ml_collections.ConfigDict) -> dict:
   """{'a.b': value} of a config, values as JSON gives them back (tuples as lists)."""
   def walk(tree, prefix):
     for key, value in tree.items():
@@ -107,7 +107,7 @@ def _flat_config(cfg: ml_collections.ConfigDict) -> dict:
 def check_resume_config(workdir: str, cfg) -> None:
   """UserError if `cfg` (resolved) differs from the config `workdir`'s checkpoints were trained
   with (its config.json) in a key a resumed run may not change (RESUMABLE_KEYS), naming each."""
-  saved, new = _flat_config(read_config(workdir)), _flat_config(cfg)
+  saved, new = flat_config(read_config(workdir)), flat_config(cfg)
   changed = [key for key in sorted(set(saved) | set(new))
              if saved.get(key) != new.get(key) and not key.startswith(RESUMABLE_KEYS)
              and not (key.startswith('datasets.') and key.endswith('.root'))]

@@ -16,16 +16,6 @@ from imseg_jax.data import files
 RUNS = ['rgb', 'multitask']
 
 
-def _flat(cfg) -> dict:
-  def walk(d, prefix):
-    for k, v in d.items():
-      if isinstance(v, dict):
-        yield from walk(v, f'{prefix}{k}.')
-      else:
-        yield f'{prefix}{k}', v
-  return dict(walk(cfg.to_dict(), ''))
-
-
 def _table(markdown: str, title: str) -> list[list[str]]:
   """Rows (header first, separator dropped) of the table under `## title`."""
   section = markdown.split(f'## {title}\n', 1)[1].split('\n## ', 1)[0]
@@ -59,7 +49,7 @@ def test_set_num_steps_scales_the_schedule(repo_root):
 
 
 def test_each_run_changes_only_its_ablation():
-  base = _flat(reproduce.run_config('rgb_of', 100))
+  base = checkpoints.flat_config(reproduce.run_config('rgb_of', 100))
   expected = {
       'rgb': {'model.motion_mode'}, 'rgb_rgb': {'model.motion_mode'}, 'rgb_of': set(),
       'rgb_of_ws': {'model.shared_streams'}, 'shufflenet_v2': {'model.backbone'},
@@ -70,10 +60,10 @@ def test_each_run_changes_only_its_ablation():
   }
   assert set(expected) == set(reproduce.RUNS)
   for name, keys in expected.items():
-    flat = _flat(reproduce.run_config(name, 100))
+    flat = checkpoints.flat_config(reproduce.run_config(name, 100))
     assert {k for k in flat if flat[k] != base[k]} == keys, name
   assert base['train.num_steps'] == 100 and base['train.num_overlays'] == 0
-  assert _flat(reproduce.run_config('resnet50', 100))['model.width_multiplier'] == 0.25
+  assert checkpoints.flat_config(reproduce.run_config('resnet50', 100))['model.width_multiplier'] == 0.25
   assert {n for _, names in reproduce.GROUPS for n in names} == set(reproduce.RUNS)
   with pytest.raises(ValueError, match='unknown run'):
     reproduce.run_config('rgb_of_xl', 100)
