@@ -63,7 +63,8 @@ def test_each_run_changes_only_its_ablation():
     flat = checkpoints.flat_config(reproduce.run_config(name, 100))
     assert {k for k in flat if flat[k] != base[k]} == keys, name
   assert base['train.num_steps'] == 100 and base['train.num_overlays'] == 0
-  assert checkpoints.flat_config(reproduce.run_config('resnet50', 100))['model.width_multiplier'] == 0.25
+  resnet = checkpoints.flat_config(reproduce.run_config('resnet50', 100))
+  assert resnet['model.width_multiplier'] == 0.25
   assert {n for _, names in reproduce.GROUPS for n in names} == set(reproduce.RUNS)
   with pytest.raises(ValueError, match='unknown run'):
     reproduce.run_config('rgb_of_xl', 100)
