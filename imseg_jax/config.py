@@ -9,8 +9,11 @@ from __future__ import annotations
 
 import argparse
 import ast
+import ctypes
+import importlib.metadata
 import importlib.util
 import os
+import pkgutil
 import sys
 
 import ml_collections
@@ -39,6 +42,52 @@ def enable_compilation_cache() -> None:
   import jax  # pylint: disable=import-outside-toplevel  (already imported: no cost)
   if not jax.config.jax_compilation_cache_dir:
     jax.config.update('jax_compilation_cache_dir', path)
+
+
+# glibc mallopt parameters (malloc.h).
+_M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8
+
+
+def reuse_host_memory() -> bool:
+  """On a CPU-only run, makes glibc's malloc keep freed memory for reuse instead of giving it back
+  to the system, so a jitted step does not page its temporary buffer in again on every call.
+  Returns whether it applied: not where the C library is not glibc, an accelerator may run the
+  computations (`_cpu_only`), or IMSEG_JAX_REUSE_MEMORY is 0.
+
+  XLA:CPU allocates each executable's temporary buffer (about 250 MB for the default's train
+  step) when it runs and frees it after. glibc serves a block that large with a fresh mmap, even
+  from a worker thread's arena, and unmaps it on free, so every step faults 60,000 zeroed pages
+  in: about a quarter of the step's time on the 2-core Xeon. One arena, no mmap and no trimming
+  make such blocks come from the heap and go back to it. The cost is memory: what the process
+  freed stays with it, and the heap keeps a few blocks more than it uses at once (the default's
+  training peaks at 2.5 GB resident instead of 1.8). It must run before the JAX backend starts
+  (its threads pick their arena on their first allocation); later it changes little.
+  """
+  if os.environ.get('IMSEG_JAX_REUSE_MEMORY', '1') == '0' or not _cpu_only():
+    return False
+  try:
+    libc = ctypes.CDLL(None)
+    libc.gnu_get_libc_version  # pylint: disable=pointless-statement  (glibc only)
+  except (OSError, AttributeError):
+    return False
+  settings = ((_M_ARENA_MAX, 1), (_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, 2 ** 31 - 1))
+  return all(libc.mallopt(param, value) == 1 for param, value in settings)
+
+
+def _cpu_only() -> bool:
+  """Whether JAX can only run on the CPU, found without starting a backend: JAX_PLATFORMS is
+  'cpu', or it is unset and no accelerator plugin (a `jax_plugins` module or entry point, such as
+  the CUDA plugin, or libtpu) is installed."""
+  platforms = os.environ.get('JAX_PLATFORMS', '')
+  if platforms:
+    return platforms == 'cpu'
+  if importlib.util.find_spec('libtpu') is not None:
+    return False
+  if importlib.util.find_spec('jax_plugins') is not None:
+    import jax_plugins  # pylint: disable=import-outside-toplevel  (a namespace package)
+    if any(pkgutil.iter_modules(jax_plugins.__path__)):
+      return False
+  return not importlib.metadata.entry_points(group='jax_plugins')
 
 
 def head_params_key(head: str) -> str:

@@ -8,10 +8,12 @@
   exit code 1.
 
 `command(main)` wraps a command's `main(argv) -> int` so that these end as one `error: ...` line
-on stderr with their exit code instead of a traceback; it also turns on the persistent XLA
-compilation cache (`config.enable_compilation_cache`) for every command. `quiet_absl()` keeps the libraries' absl
-warnings that say nothing about the user's input (orbax's "read only" notes when evaluation and
-inference open a workdir) off the command's output.
+on stderr with their exit code instead of a traceback; for every command it also makes freed
+host memory stay with the process (`config.reuse_host_memory`, before the JAX backend starts) and
+turns on the persistent XLA compilation cache (`config.enable_compilation_cache`).
+`quiet_absl()` keeps the libraries' absl warnings that say nothing about the user's input
+(orbax's "read only" notes when evaluation and inference open a workdir) off the command's
+output.
 """
 
 from __future__ import annotations
@@ -62,6 +64,7 @@ def command(main):
 
   @functools.wraps(main)
   def wrapped(argv=None) -> int:
+    config.reuse_host_memory()
     config.enable_compilation_cache()
     try:
       return main(argv)

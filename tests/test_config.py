@@ -1,7 +1,11 @@
 """Config loading, command-line overrides and the training-config check."""
 
+import ctypes
 import json
+import os
 import pathlib
+import subprocess
+import sys
 
 import pytest
 
@@ -131,3 +135,44 @@ def test_a_saved_config_without_newer_keys_loads_with_their_defaults(repo_root, 
   assert loaded.datasets.davis.root == '/data/davis'
   assert loaded.model.heads == cfg.model.heads and isinstance(loaded.model.heads, tuple)
   assert loaded.model.anchors.scales == cfg.model.anchors.scales
+
+
+
+_STEADY_FAULTS = '''
+import resource
+from imseg_jax import config
+applied = config.reuse_host_memory()
+import jax, jax.numpy as jnp
+
+def loss(w, x):
+  for _ in range(3):
+    x = jax.nn.relu(jax.lax.conv_general_dilated(x, w, (1, 1), 'SAME'))
+  return x.sum()
+
+grad = jax.jit(jax.grad(loss))                     # 80 MiB of temporaries in every call
+w, x = jnp.full((16, 16, 3, 3), 0.01), jnp.ones((8, 16, 128, 160))
+faults = []
+for _ in range(30):
+  before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+  grad(w, x).block_until_ready()
+  faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+print(applied, sorted(faults[-15:])[7])             # the median of the last 15 calls
+'''
+
+
+@pytest.mark.skipif(not hasattr(ctypes.CDLL(None), 'gnu_get_libc_version'), reason='glibc only')
+def test_reuse_host_memory_stops_a_steps_temporaries_faulting_in_on_every_call():
+  """A jitted gradient's 80 MiB of temporaries come from mmap and go back on free, so every call
+  faults them in again (20,480 pages of 4 KiB); after `reuse_host_memory` the heap keeps them,
+  and once it holds enough blocks (a few calls) most calls fault nothing in."""
+  faults = {}
+  for value in ('1', '0'):
+    env = {**os.environ, 'IMSEG_JAX_REUSE_MEMORY': value, 'JAX_PLATFORMS': 'cpu'}
+    out = subprocess.run([sys.executable, '-c', _STEADY_FAULTS], env=env, check=True,
+                         capture_output=True, text=True).stdout.split()
+    assert out[0] == str(value == '1')
+    faults[value] = int(out[1])
+  assert faults['1'] < 100, faults
+  thp = pathlib.Path('/sys/kernel/mm/transparent_hugepage/enabled')
+  if not thp.exists() or '[always]' not in thp.read_text():  # 4 KiB pages, not 2 MiB ones
+    assert faults['0'] > 10_000, faults
