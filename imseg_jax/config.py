@@ -210,6 +210,9 @@ def base_config() -> ml_collections.ConfigDict:
   c.train.lr_steps = (280_000, 600_000)
   c.train.lr_decay = 0.1
   c.train.grad_clip = 0.0                  # global-norm clip (0 = off)
+  # Per motion-task sample, probability that its frame is replaced by the mean colour (RGB+OF):
+  # the motion head must then find the movers in the motion input alone (trainer.train_step).
+  c.train.frame_dropout = 0.0
   c.train.tasks = ml_collections.ConfigDict()  # one entry per head in model.heads
   c.train.tasks.motion = ml_collections.ConfigDict(dict(dataset='main', steps=1))
   c.train.tasks.semantic = ml_collections.ConfigDict(dict(dataset='main', steps=1))
@@ -265,7 +268,8 @@ def check_augment(aug: ml_collections.ConfigDict) -> None:
 def check_config(cfg: ml_collections.ConfigDict) -> None:
   """Refuses a training config that would not train the model it describes; raises ValueError.
 
-  The `data.augment` keys must pass `check_augment`. `model.dtype` must be one of DTYPES. Frozen
+  The `data.augment` keys must pass `check_augment`. `model.dtype` must be one of DTYPES.
+  `train.frame_dropout` must be a probability, and above 0 only with RGB+OF input. Frozen
   BatchNorm (`model.frozen_bn`) and frozen backbone stages (`model.freeze_stages`) keep what the
   backbone starts with, which is only worth keeping when it is pretrained (`model.pretrained`).
   A randomly initialised BatchNorm is the identity (mean 0, variance 1, scale 1, bias 0): frozen,
@@ -274,6 +278,14 @@ def check_config(cfg: ml_collections.ConfigDict) -> None:
   check_augment(cfg.data.augment)
   model = cfg.model
   check_dtype(model.dtype)
+  dropout = cfg.train.frame_dropout
+  if not 0 <= dropout <= 1:
+    raise ValueError(f'train.frame_dropout must be a probability in [0, 1], got {dropout!r}')
+  if dropout and model.motion_mode != 'rgb_of':
+    raise ValueError(
+        f'train.frame_dropout is {dropout} but model.motion_mode is {model.motion_mode!r}: '
+        'without the frame only optical flow (rgb_of) still shows what moves; the RGB-only model '
+        'has nothing else and the paired frame alone shows no motion.')
   if model.pretrained:
     return
   if model.frozen_bn:

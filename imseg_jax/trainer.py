@@ -83,7 +83,9 @@ def train_step(setup: Setup, state: TrainState, batch: dict, rng: jax.Array, tas
   """One SGD step of `task` on `batch`: updates the trunk and `task`'s head, nothing else.
 
   Pure: the same inputs give the same outputs. A non-finite loss or gradient leaves the state
-  unchanged (the step counter still advances) and is counted in `nonfinite_streak`.
+  unchanged (the step counter still advances) and is counted in `nonfinite_streak`. With
+  `train.frame_dropout` p, a motion step shows each sample's frame as the mean colour with
+  probability p (drawn from `rng`), so the head learns to find movers from the flow alone.
   """
   cfg = setup.cfg
   head_part = config_lib.head_params_key(task)
@@ -93,12 +95,18 @@ def train_step(setup: Setup, state: TrainState, batch: dict, rng: jax.Array, tas
   dropout_rng = jax.random.fold_in(rng, 1)
   if axis_name is not None:
     dropout_rng = jax.random.fold_in(dropout_rng, jax.lax.axis_index(axis_name))
+  image = batch['image']
+  if task == 'motion' and cfg.train.frame_dropout:
+    # The mean colour is 0 after normalisation; each device draws for its own samples.
+    dropped = jax.random.bernoulli(jax.random.fold_in(dropout_rng, 1), cfg.train.frame_dropout,
+                                   image.shape[:1])
+    image = jnp.where(dropped[:, None, None, None], jnp.zeros((), image.dtype), image)
 
   def loss_fn(trained_params):
     params = merge_params({**state.params, **trained_params})
     variables = {'params': params, 'batch_stats': state.batch_stats}
     with layers.batch_axis(axis_name):      # BatchNorm: the global batch's statistics
-      outputs, new_vars = setup.model.apply(variables, batch['image'], batch.get('motion'),
+      outputs, new_vars = setup.model.apply(variables, image, batch.get('motion'),
                                             train=True, mutable=mutable,
                                             rngs={'dropout': dropout_rng})
     targets = losses.task_targets(batch, task)

@@ -117,6 +117,34 @@ def test_loss_goes_down_on_repeated_batch(multitask):
   assert np.mean(losses[-3:]) < 0.8 * np.mean(losses[:3]), losses
 
 
+def test_frame_dropout_shows_motion_steps_the_mean_colour_and_leaves_semantic_steps(multitask):
+  """With train.frame_dropout 1 a motion step is the plain step on frames of the mean colour (0
+  after normalisation); a semantic step is the plain step."""
+  cfg, setup, runner, batches = multitask
+  dropping = cfg.copy_and_resolve_references()
+  dropping.train.frame_dropout = 1.0
+  drop_runner = trainer.Runner(train_state.make_setup(dropping))
+  state = lambda: train_state.init_state(setup, jax.random.key(0))  # a step donates its state
+  for task in ('motion', 'semantic'):
+    plain = dict(batches[task])
+    if task == 'motion':
+      plain['image'] = jnp.zeros_like(plain['image'])
+    expected, _ = runner.step(runner.replicate(state()),
+                              runner.shard_batch(jax.device_get(plain)), jax.random.key(1), task)
+    got, _ = drop_runner.step(drop_runner.replicate(state()), batches[task], jax.random.key(1),
+                              task)
+    assert _leaves_equal(jax.device_get(got.params), jax.device_get(expected.params)), task
+
+
+def test_frame_dropout_is_checked(repo_root):
+  cfg = tiny_config(repo_root, 'rgb_rgb', **{'train.frame_dropout': 0.5})
+  with pytest.raises(ValueError, match="frame_dropout is 0.5 but model.motion_mode is 'rgb_rgb'"):
+    config_lib.check_config(cfg)
+  cfg = tiny_config(repo_root, **{'train.frame_dropout': 1.5})
+  with pytest.raises(ValueError, match=r'frame_dropout must be a probability in \[0, 1\]'):
+    config_lib.check_config(cfg)
+
+
 class _Wrapped:
   """A training iterator that calls `hook(n, batch)` on its n-th batch (from 1)."""
 
