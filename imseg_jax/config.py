@@ -59,8 +59,8 @@ def reuse_host_memory() -> bool:
   from a worker thread's arena, and unmaps it on free, so every step faults 60,000 zeroed pages
   in: about a quarter of the step's time on the 2-core Xeon. One arena, no mmap and no trimming
   make such blocks come from the heap and go back to it. The cost is memory: what the process
-  freed stays with it, and the heap keeps a few blocks more than it uses at once (the default's
-  training peaks at 2.5 GB resident instead of 1.8). It must run before the JAX backend starts
+  freed stays with it, and the heap keeps a few blocks more than it uses at once (a 300-step run
+  of the default peaked at 2.5 GB resident instead of 1.8). It must run before the JAX backend starts
   (its threads pick their arena on their first allocation); later it changes little.
   """
   if os.environ.get('IMSEG_JAX_REUSE_MEMORY', '1') == '0' or not _cpu_only():

@@ -137,7 +137,6 @@ def test_a_saved_config_without_newer_keys_loads_with_their_defaults(repo_root, 
   assert loaded.model.anchors.scales == cfg.model.anchors.scales
 
 
-
 _STEADY_FAULTS = '''
 import resource
 from imseg_jax import config
