@@ -45,7 +45,7 @@ def enable_compilation_cache() -> None:
 
 
 # glibc mallopt parameters (malloc.h).
-_M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8
+_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
 
 
 def reuse_host_memory() -> bool:
@@ -55,13 +55,18 @@ def reuse_host_memory() -> bool:
   computations (`_cpu_only`), or IMSEG_JAX_REUSE_MEMORY is 0.
 
   XLA:CPU allocates each executable's temporary buffer (about 250 MB for the default's train
-  step) when it runs and frees it after. glibc serves a block that large with a fresh mmap, even
-  from a worker thread's arena, and unmaps it on free, so every step faults 60,000 zeroed pages
-  in: about a quarter of the step's time on the 2-core Xeon. One arena, no mmap and no trimming
-  make such blocks come from the heap and go back to it. The cost is memory: what the process
-  freed stays with it, and the heap keeps a few blocks more than it uses at once (a 300-step run
-  of the default peaked at 2.5 GB resident instead of 1.8). It must run before the JAX backend starts
-  (its threads pick their arena on their first allocation); later it changes little.
+  step) in the thread that runs it and frees it after. glibc serves a block that large with a
+  fresh mmap and unmaps it on free, so every step faulted 60,000 zeroed pages in: about a
+  quarter of the step's time on the 2-core Xeon. So this turns mmap off and trimming off, and
+  turns JAX's asynchronous CPU dispatch off (`jax_cpu_enable_async_dispatch`): a program then runs
+  from the calling thread, whose main heap grows for such a block and keeps it. A worker thread's
+  heap cannot (glibc caps those at 64 MB and maps larger blocks whatever M_MMAP_MAX says); making
+  every thread share the main heap (M_ARENA_MAX 1) also worked, but after a compile in the same
+  process, whose freed memory then lies in that one heap, every step took twice as long.
+
+  What the process freed stays with it, which added little to the peak resident size of the
+  default's train step (2.35 GB against 2.39 without this, after a compile). It must run before
+  the JAX backend starts; later it changes little.
   """
   if os.environ.get('IMSEG_JAX_REUSE_MEMORY', '1') == '0' or not _cpu_only():
     return False
@@ -70,7 +75,9 @@ def reuse_host_memory() -> bool:
     libc.gnu_get_libc_version  # pylint: disable=pointless-statement  (glibc only)
   except (OSError, AttributeError):
     return False
-  settings = ((_M_ARENA_MAX, 1), (_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, 2 ** 31 - 1))
+  import jax  # pylint: disable=import-outside-toplevel  (starts no backend)
+  jax.config.update('jax_cpu_enable_async_dispatch', False)   # read when the CPU client starts
+  settings = ((_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, 2 ** 31 - 1))
   return all(libc.mallopt(param, value) == 1 for param, value in settings)
 
 
