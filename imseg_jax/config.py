@@ -75,10 +75,12 @@ def reuse_host_memory() -> bool:
     libc.gnu_get_libc_version  # pylint: disable=pointless-statement  (glibc only)
   except (OSError, AttributeError):
     return False
+  settings = ((_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, 2 ** 31 - 1))
+  if not all(libc.mallopt(param, value) == 1 for param, value in settings):
+    return False
   import jax  # pylint: disable=import-outside-toplevel  (starts no backend)
   jax.config.update('jax_cpu_enable_async_dispatch', False)   # read when the CPU client starts
-  settings = ((_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, 2 ** 31 - 1))
-  return all(libc.mallopt(param, value) == 1 for param, value in settings)
+  return True
 
 
 def _cpu_only() -> bool:

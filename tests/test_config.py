@@ -162,8 +162,9 @@ print(applied, sorted(faults[-15:])[7])             # the median of the last 15 
 @pytest.mark.skipif(not hasattr(ctypes.CDLL(None), 'gnu_get_libc_version'), reason='glibc only')
 def test_reuse_host_memory_stops_a_steps_temporaries_faulting_in_on_every_call():
   """A jitted gradient's 80 MiB of temporaries come from mmap and go back on free, so every call
-  faults them in again (20,480 pages of 4 KiB); after `reuse_host_memory` the heap keeps them,
-  and once it holds enough blocks (a few calls) most calls fault nothing in."""
+  faults them in again (20,480 pages of 4 KiB); after `reuse_host_memory` (mmap off, and the
+  program run from the calling thread, whose heap can hold them) the heap keeps them, and once it
+  holds enough blocks (a few calls) most calls fault nothing in."""
   faults = {}
   for value in ('1', '0'):
     env = {**os.environ, 'IMSEG_JAX_REUSE_MEMORY': value, 'JAX_PLATFORMS': 'cpu'}
