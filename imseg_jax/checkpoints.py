@@ -90,7 +90,8 @@ def write_config(workdir: str, cfg) -> str:
 # trained with.
 RESUMABLE_KEYS = ('train.num_steps', 'train.log_every', 'train.ckpt_every', 'train.eval_every',
                   'train.eval_max_images', 'train.keep_checkpoints', 'train.num_overlays',
-                  'train.prefetch', 'train.max_nonfinite', 'data.num_workers', 'eval.')
+                  'train.prefetch', 'train.max_nonfinite', 'data.num_workers', 'data.frame_cache',
+                  'eval.')
 
 
 def flat_config(cfg: ml_collections.ConfigDict) -> dict:

@@ -122,6 +122,9 @@ def base_config() -> ml_collections.ConfigDict:
   # Grain worker processes: -1 auto (none on a CPU-only run, else half the cores up to 8), 0
   # in-process, or a count.
   c.data.num_workers = -1
+  # Folder keeping decoded frames (3 bytes a pixel) so later epochs skip the PNG/JPEG decode;
+  # '' decodes every time. Keyed by the files' contents: never stale, deletable at any time.
+  c.data.frame_cache = ''
   c.data.augment = ml_collections.ConfigDict()
   c.data.augment.enabled = True
   c.data.augment.photometric_prob = 0.5    # each photometric change (RGB only) with this probability

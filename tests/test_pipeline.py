@@ -300,3 +300,43 @@ def test_masks_at_the_losses_sizes(root):
     assert b['masks'][b['valid']].any()
     assert_batches_equal({k: v for k, v in a.items() if k != 'masks'},
                          {k: v for k, v in b.items() if 'masks' not in k})
+
+
+def test_frame_cache_gives_the_same_batches_and_decodes_each_frame_once(root, tfds_dir, tmp_path,
+                                                                        monkeypatch):
+  """`data.frame_cache`: the batches of a run without it, for a canonical root and a TFDS
+  dataset (frame and pair), one .npy per distinct frame, and no decode on the second pass."""
+  for dataset, name in ((root, 'canonical'), (tfds_dir, 'tfds')):
+    cache = tmp_path / name
+    make = lambda **kw: pipeline.make_loader(dataset, 'train', data_cfg(**kw), 'rgb_rgb', 2,
+                                             train=True, seed=5, shard_index=0, shard_count=1)
+    expected = batches(make(), 4)
+    for a, b in zip(expected, batches(make(frame_cache=str(cache)), 4)):
+      assert_batches_equal(a, b)
+    entries = sorted(cache.glob('*/*.npy'))
+    assert len(entries) == 2 * NUM_FRAMES          # each frame and each pair, once
+    decoded = []
+    monkeypatch.setattr(files, 'imdecode', lambda *a: decoded.append(a) or 1 / 0)
+    for a, b in zip(expected, batches(make(frame_cache=str(cache)), 4)):
+      assert_batches_equal(a, b)
+    assert not decoded
+    monkeypatch.undo()
+
+
+def test_frame_cache_rewrites_a_damaged_entry_and_survives_a_failed_write(tmp_path, monkeypatch):
+  monkeypatch.setattr(files.DecodedCache, '_write_failed', False)   # warned once per process
+  frame = np.random.default_rng(1).integers(0, 256, (6, 5, 3), dtype=np.uint8)
+  files.write_image(tmp_path / 'f.png', frame)
+  data = files.read_bytes(tmp_path / 'f.png')
+  cache = files.DecodedCache(tmp_path / 'cache')
+  np.testing.assert_array_equal(cache.image(data, 'f.png'), frame)
+  entry = cache.path(data)
+  with open(entry, 'r+b') as f:                     # a damaged entry: decoded and written again
+    f.truncate(40)
+  np.testing.assert_array_equal(cache.image(data, 'f.png'), frame)
+  np.testing.assert_array_equal(np.load(entry), frame)
+  blocked = files.DecodedCache(tmp_path / 'f.png')  # a file where the folder should be
+  with pytest.warns(UserWarning, match='cannot write'):
+    np.testing.assert_array_equal(blocked.image(data, 'f.png'), frame)
+  with pytest.raises(DataError, match='bad.png: corrupt'):
+    cache.image(b'not an image', 'bad.png')

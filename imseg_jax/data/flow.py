@@ -8,6 +8,7 @@ found at (x + dx, y + dy) in the paired frame, so `warp(pair, flow)` reproduces 
 
 from __future__ import annotations
 
+import os
 import pathlib
 
 import cv2
@@ -47,18 +48,26 @@ def _check_flow(flow, what) -> np.ndarray:
 
 
 def read_flo(path) -> np.ndarray:
-  """Reads a Middlebury .flo file: float32 [H, W, 2]."""
-  raw = files.read_bytes(path)
-  if len(raw) < 12 or np.frombuffer(raw, '<f4', 1)[0] != _FLO_MAGIC:
-    raise DataError(f'{path}: not a .flo file (bad magic number)')
-  width, height = (int(v) for v in np.frombuffer(raw, '<i4', 2, offset=4))
-  if width <= 0 or height <= 0:
-    raise DataError(f'{path}: bad .flo size {width}x{height}')
-  expected = 12 + width * height * 8
-  if len(raw) != expected:
-    raise DataError(f'{path}: .flo of {width}x{height} needs {expected} bytes, file has '
-                    f'{len(raw)} (truncated or corrupt)')
-  return np.frombuffer(raw, '<f4', offset=12).reshape(height, width, 2).copy()
+  """Reads a Middlebury .flo file: float32 [H, W, 2] (read straight into the array)."""
+  try:
+    with open(path, 'rb') as f:
+      header = f.read(12)
+      size = os.fstat(f.fileno()).st_size
+      if len(header) < 12 or np.frombuffer(header, '<f4', 1)[0] != _FLO_MAGIC:
+        raise DataError(f'{path}: not a .flo file (bad magic number)')
+      width, height = (int(v) for v in np.frombuffer(header, '<i4', 2, offset=4))
+      if width <= 0 or height <= 0:
+        raise DataError(f'{path}: bad .flo size {width}x{height}')
+      expected = 12 + width * height * 8
+      if size != expected:
+        raise DataError(f'{path}: .flo of {width}x{height} needs {expected} bytes, file has '
+                        f'{size} (truncated or corrupt)')
+      flow = np.empty((height, width, 2), '<f4')
+      if f.readinto(memoryview(flow).cast('B')) != flow.nbytes:
+        raise DataError(f'{path}: .flo file changed while it was read')
+  except OSError as e:
+    raise DataError(f'{path}: cannot read file ({e.strerror or e})') from e
+  return flow
 
 
 def write_flo(path, flow) -> None:

@@ -444,15 +444,16 @@ def read_split(root, split: str) -> Split:
 # Frames.
 
 
-def read_frame(root, image: dict, need_flow: bool = False, need_pair: bool = True) -> dict:
+def read_frame(root, image: dict, need_flow: bool = False, need_pair: bool = True,
+               frame_cache: str = '') -> dict:
   """Reads an image entry's frame, its pair unless `need_pair` is False (RGB uint8 [H, W, 3])
   and, if asked, its flow; what is not asked for is not read (a PNG decode at KITTI size takes
-  several milliseconds).
+  several milliseconds). Frames go through `files.DecodedCache` in `frame_cache`, if given.
 
   Flow is float32 [H, W, 2]; a DataError names the file of any size mismatch.
   """
   frame_file = image_path(root, image)
-  frame = files.read_image(frame_file)
+  frame = files.read_image(frame_file, frame_cache)
   expected = (image['height'], image['width'])
   if frame.shape[:2] != expected:
     raise DataError(f'{frame_file}: size {frame.shape[1]}x{frame.shape[0]} differs from the JSON '
@@ -460,7 +461,7 @@ def read_frame(root, image: dict, need_flow: bool = False, need_pair: bool = Tru
   out = {'image': frame}
   if need_pair:
     pair_file = pair_path(root, image)
-    pair = files.read_image(pair_file)
+    pair = files.read_image(pair_file, frame_cache)
     if pair.shape != frame.shape:
       raise DataError(f'{frame_file} ({frame.shape[1]}x{frame.shape[0]}) and its pair {pair_file} '
                       f'({pair.shape[1]}x{pair.shape[0]}) differ in size')

@@ -80,15 +80,16 @@ class FrameSource:
   else computed with that method from the frame and its pair), pixel corner `boxes` [N, 4], `masks`
   uint8 [N, H, W], `classes` (1..C, the position of the category name in `categories`), `moving`,
   `crowd` and `image_id`. Files of arrays not asked for are not read: training RGB+OF or RGB
-  decodes no pair.
+  decodes no pair. With a `frame_cache` folder, frames are decoded once (`files.DecodedCache`).
   """
 
   def __init__(self, root, split: str, categories, need_flow: bool, flow_source: str = 'file',
-               need_pair: bool = True):
+               need_pair: bool = True, frame_cache: str = ''):
     _check_flow_source(flow_source)
     self.root, self.split = str(root), split
     self._data = fmt.read_split(self.root, split)
     self._need_flow, self._flow_source, self._need_pair = need_flow, flow_source, need_pair
+    self._frame_cache = frame_cache
     self._label_of = {name: i + 1 for i, name in enumerate(categories)}
     self._json_path = json_path = fmt.split_path(self.root, split)
     id_to_name = {c['id']: c['name'] for c in self._data.categories}
@@ -118,7 +119,7 @@ class FrameSource:
     h, w = image['height'], image['width']
     computed = self._need_flow and self._flow_source != 'file'
     sample = fmt.read_frame(self.root, image, self._need_flow and not computed,
-                            self._need_pair or computed)
+                            self._need_pair or computed, self._frame_cache)
     if computed:
       sample['flow'] = flow_lib.compute_flow(sample['image'], sample['pair'], self._flow_source)
       if not self._need_pair:
@@ -142,7 +143,7 @@ class TfdsFrameSource:
   """
 
   def __init__(self, dataset, split: str, categories, need_flow: bool, flow_source: str = 'file',
-               need_pair: bool = True):
+               need_pair: bool = True, frame_cache: str = ''):
     _check_flow_source(flow_source)
     builder, self._records = tfds_builder.open_split(dataset, split)
     self._where = f'{builder.data_dir} split {split}'
@@ -152,6 +153,7 @@ class TfdsFrameSource:
           f'with `python -m imseg_jax.data.precompute_flow ROOT`, rebuild, or set '
           f'data.flow_source to a method such as dis-medium')
     self._need_flow, self._flow_source, self._need_pair = need_flow, flow_source, need_pair
+    self._frame_cache = frame_cache
     self._label_of = {name: i + 1 for i, name in enumerate(categories)}
 
   def __len__(self) -> int:
@@ -160,9 +162,10 @@ class TfdsFrameSource:
   def __getitem__(self, index: int) -> dict:
     record = self._records[index]
     where = f'{self._where} image {int(record["image_id"])}'
-    image = files.decode_image(record['image'], where)
+    image = files.decode_image(record['image'], where, self._frame_cache)
     computed = self._need_flow and self._flow_source != 'file'
-    pair = files.decode_image(record['pair'], where) if self._need_pair or computed else None
+    pair = (files.decode_image(record['pair'], where, self._frame_cache)
+            if self._need_pair or computed else None)
     sample = {'image': image}
     if self._need_pair:
       sample['pair'] = pair
@@ -181,17 +184,18 @@ class TfdsFrameSource:
 
 
 def open_source(root_or_tfds, split: str, categories, need_flow: bool, flow_source: str,
-                need_pair: bool = True):
+                need_pair: bool = True, frame_cache: str = ''):
   """A `TfdsFrameSource` for a TFDS builder or dataset directory, else a `FrameSource`."""
   cls = TfdsFrameSource if tfds_builder.is_tfds(root_or_tfds) else FrameSource
-  return cls(root_or_tfds, split, categories, need_flow, flow_source, need_pair)
+  return cls(root_or_tfds, split, categories, need_flow, flow_source, need_pair, frame_cache)
 
 
 def open_mode_source(root_or_tfds, split: str, data_cfg, motion_mode: str):
   """`open_source` of what `motion_mode` feeds the network: flow for 'rgb_of', the pair for
-  'rgb_rgb', the frame alone for 'rgb'."""
+  'rgb_rgb', the frame alone for 'rgb'; frames decoded once into `data.frame_cache` if set."""
   return open_source(root_or_tfds, split, data_cfg.categories, motion_mode == 'rgb_of',
-                     data_cfg.flow_source, need_pair=motion_mode == 'rgb_rgb')
+                     data_cfg.flow_source, need_pair=motion_mode == 'rgb_rgb',
+                     frame_cache=os.path.expanduser(data_cfg.frame_cache))
 
 
 def _blank_sample(out_hw: tuple[int, int]) -> dict:
