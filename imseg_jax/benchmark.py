@@ -307,7 +307,9 @@ def run_prepare_benchmark(cfg, frame_hw: tuple[int, int], frames: int, repeats: 
   augmentation settings): `frames` synthetic frames of `frame_hw` (a root written to a temporary
   folder), each prepared `repeats` times at successive stream positions (so with new
   augmentation draws) after one untimed pass. OpenCV runs on one thread, so CPU time is one
-  core's; `per_core_samples_per_s` is samples per CPU second of this process.
+  core's; `per_core_samples_per_s` is samples per CPU second of this process. With
+  `data.frame_cache` set, the untimed pass fills it and the timed ones read the decoded frames
+  back: the rate from a training run's second epoch on.
   """
   threads = cv2.getNumThreads()
   cv2.setNumThreads(1)
@@ -330,7 +332,7 @@ def run_prepare_benchmark(cfg, frame_hw: tuple[int, int], frames: int, repeats: 
       cpu, wall = time.process_time() - cpu, time.perf_counter() - wall
   finally:
     cv2.setNumThreads(threads)
-  return {'motion_mode': mode, 'frame': list(frame_hw),
+  return {'motion_mode': mode, 'frame': list(frame_hw), 'frame_cache': cfg.data.frame_cache,
           'output': [cfg.data.height, cfg.data.width], 'samples': count, 'cpu_s': cpu,
           'wall_s': wall, 'per_core_samples_per_s': count / cpu,
           'wall_samples_per_s': count / wall}
@@ -343,6 +345,7 @@ def format_prepare_report(spec: str, r: dict) -> str:
       f'config            {spec} ({r["motion_mode"]}, training augmentation)',
       f'prepare           {r["samples"]} samples of {fh}x{fw} frames to {oh}x{ow} '
       f'(decode, augment, fixed shapes), one thread',
+      f'frame cache       {r["frame_cache"] or "none (data.frame_cache unset)"}',
       f'per core          {r["per_core_samples_per_s"]:.1f} samples/s '
       f'({1e3 * r["cpu_s"] / r["samples"]:.1f} ms CPU per sample)',
       f'wall              {r["wall_samples_per_s"]:.1f} samples/s'])

@@ -330,12 +330,18 @@ def test_train_benchmark_cli_prints_json(capsys):
   assert 0 < result['loss_optimizer_share']
 
 
-def test_prepare_benchmark_cli_prints_json(capsys):
-  assert benchmark.main(['--config', TINY, '--prepare', '--frame-size', '48x64', '--size', '32x32',
-                         '--frames', '2', '--repeats', '2', '--json']) == 0
+def test_prepare_benchmark_cli_prints_json(capsys, tmp_path):
+  args = ['--config', TINY, '--prepare', '--frame-size', '48x64', '--size', '32x32',
+          '--frames', '2', '--repeats', '2', '--json']
+  assert benchmark.main(args) == 0
   result = json.loads(capsys.readouterr().out)
   assert result['frame'] == [48, 64] and result['output'] == [32, 32] and result['samples'] == 4
   assert result['per_core_samples_per_s'] > 0 and result['wall_samples_per_s'] > 0
+  assert result['frame_cache'] == ''
+  # With a frame cache the untimed pass decodes the two frames into it.
+  assert benchmark.main(args + [f'--config.data.frame_cache={tmp_path}']) == 0
+  assert json.loads(capsys.readouterr().out)['frame_cache'] == str(tmp_path)
+  assert len(list(tmp_path.glob('*/*.npy'))) == 2
 
 
 def test_synthetic_train_batch_has_positive_and_negative_frames():
