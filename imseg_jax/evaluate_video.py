@@ -78,13 +78,14 @@ FLOW_CHOICES = tuple(m for m in infer.FLOW_CHOICES if m != 'file')
 # ----------------------------------------------------------------------------- frames
 
 
-def read_frames(video: str, start: int = 0, frames: int = DEFAULT_FRAMES, progress: bool = False
-                ) -> tuple[list[str], list[np.ndarray], list[tuple]]:
+def read_frames(video: str, start: int = 0, frames: int = DEFAULT_FRAMES, progress: bool = False,
+                pair_gap: int = 1) -> tuple[list[str], list[np.ndarray], list[tuple]]:
   """(names, RGB frames, (pair, pair_is_next) of each) of frames start..start+frames-1 of a video.
 
   Frames and pairs come from `infer.open_input`, the decoder and pairing of inference: each frame
-  is paired with the previous one, the video's first frame with the next (the pairs are the same
-  arrays as the frames, so keeping them costs no memory beyond the first frame's pair).
+  is paired with the one `pair_gap` frames earlier, the video's first frames with the ones
+  `pair_gap` later (the pairs are the same arrays as the frames, so keeping them costs no memory
+  beyond the first frames' pairs).
   """
   if not os.path.isfile(video):
     raise UserError(f'{video}: no such file')
@@ -93,7 +94,7 @@ def read_frames(video: str, start: int = 0, frames: int = DEFAULT_FRAMES, progre
   if start < 0 or frames < MIN_FRAMES:
     raise UserError(f'{video}: --start must be >= 0 and --frames >= {MIN_FRAMES} (the median '
                     f'background needs them), got --start {start} --frames {frames}')
-  iterator, count, _ = infer.open_input([video])
+  iterator, count, _ = infer.open_input([video], pair_gap)
   total = frames if count is None else max(0, min(frames, count - start))
   names, rgb, pairs = [], [], []
   for name, frame, pair, is_next in tqdm.tqdm(
@@ -230,15 +231,17 @@ def evaluate_video(predictor: Predictor, video: str, out: str | None = None, *, 
                    frames: int = DEFAULT_FRAMES, score: float | None = None,
                    flow: str = 'dis-medium', diff_threshold: float = DIFF_THRESHOLD,
                    flow_threshold: float = FLOW_THRESHOLD, min_area: float = MIN_AREA,
-                   num_overlays: int = NUM_OVERLAYS, size=None, progress: bool = True) -> dict:
+                   num_overlays: int = NUM_OVERLAYS, size=None, pair_gap: int = 1,
+                   progress: bool = True) -> dict:
   """Scores the baseline and `predictor` against the pseudo ground truth of `video`'s frames
   start..start+frames-1; writes OUT/video_metrics.json and overlays when `out` is given. `size`
-  is the network input (`infer.parse_size`: None for the training size, 'auto', or (h, w))."""
+  is the network input (`infer.parse_size`: None for the training size, 'auto', or (h, w));
+  `pair_gap` the frames between a frame and its pair, for the model's and the baseline's flow."""
   if 'motion' not in predictor.heads:
     raise UserError('evaluate_video scores the motion head; this model has none')
   flow_lib.check_method(flow)
   score = float(predictor.cfg.eval.moving_score if score is None else score)
-  names, rgb, pairs = read_frames(video, start, frames, progress)
+  names, rgb, pairs = read_frames(video, start, frames, progress, pair_gap)
   predictor = infer.at_input_size(predictor, size, rgb[0].shape[:2])
   background = median_background(rgb)
   scores = {m: Score() for m in METHODS}
@@ -265,7 +268,8 @@ def evaluate_video(predictor: Predictor, video: str, out: str | None = None, *, 
   result = {
       'video': video, 'first_frame': names[0], 'frames': len(rgb), 'width': w, 'height': h,
       'assumes': 'fixed camera (pseudo ground truth = difference to the median background)',
-      'settings': {'score': score, 'flow': flow, 'input_size': list(predictor.input_hw),
+      'settings': {'score': score, 'flow': flow, 'pair_gap': pair_gap,
+                   'input_size': list(predictor.input_hw),
                    'diff_threshold': diff_threshold,
                    'flow_threshold': flow_threshold, 'min_area': min_area,
                    'open_kernel': OPEN_KERNEL, 'close_kernel': CLOSE_KERNEL,
@@ -322,6 +326,7 @@ def parse_args(argv):
   parser.add_argument('--size', default=None,
                       help='network input HxW (multiples of 32) or auto, as infer; default: the '
                       'training size')
+  infer.add_pair_gap_argument(parser)
   parser.add_argument('--no-progress', action='store_true', help='no progress bar')
   return parser.parse_args(argv)
 
@@ -335,7 +340,8 @@ def main(argv=None) -> int:
   result = evaluate_video(predictor, args.video, args.out, start=args.start, frames=args.frames,
                           score=args.score, flow=args.flow, diff_threshold=args.diff_threshold,
                           flow_threshold=args.flow_threshold, min_area=args.min_area,
-                          num_overlays=args.overlays, size=size, progress=not args.no_progress)
+                          num_overlays=args.overlays, size=size, pair_gap=args.pair_gap,
+                          progress=not args.no_progress)
   print(format_table(result))
   if args.out:
     print(f"wrote {result['json']} and {len(result['overlays'])} overlays")

@@ -28,6 +28,7 @@ file has a fixed input size, so with `--model` only that size is accepted.
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import os
 import sys
@@ -130,33 +131,58 @@ def _image_frames(items: list[tuple[str, str | None, bool]]):
     yield _stem(frame_file), files.read_image(frame_file), pair, is_next
 
 
-def _video_frames(path: str):
-  """Yields (name, frame, pair, pair_is_next): each frame with the previous, the first the next."""
-  capture = cv2.VideoCapture(path)
-  try:
-    ok, bgr = capture.read()
-    if not ok:
-      raise UserError(f'{path}: cannot read any frame (not a video OpenCV can decode)')
-    current = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    ok, bgr = capture.read()
-    following = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB) if ok else None
-    yield 'frame_000000', current, following, following is not None
-    index = 1
-    while following is not None:
-      previous, current = current, following
+def _paired(frames, gap: int):
+  """Yields (index, frame, pair, pair_is_next) of an iterator of frames, in order: each frame
+  with the one `gap` frames earlier; each of the first `gap` frames with the one `gap` frames
+  later, or None when the stream is shorter. Holds at most 2 * gap + 1 frames."""
+  store, n, last = {}, 0, -1
+
+  def paired(n: int, final: bool):
+    if n >= gap:
+      return n, store[n], store[n - gap], False
+    if n + gap <= last:
+      return n, store[n], store[n + gap], True
+    return (n, store[n], None, False) if final else None
+
+  for last, frame in enumerate(frames):
+    store[last] = frame
+    while n <= last and (item := paired(n, False)) is not None:
+      yield item
+      n += 1
+    for old in [k for k in store if k < n - gap]:
+      del store[old]
+  for n in range(n, last + 1):
+    yield paired(n, True)
+
+
+def _video_frames(path: str, gap: int = 1):
+  """Yields (name, frame, pair, pair_is_next) of a video's frames, paired as `_paired` does."""
+  def decoded():
+    capture = cv2.VideoCapture(path)
+    try:
       ok, bgr = capture.read()
-      following = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB) if ok else None
-      yield f'frame_{index:06d}', current, previous, False
-      index += 1
-  finally:
-    capture.release()
+      if not ok:
+        raise UserError(f'{path}: cannot read any frame (not a video OpenCV can decode)')
+      while ok:
+        yield cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        ok, bgr = capture.read()
+    finally:
+      capture.release()
+  for index, frame, pair, is_next in _paired(decoded(), gap):
+    yield f'frame_{index:06d}', frame, pair, is_next
 
 
-def open_input(inputs: list[str]):
+def open_input(inputs: list[str], pair_gap: int = 1):
   """(frames iterator, number of frames or None, frames per second) of the command's INPUT.
 
   INPUT: `frame,pair` or [frame, pair] (a pair), one image, a directory of frames or a video.
+  The frames of a directory or a video are paired with the frame `pair_gap` earlier (the first
+  ones with the frame `pair_gap` later): a gap above 1 gives the flow of several frames, for
+  footage whose objects move less per frame than the training scenes' (a high frame rate, slow
+  or distant movers).
   """
+  if isinstance(pair_gap, bool) or not isinstance(pair_gap, int) or pair_gap < 1:
+    raise UserError(f'--pair-gap must be an integer >= 1, got {pair_gap!r}')
   paths = [p for item in inputs for p in item.split(',') if p]
   if not paths or len(paths) > 2:
     raise UserError(f'--input takes a video, a directory, an image or an image pair, got {inputs}')
@@ -171,8 +197,8 @@ def open_input(inputs: list[str]):
                    if f.lower().endswith(IMAGE_EXTENSIONS))
     if not files:
       raise UserError(f'{path}: no image files ({", ".join(IMAGE_EXTENSIONS)}) in the directory')
-    items = [(f, files[i - 1], False) for i, f in enumerate(files) if i]
-    items.insert(0, (files[0], files[1] if len(files) > 1 else None, len(files) > 1))
+    items = [(files[i], None if pair is None else files[pair], is_next)
+             for i, _, pair, is_next in _paired(range(len(files)), pair_gap)]
     return _image_frames(items), len(files), 10.0
   if _is_video(path):
     capture = cv2.VideoCapture(path)
@@ -181,7 +207,7 @@ def open_input(inputs: list[str]):
     fps = capture.get(cv2.CAP_PROP_FPS) or 10.0
     count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) or None
     capture.release()
-    return _video_frames(path), count, fps
+    return _video_frames(path, pair_gap), count, fps
   return _image_frames([(path, None, False)]), 1, 10.0
 
 
@@ -270,14 +296,15 @@ def motion_input(predictor: Predictor, frame, pair, is_next, name, flow_method, 
 
 def run(predictor: Predictor, inputs: list[str], output: str, *, flow: str = 'dis-medium',
         flow_dir: str | None = None, score: float = 0.3, show_flow: bool = False,
-        fuse_iou: float = 0.5, size=None, progress: bool = True) -> dict:
+        fuse_iou: float = 0.5, size=None, pair_gap: int = 1, progress: bool = True) -> dict:
   """Runs `predictor` over INPUT, writes the overlays and the detections JSON; returns a summary.
 
   Detections scoring below `score` are dropped; with both heads the frame's instances are fused
   (`head_fusion.fuse` at `fuse_iou`). `show_flow` puts the colour-coded flow beside each overlay.
-  `size` is the network input (`parse_size`; 'auto' is picked from the first frame).
+  `size` is the network input (`parse_size`; 'auto' is picked from the first frame); `pair_gap`
+  the frames between a frame and its pair (`open_input`).
   """
-  frames, count, fps = open_input(inputs)
+  frames, count, fps = open_input(inputs, pair_gap)
   writer = OverlayWriter(output, fps)
   names = predictor.class_names
   record = {'images': [], 'categories': {'motion': [{'id': 1, 'name': 'moving'}],
@@ -318,14 +345,14 @@ def run(predictor: Predictor, inputs: list[str], output: str, *, flow: str = 'di
 
 def prototypes(predictor: Predictor, inputs: list[str], output: str, *, instance: int = 0,
                flow: str = 'dis-medium', flow_dir: str | None = None, score: float = 0.3,
-               size=None) -> str:
+               size=None, pair_gap: int = 1) -> str:
   """Writes the prototype figure (PNG) of motion detection `instance` on INPUT's first frame.
 
   The semantic coefficients shown are those of the semantic detection overlapping it most.
   """
   if 'motion' not in predictor.heads:
     raise UserError('--prototypes shows motion-head instances; this model has no motion head')
-  frames, _, _ = open_input(inputs)
+  frames, _, _ = open_input(inputs, pair_gap)
   name, frame, pair, is_next = next(iter(frames))
   predictor = at_input_size(predictor, size, frame.shape[:2])
   motion, _ = motion_input(predictor, frame, pair, is_next, name, flow, flow_dir)
@@ -368,12 +395,22 @@ def parse_args(argv):
                       help=f'network input HxW, sides multiples of {SIZE_MULTIPLE}, or auto (the '
                       f'frame\'s aspect ratio, longer side {AUTO_SCALE}x the training input\'s); '
                       'default: the training size')
+  add_pair_gap_argument(parser)
   parser.add_argument('--prototypes', action='store_true',
                       help='write the prototype figure of one instance instead of overlays')
   parser.add_argument('--instance', type=int, default=0,
                       help='motion detection shown by --prototypes (0 = highest score)')
   parser.add_argument('--no-progress', action='store_true', help='no progress bar')
   return parser.parse_args(argv)
+
+
+def add_pair_gap_argument(parser: argparse.ArgumentParser) -> None:
+  """`--pair-gap K` of `infer` and `evaluate_video` (`open_input`)."""
+  parser.add_argument('--pair-gap', type=int, default=1, metavar='K',
+                      help='pair each frame of a video or directory with the frame K earlier, '
+                      'so the flow spans K frames: for footage whose objects move less per frame '
+                      'than the training scenes\' (high frame rate, slow or distant movers); '
+                      'default 1')
 
 
 def check_output(output: str, prototype_figure: bool) -> None:
@@ -398,12 +435,13 @@ def main(argv=None) -> int:
                                     not args.no_progress)
   if args.prototypes:
     path = prototypes(predictor, args.input, args.output, instance=args.instance,
-                      flow=args.flow, flow_dir=args.flow_dir, score=args.score, size=size)
+                      flow=args.flow, flow_dir=args.flow_dir, score=args.score, size=size,
+                      pair_gap=args.pair_gap)
     print(f'wrote {path}')
     return 0
   summary = run(predictor, args.input, args.output, flow=args.flow, flow_dir=args.flow_dir,
                 score=args.score, show_flow=args.show_flow, fuse_iou=args.fuse_iou,
-                size=size, progress=not args.no_progress)
+                size=size, pair_gap=args.pair_gap, progress=not args.no_progress)
   height, width = summary['input_size']
   print(f"wrote {summary['frames']} frames to {summary['output']} and {summary['json']} "
         f"({summary['motion_detections']} motion, {summary['semantic_detections']} semantic "

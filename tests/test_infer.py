@@ -190,6 +190,28 @@ def test_directory_with_flow_files(tiny, frames, tmp_path):
   np.testing.assert_allclose(scores, dets['motion']['scores'], rtol=1e-6)
 
 
+@pytest.mark.parametrize('count', [1, 2, 3, 5])
+def test_pair_gap_pairs_each_frame_with_the_one_k_earlier(tmp_path, count):
+  """Video and directory frames get the frame `pair_gap` earlier; the first ones the frame that
+  far later; with fewer frames than gap + 1 none. Gap 1 is the pairing infer always had."""
+  folder, video = tmp_path / 'frames', str(tmp_path / 'in.avi')
+  writer = cv2.VideoWriter(video, cv2.VideoWriter_fourcc(*'MJPG'), 5, (32, 16))
+  for i in range(count):
+    files.write_image(folder / f'{i}.png', np.full((16, 32, 3), 40 * i, np.uint8))
+    writer.write(np.full((16, 32, 3), 40 * i, np.uint8))
+  writer.release()
+  for gap in (1, 2, 3):
+    expected = [(i, i - gap, False) if i >= gap else
+                (i, i + gap, True) if i + gap < count else (i, None, False) for i in range(count)]
+    for source in (str(folder), video):
+      frames, _, _ = infer.open_input([source], pair_gap=gap)
+      got = [(int(round(frame.mean() / 40)), None if pair is None else
+              int(round(pair.mean() / 40)), is_next) for _, frame, pair, is_next in frames]
+      assert got == expected, (source, gap)
+  with pytest.raises(errors.UserError, match='--pair-gap must be an integer >= 1'):
+    infer.open_input([video], pair_gap=0)
+
+
 def test_first_frame_uses_negated_flow_to_the_next():
   rng = np.random.default_rng(0)
   a = cv2.GaussianBlur(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8), (7, 7), 2)
