@@ -167,10 +167,8 @@ class DecodedCache:
       image = np.load(path, allow_pickle=False)
       if image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3:
         return image
-    except FileNotFoundError:
+    except (OSError, ValueError, EOFError):    # none yet, or damaged: decoded and written below
       pass
-    except (OSError, ValueError, EOFError):
-      pass                                     # damaged entry: decoded and written again below
     image = decode_image(data, what)
     self._store(path, image)
     return image
