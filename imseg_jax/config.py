@@ -147,6 +147,12 @@ def base_config() -> ml_collections.ConfigDict:
   c.data.augment.flow_blur_prob = 0.0
   c.data.augment.flow_blur_sigma = (0.5, 2.0)  # (lo, hi), 0 < lo <= hi
   c.data.augment.flow_noise = 0.3
+  # Frame-rate change (motion input 'rgb_of'; not YOLACT's): with probability flow_speed_prob the
+  # whole flow is multiplied by v, log-uniform in flow_speed_range: the same scene filmed at 1/v
+  # times the frame rate, so movers (and the camera) move v times as far per frame. Off by
+  # default (prob 0 draws nothing: the same samples).
+  c.data.augment.flow_speed_range = (1.0, 1.0)  # (lo, hi), 0 < lo <= hi
+  c.data.augment.flow_speed_prob = 0.0
   c.datasets = ml_collections.ConfigDict()
   c.datasets.main = ml_collections.ConfigDict()
   c.datasets.main.root = ''                # '' = generate the synthetic set into the cache dir
@@ -263,14 +269,14 @@ def check_augment(aug: ml_collections.ConfigDict) -> None:
   if aug.crop_iou_rule not in CROP_IOU_RULES:
     raise ValueError(f'data.augment.crop_iou_rule must be one of {CROP_IOU_RULES}, '
                      f'got {aug.crop_iou_rule!r}')
-  for key in ('scale_range', 'flow_blur_sigma'):
+  for key in ('scale_range', 'flow_blur_sigma', 'flow_speed_range'):
     value = aug[key]
     if (not isinstance(value, (tuple, list)) or len(value) != 2
         or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
       raise ValueError(f'data.augment.{key} must be two numbers (lo, hi), got {value!r}')
     if not 0 < value[0] <= value[1]:
       raise ValueError(f'data.augment.{key} (lo, hi) must have 0 < lo <= hi, got {tuple(value)}')
-  for key in ('scale_prob', 'flow_blur_prob'):
+  for key in ('scale_prob', 'flow_blur_prob', 'flow_speed_prob'):
     if not 0 <= aug[key] <= 1:
       raise ValueError(f'data.augment.{key} must be in [0, 1], got {aug[key]!r}')
   if not aug.flow_noise >= 0:

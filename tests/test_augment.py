@@ -546,10 +546,31 @@ def test_flow_degradation_blurs_and_adds_noise_and_is_off_by_default():
     assert 0 < added.std() < 0.55 and abs(added.mean()) < 0.05
 
 
+def test_flow_speed_scales_the_whole_flow_and_is_off_by_default():
+  s = make_sample()
+  assert config_lib.base_config().data.augment.flow_speed_prob == 0.0
+  base = dict(photometric_prob=0.5, crop_prob=1.0, mirror_prob=0.5)
+  for seed in range(4):
+    a, b = np.random.default_rng(seed), np.random.default_rng(seed)
+    plain = augment_lib.augment(s, a, aug_cfg(**base), (H, W))
+    # Off: the same samples and draws as without the keys.
+    assert_samples_equal(plain, augment_lib.augment(
+        s, b, aug_cfg(**base, flow_speed_range=(0.2, 0.5)), (H, W)))
+    assert a.random() == b.random()
+    # On: the flow times v (a power of two here, so exactly), nothing else changes.
+    slowed = augment_lib.augment(s, np.random.default_rng(seed), aug_cfg(
+        **base, flow_speed_prob=1.0, flow_speed_range=(0.25, 0.25)), (H, W))
+    np.testing.assert_array_equal(slowed['flow'], plain['flow'] * 0.25)
+    assert_samples_equal({k: v for k, v in plain.items() if k != 'flow'},
+                         {k: v for k, v in slowed.items() if k != 'flow'})
+
+
 @pytest.mark.parametrize('key, value, message', [
     ('flow_blur_sigma', (0.0, 1.0), r'flow_blur_sigma \(lo, hi\) must have 0 < lo <= hi'),
     ('flow_blur_prob', 2.0, r'flow_blur_prob must be in \[0, 1\], got 2.0'),
     ('flow_noise', -1.0, r'flow_noise must be >= 0 \(px\), got -1.0'),
+    ('flow_speed_range', (0.0, 1.0), r'flow_speed_range \(lo, hi\) must have 0 < lo <= hi'),
+    ('flow_speed_prob', -0.5, r'flow_speed_prob must be in \[0, 1\], got -0.5'),
     ('scale_range', (2.0, 1.0), r'scale_range \(lo, hi\) must have 0 < lo <= hi, got \(2.0, 1.0\)'),
     ('scale_range', (0.0, 1.0), r'scale_range \(lo, hi\) must have 0 < lo <= hi'),
     ('scale_range', (0.5,), r'scale_range must be two numbers \(lo, hi\), got \(0.5,\)'),

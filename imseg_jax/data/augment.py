@@ -48,8 +48,10 @@ def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, 
   sizes with 4/550 (a fraction meant for normalised boxes), so in effect it drops no box: the
   default 4/550 px does the same; 4.0 drops boxes under 4 px as intended. An instance whose mask
   vanished in the resize is always dropped (YOLACT would keep it with an empty mask target).
-  With probability `flow_blur_prob` the resized flow is then blurred and made noisy
-  (`_degrade_flow`); with 0 it draws nothing. With `aug_cfg.enabled` False this is
+  With probability `flow_speed_prob` the flow is multiplied by v, log-uniform in
+  `flow_speed_range` (a frame-rate change: every motion v times as far per frame); with
+  probability `flow_blur_prob` the resized flow is then blurred and made noisy
+  (`_degrade_flow`); with 0 they draw nothing. With `aug_cfg.enabled` False this is
   `resize_sample` alone.
 
   The random draws come first and only move boxes: the expand and the zoom define a canvas (mean
@@ -108,7 +110,12 @@ def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, 
   sx, sy = out_hw[1] / (window[2] - window[0]), out_hw[0] / (window[3] - window[1])
   if 'flow' in s:
     # The mirror's dx negation after the resize: bilinear weights commute with it exactly.
-    s['flow'] = _scale_flow(_render(s['flow'], view, out_hw, (0, 0)), -sx if mirror else sx, sy)
+    speed = 1.0
+    if aug_cfg.flow_speed_prob and rng.random() < aug_cfg.flow_speed_prob:
+      lo, hi = aug_cfg.flow_speed_range
+      speed = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+    s['flow'] = _scale_flow(_render(s['flow'], view, out_hw, (0, 0)),
+                            (-sx if mirror else sx) * speed, sy * speed)
     if aug_cfg.flow_blur_prob and rng.random() < aug_cfg.flow_blur_prob:
       s['flow'] = _degrade_flow(s['flow'], rng, aug_cfg.flow_blur_sigma, aug_cfg.flow_noise)
   s['masks'] = _render_masks(sample['masks'], kept, view, out_hw)
