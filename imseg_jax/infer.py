@@ -28,7 +28,6 @@ file has a fixed input size, so with `--model` only that size is accepted.
 from __future__ import annotations
 
 import argparse
-import collections
 import json
 import os
 import sys
