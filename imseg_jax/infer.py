@@ -28,6 +28,8 @@ file has a fixed input size, so with `--model` only that size is accepted.
 from __future__ import annotations
 
 import argparse
+import collections
+import itertools
 import json
 import os
 import sys
@@ -134,24 +136,19 @@ def _paired(frames, gap: int):
   """Yields (index, frame, pair, pair_is_next) of an iterator of frames, in order: each frame
   with the one `gap` frames earlier; each of the first `gap` frames with the one `gap` frames
   later, or None when the stream is shorter. Holds at most 2 * gap + 1 frames."""
-  store, n, last = {}, 0, -1
-
-  def paired(n: int, final: bool):
-    if n >= gap:
-      return n, store[n], store[n - gap], False
-    if n + gap <= last:
-      return n, store[n], store[n + gap], True
-    return (n, store[n], None, False) if final else None
-
-  for last, frame in enumerate(frames):
-    store[last] = frame
-    while n <= last and (item := paired(n, False)) is not None:
-      yield item
-      n += 1
-    for old in [k for k in store if k < n - gap]:
-      del store[old]
-  for n in range(n, last + 1):
-    yield paired(n, True)
+  frames = iter(frames)
+  head = list(itertools.islice(frames, 2 * gap))      # every early frame's later pair is in it
+  for i, frame in enumerate(head):
+    if i >= gap:
+      yield i, frame, head[i - gap], False
+    else:
+      yield i, frame, head[i + gap] if i + gap < len(head) else None, i + gap < len(head)
+  earlier = collections.deque(head[-gap:], maxlen=gap)  # earlier[0]: the frame gap back
+  count = len(head)
+  del head
+  for index, frame in enumerate(frames, count):
+    yield index, frame, earlier[0], False
+    earlier.append(frame)
 
 
 def _video_frames(path: str, gap: int = 1):
