@@ -322,7 +322,8 @@ def run_prepare_benchmark(cfg, frame_hw: tuple[int, int], frames: int, repeats: 
       prepare = functools.partial(pipeline._prepare, source=source, data_cfg=cfg.data,
                                   motion_mode=mode, train=True, seed=cfg.seed,
                                   epoch_length=frames,
-                                  mask_sizes=losses.mask_sizes(cfg.data.height, cfg.data.width))
+                                  mask_sizes=losses.mask_sizes(cfg.model, cfg.data.height,
+                                                               cfg.data.width))
       for position in range(frames):
         prepare(position, position)
       count = frames * repeats

@@ -185,6 +185,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.model.fpn_channels = 256
   c.model.num_prototypes = 32
   c.model.protonet_channels = 256
+  c.model.protonet_upsample = 2            # prototypes at 2x P3 (YOLACT, stride 4) or 4x (stride 2)
   c.model.head_channels = 256
   c.model.segm_aux = True                  # semantic-segmentation auxiliary conv on P3 (training only)
   c.model.frozen_bn = True                 # BatchNorm keeps its pretrained statistics and affine

@@ -188,7 +188,7 @@ def semantic_category_ids(cfg, split: fmt.Split) -> list[int | None]:
 # ----------------------------------------------------------------------------- evaluation
 
 
-class _Accumulator:
+class Accumulator:
   """Host-side per-frame bookkeeping: COCO results, pixel confusion, moving/static counts."""
 
   def __init__(self, cfg, split: fmt.Split):
@@ -306,7 +306,7 @@ def _recall(moving: int, found: int, found_any: int) -> dict:
 
 def recall_at_50(breakdown: dict, moving_score: float) -> dict:
   """Moving-object instance recall at mask IoU `BREAKDOWN_IOU` from the per-category counts of
-  `_Accumulator`: `per_class` (the categories with moving ground truth) and `all`; `found` counts
+  `Accumulator`: `per_class` (the categories with moving ground truth) and `all`; `found` counts
   the moving objects some motion instance scoring >= `moving_score` covers, `found_any_score`
   those any kept instance covers (not one-to-one, as in the breakdown)."""
   keys = ('moving', 'moving_found', 'moving_found_any')
@@ -332,7 +332,7 @@ def evaluate_model(model, variables, cfg, root: str, split: str, *, max_images: 
   predict = predict_lib.make_predict_fn(model, cfg)
   loader = pipeline.make_loader(root, split, cfg.data, cfg.model.motion_mode,
                                 int(cfg.eval.batch_size), train=False, seed=0)
-  acc = _Accumulator(cfg, data)
+  acc = Accumulator(cfg, data)
   threshold = float(cfg.eval.mask_threshold)
   seconds, timed_frames, compiled = 0.0, 0, False
   with tqdm.tqdm(total=total, desc=f'evaluate {split}', disable=not progress,

@@ -287,7 +287,7 @@ def make_train_iterators(cfg) -> dict:
   """One deterministic, checkpointable training iterator per task (this host's shard), its masks
   at the losses' sizes."""
   local_batch = local_batch_size(int(cfg.train.batch_size))
-  sizes = losses.mask_sizes(cfg.data.height, cfg.data.width)
+  sizes = losses.mask_sizes(cfg.model, cfg.data.height, cfg.data.width)
   iterators = {}
   for i, head in enumerate(cfg.model.heads):
     ds = cfg.datasets[cfg.train.tasks[head].dataset]

@@ -242,7 +242,7 @@ def test_recall_at_50_counts_moving_objects_per_category_at_the_score_and_at_any
                        'scores': np.array([s for _, _, s in found], np.float32),
                        'classes': np.ones(len(found), np.int32)}}
 
-  acc = evaluate._Accumulator(config_lib.base_config(), split)
+  acc = evaluate.Accumulator(config_lib.base_config(), split)
   # Image 1: the moving car found (IoU 0.67), the moving animal only by a low-scoring instance,
   # the static car fired on, the static van and the crowd region not counted as moving.
   acc.add(images[0], dets((4, 2, 0.9), (20, 3, 0.2), (40, 2, 0.8)))

@@ -18,7 +18,8 @@ LAYERS = (
      'imseg_jax.masks', 'imseg_jax.losses', 'imseg_jax.postprocess', 'imseg_jax.head_fusion',
      'imseg_jax.viz', 'imseg_jax.charts'),
     ('imseg_jax.presets', 'imseg_jax.train_state', 'imseg_jax.checkpoints', 'imseg_jax.predict'),
-    ('imseg_jax.evaluate', 'imseg_jax.infer', 'imseg_jax.evaluate_video', 'imseg_jax.export'),
+    ('imseg_jax.evaluate', 'imseg_jax.infer', 'imseg_jax.evaluate_video', 'imseg_jax.export',
+     'imseg_jax.flow_baseline'),
     ('imseg_jax.trainer',),
     ('imseg_jax.train', 'imseg_jax.reproduce', 'imseg_jax.benchmark'),
 )

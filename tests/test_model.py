@@ -16,6 +16,7 @@ import pytest
 from imseg_jax import anchors as anchors_lib
 from imseg_jax import benchmark
 from imseg_jax import config as config_lib
+from imseg_jax import losses
 from imseg_jax.models import layers
 from imseg_jax.models import pretrained
 from imseg_jax.models import two_stream
@@ -59,7 +60,8 @@ def _shapes(model_cfg, height=H, width=W, batch=2, train=False, num_classes=5):
 def _check_outputs(out, model_cfg, height, width, batch, num_classes, train):
   num_anchors = anchors_lib.make_anchors(model_cfg, height, width).shape[0]
   k = model_cfg.num_prototypes
-  assert out['prototypes'].shape == (batch, *yolact.prototype_shape(height, width), k)
+  upsample = yolact.protonet_upsample(model_cfg)
+  assert out['prototypes'].shape == (batch, *yolact.prototype_shape(height, width, upsample), k)
   assert set(out) == {'prototypes', *model_cfg.heads}
   h3, w3 = yolact.level_shapes(height, width)[0]
   for head in model_cfg.heads:
@@ -78,6 +80,20 @@ def test_sizes_at_550():
   assert yolact.level_shapes(550, 550) == [(69, 69), (35, 35), (18, 18), (9, 9), (5, 5)]
   assert yolact.prototype_shape(550, 550) == (138, 138)
   assert yolact.prototype_shape(64, 100) == (16, 26)
+  assert yolact.prototype_shape(550, 550, 4) == (276, 276)
+
+
+def test_protonet_upsample_4_gives_prototypes_at_stride_2_and_the_loss_masks_follow():
+  cfg = _tiny_model_cfg(protonet_upsample=4)
+  variables, out = _shapes(cfg, train=True)
+  _check_outputs(out, cfg, H, W, 2, 5, train=True)
+  assert out['prototypes'].shape[1:3] == (32, 48)                  # 64x96 input: stride 2
+  assert losses.mask_sizes(cfg, H, W) == {'masks': (32, 48), 'segm_masks': (8, 12)}
+  # The factor changes no parameter: a checkpoint's tree fits either model.
+  assert (jax.tree.map(jnp.shape, variables)
+          == jax.tree.map(jnp.shape, _variables(_tiny_model_cfg())))
+  with pytest.raises(ValueError, match='protonet_upsample must be one of'):
+    yolact.build_model(_tiny_model_cfg(protonet_upsample=3), 5)
 
 
 @pytest.mark.parametrize('backbone', ['resnet50', 'mobilenet_v2', 'shufflenet_v2',

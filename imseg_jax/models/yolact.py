@@ -39,14 +39,25 @@ from imseg_jax.models.heads import SEGM_AUX_NAME
 from imseg_jax.models.protonet import Protonet
 
 MOTION_CHANNELS = {'rgb': 0, 'rgb_rgb': 3, 'rgb_of': 2}
+PROTONET_UPSAMPLES = (2, 4)   # prototypes at stride 4 (YOLACT) or 2 of the input
 
 level_shapes = anchors.level_shapes
 
 
-def prototype_shape(height: int, width: int) -> tuple[int, int]:
-  """Prototype resolution: twice P3's, i.e. 2 ceil(n / 8) per side (138x138 at 550)."""
+def prototype_shape(height: int, width: int, upsample: int = 2) -> tuple[int, int]:
+  """Prototype resolution: `upsample` (`model.protonet_upsample`, YOLACT's 2) times P3's, i.e.
+  2 ceil(n / 8) per side by default (138x138 at 550)."""
   h3, w3 = level_shapes(height, width)[0]
-  return 2 * h3, 2 * w3
+  return upsample * h3, upsample * w3
+
+
+def protonet_upsample(model_cfg) -> int:
+  """`model.protonet_upsample` checked: 2 (YOLACT) or 4; 2 for a config written before the key."""
+  factor = model_cfg.get('protonet_upsample', 2)
+  if factor not in PROTONET_UPSAMPLES:
+    raise ValueError(f'imseg_jax/models/yolact.py: model.protonet_upsample must be one of '
+                     f'{PROTONET_UPSAMPLES}, got {factor!r}')
+  return int(factor)
 
 
 def motion_channels(model_cfg) -> int:
@@ -75,6 +86,7 @@ class Yolact(nn.Module):
   fpn_channels: int
   num_prototypes: int
   protonet_channels: int
+  protonet_upsample: int
   head_channels: int
   num_anchors: int
   segm_aux: bool
@@ -98,7 +110,8 @@ class Yolact(nn.Module):
       elif not self.frozen_bn:
         self.motion_stream_statistics = two_stream.MotionStreamStatistics()
       self.fusion = two_stream.Fusion(method, dtype=self.dtype)
-    self.protonet = Protonet(self.protonet_channels, self.num_prototypes, dtype=self.dtype)
+    self.protonet = Protonet(self.protonet_channels, self.num_prototypes,
+                             upsample=self.protonet_upsample, dtype=self.dtype)
     head = functools.partial(PredictionHead, num_prototypes=self.num_prototypes,
                              num_anchors=self.num_anchors, channels=self.head_channels,
                              segm_aux=self.segm_aux, dtype=self.dtype)
@@ -184,6 +197,7 @@ def build_model(model_cfg, num_semantic_classes: int) -> Yolact:
       fpn_channels=int(model_cfg.fpn_channels),
       num_prototypes=int(model_cfg.num_prototypes),
       protonet_channels=int(model_cfg.protonet_channels),
+      protonet_upsample=protonet_upsample(model_cfg),
       head_channels=int(model_cfg.head_channels),
       num_anchors=len(model_cfg.anchors.aspect_ratios),
       segm_aux=bool(model_cfg.segm_aux),
