@@ -10,6 +10,7 @@ training loop.
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import json
 import os
@@ -105,13 +106,19 @@ def flat_config(cfg: ml_collections.ConfigDict) -> dict:
   return dict(walk(json.loads(cfg.to_json()), ''))
 
 
+def model_differences(saved, cfg) -> list[str]:
+  """The keys in which config `cfg` trains another model than config `saved`: every differing
+  key but RESUMABLE_KEYS and the data sets' roots (sorted)."""
+  saved, new = flat_config(saved), flat_config(cfg)
+  return [key for key in sorted(set(saved) | set(new))
+          if saved.get(key) != new.get(key) and not key.startswith(RESUMABLE_KEYS)
+          and not (key.startswith('datasets.') and key.endswith('.root'))]
+
+
 def check_resume_config(workdir: str, cfg) -> None:
   """UserError if `cfg` (resolved) differs from the config `workdir`'s checkpoints were trained
   with (its config.json) in a key a resumed run may not change (RESUMABLE_KEYS), naming each."""
-  saved, new = flat_config(read_config(workdir)), flat_config(cfg)
-  changed = [key for key in sorted(set(saved) | set(new))
-             if saved.get(key) != new.get(key) and not key.startswith(RESUMABLE_KEYS)
-             and not (key.startswith('datasets.') and key.endswith('.root'))]
+  changed = model_differences(read_config(workdir), cfg)
   if changed:
     shown = '; '.join(f'{key}: {saved.get(key)!r} -> {new.get(key)!r}' for key in changed[:5])
     more = f' (and {len(changed) - 5} more)' if len(changed) > 5 else ''
@@ -150,22 +157,42 @@ def load_for_inference(workdir: str, step: int | None = None):
 
 def default_model_dir() -> str:
   """`config.cache_dir()/default_model-<hash>`, the hash (8 hex digits) of the embedded default's
-  config: a changed default trains a model of its own instead of reusing an older default's."""
+  config: where a changed default trains a model of its own instead of resuming an older one."""
   digest = hashlib.sha256(presets.synthetic_default().to_json(sort_keys=True).encode())
   return os.path.join(config_lib.cache_dir(), f'{DEFAULT_MODEL_DIR}-{digest.hexdigest()[:8]}')
 
 
-def default_model_workdir(progress: bool = True) -> str:
-  """The workdir of the embedded default model (`default_model_dir`), trained first if it is
-  not there yet: what `infer` and `evaluate_video` run without --workdir/--model.
+def _trained_default_model() -> str | None:
+  """A finished `default_model-*` workdir of the cache whose config trains the embedded
+  default's model (`model_differences` empty; keys added since it trained get their defaults,
+  so a new option that is off keeps it), `default_model_dir()` first; None if there is none."""
+  wanted = presets.synthetic_default()
+  first = default_model_dir()
+  others = sorted(glob.glob(os.path.join(config_lib.cache_dir(), f'{DEFAULT_MODEL_DIR}-*')))
+  for workdir in [first] + [w for w in others if w != first]:
+    if not os.path.isfile(os.path.join(workdir, 'final_metrics.json')):
+      continue
+    try:
+      if not model_differences(read_config(workdir), wanted):
+        return workdir
+    except (OSError, ValueError, KeyError):   # an unreadable config.json: not this model
+      continue
+  return None
 
-  Training is `python -m imseg_jax.train --workdir THAT` in a child process (its progress bar
-  shows; 15 to 40 minutes on a 2-core CPU, measured); a run stopped halfway resumes the next time.
-  A workdir counts as trained once it has `final_metrics.json`, which training writes last.
+
+def default_model_workdir(progress: bool = True) -> str:
+  """The workdir of the embedded default model, trained first if the cache has none
+  (`_trained_default_model`): what `infer` and `evaluate_video` run without --workdir/--model.
+
+  Training is `python -m imseg_jax.train --workdir default_model_dir()` in a child process (its
+  progress bar shows; 15 to 40 minutes on a 2-core CPU, measured); a run stopped halfway resumes
+  the next time. A workdir counts as trained once it has `final_metrics.json`, which training
+  writes last.
   """
+  trained = _trained_default_model()
+  if trained:
+    return trained
   workdir = default_model_dir()
-  if os.path.isfile(os.path.join(workdir, 'final_metrics.json')):
-    return workdir
   command = [sys.executable, '-m', 'imseg_jax.train', '--workdir', workdir]
   if not progress:
     command.append('--no-progress')

@@ -328,6 +328,8 @@ def test_without_workdir_or_model_the_default_model_is_trained_once(tiny, frames
                                                                     monkeypatch, capsys):
   workdir, _, loaded, _ = tiny
   monkeypatch.setenv('IMSEG_JAX_CACHE', str(tmp_path / 'cache'))
+  # The tiny model stands in for the embedded default: its config is the default's.
+  monkeypatch.setattr(presets, 'synthetic_default', lambda arg=None: checkpoints.read_config(workdir))
   default = Path(checkpoints.default_model_dir())
   assert default.parent == tmp_path / 'cache'
   commands = []
@@ -363,3 +365,28 @@ def test_without_workdir_or_model_the_default_model_is_trained_once(tiny, frames
   # A changed default config is a model of its own, not the older default's.
   monkeypatch.setattr(presets, 'synthetic_default', presets.road_scenes)
   assert Path(checkpoints.default_model_dir()) != default
+
+
+def test_a_cached_default_model_is_reused_while_its_config_trains_the_same_model(
+    tiny, tmp_path, monkeypatch):
+  workdir = tiny[0]
+  monkeypatch.setenv('IMSEG_JAX_CACHE', str(tmp_path / 'cache'))
+  wanted = checkpoints.read_config(workdir)
+  monkeypatch.setattr(presets, 'synthetic_default', lambda arg=None: wanted)
+  # Trained before two keys existed (so under another hash): they are off, the model is the same.
+  older = tmp_path / 'cache' / 'default_model-0000beef'
+  shutil.copytree(workdir, older)
+  (older / 'final_metrics.json').write_text('{}')
+  saved = json.loads((older / 'config.json').read_text())
+  del saved['data']['frame_cache'], saved['model']['protonet_upsample']
+  (older / 'config.json').write_text(json.dumps(saved))
+  assert Path(checkpoints.default_model_dir()) != older
+  monkeypatch.setattr(subprocess, 'run', lambda *a, **k: pytest.fail('trained again'))
+  assert checkpoints.default_model_workdir(progress=False) == str(older)
+  # A loader-only key may differ too; a model key may not.
+  with wanted.unlocked():
+    wanted.data.num_workers = 3
+  assert checkpoints.default_model_workdir(progress=False) == str(older)
+  with wanted.unlocked():
+    wanted.model.protonet_upsample = 4
+  assert checkpoints._trained_default_model() is None
