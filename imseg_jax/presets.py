@@ -65,14 +65,22 @@ def synthetic_default(motion_mode: str | None = None) -> ml_collections.ConfigDi
   """The embedded default: `road_scenes`' model, schedule and budget, trained on the realism
   scenes (`datasets.main.synthetic.realism = 1.0`: fixed, pole-mounted and slow cameras, walkers
   with swinging limbs, camera effects), the RGB+OF model's motion stream seeing the flow minus
-  its robust planar fit (`model.ego_motion = 'planar'`). Against `road_scenes` it kept more of its
-  AP off its renderer and found the first movers in real video (docs/real_footage.md).
+  its robust planar fit (`model.ego_motion = 'planar'`), anchors matched at IoU 0.4 for its small
+  movers. Against `road_scenes` it keeps more of its AP off its renderer and finds movers in real
+  video (docs/real_footage.md).
   `motion_mode` 'rgb' or 'rgb_rgb' gives the baselines on the same scenes and budget.
   """
   c = road_scenes(motion_mode)
   c.datasets.main.synthetic.realism = 1.0
   if c.model.motion_mode == 'rgb_of':            # the compensation needs flow
     c.model.ego_motion = 'planar'
+  # Anchors match at IoU 0.4 (neutral from 0.3) instead of YOLACT's 0.5 / 0.4: at 128x160 half
+  # the movers have no anchor at IoU 0.5 (the 12 px P3 anchors sit 8 px apart) and trained on
+  # the one anchor the matching forces on them. With more positives the default's scores on
+  # small movers rose: vtest moving IoU 2.8 -> 24.5-30.1 and held-out AP 9.46 -> 13.47-14.06
+  # in two seeds (docs/heldout.md).
+  c.loss.pos_iou = 0.4
+  c.loss.neg_iou = 0.3
   return c
 
 
