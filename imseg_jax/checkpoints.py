@@ -118,8 +118,10 @@ def model_differences(saved, cfg) -> list[str]:
 def check_resume_config(workdir: str, cfg) -> None:
   """UserError if `cfg` (resolved) differs from the config `workdir`'s checkpoints were trained
   with (its config.json) in a key a resumed run may not change (RESUMABLE_KEYS), naming each."""
-  changed = model_differences(read_config(workdir), cfg)
+  saved = read_config(workdir)
+  changed = model_differences(saved, cfg)
   if changed:
+    saved, new = flat_config(saved), flat_config(cfg)
     shown = '; '.join(f'{key}: {saved.get(key)!r} -> {new.get(key)!r}' for key in changed[:5])
     more = f' (and {len(changed) - 5} more)' if len(changed) > 5 else ''
     raise UserError(f'{workdir} holds checkpoints trained with another config: {shown}{more}. '
