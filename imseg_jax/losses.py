@@ -82,8 +82,9 @@ def task_targets(batch, head: str) -> dict:
 
 def mask_sizes(model_cfg, height: int, width: int) -> dict:
   """The sizes the losses use the GT masks at, for `model_cfg`'s network on an input of `height` x
-  `width`: `masks` at the prototypes' resolution, `segm_masks` at P3's. A pipeline batch with masks at these sizes
-  (`pipeline.make_loader(mask_sizes=...)`) gives the same losses as one at the input size."""
+  `width`: `masks` at the prototypes' resolution, `segm_masks` at P3's. A pipeline batch with
+  masks at these sizes (`pipeline.make_loader(mask_sizes=...)`) gives the same losses as one at
+  the input size."""
   return {'masks': yolact.prototype_shape(height, width, yolact.protonet_upsample(model_cfg)),
           'segm_masks': yolact.level_shapes(height, width)[0]}
 

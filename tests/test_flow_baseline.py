@@ -1,4 +1,4 @@
-"""The thresholded residual-flow baseline: instances from flow, and the command on a layered root."""
+"""The thresholded residual-flow baseline: instances from flow, the command on a layered root."""
 
 import glob
 import json

@@ -329,7 +329,8 @@ def test_without_workdir_or_model_the_default_model_is_trained_once(tiny, frames
   workdir, _, loaded, _ = tiny
   monkeypatch.setenv('IMSEG_JAX_CACHE', str(tmp_path / 'cache'))
   # The tiny model stands in for the embedded default: its config is the default's.
-  monkeypatch.setattr(presets, 'synthetic_default', lambda arg=None: checkpoints.read_config(workdir))
+  monkeypatch.setattr(presets, 'synthetic_default',
+                      lambda arg=None: checkpoints.read_config(workdir))
   default = Path(checkpoints.default_model_dir())
   assert default.parent == tmp_path / 'cache'
   commands = []
