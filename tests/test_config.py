@@ -99,7 +99,7 @@ def test_check_config_refuses_frozen_batch_norm_without_weights():
                                                      'default.py')))
 
 
-def test_the_default_is_the_road_scenes_config_with_realism_and_ego_motion():
+def test_the_default_is_the_road_scenes_config_with_realism_ego_motion_and_looser_matching():
   synthetic = ROOT / 'configs' / 'synthetic'
   for arg, ego in ((None, 'planar'), ('rgb', 'none'), ('rgb_rgb', 'none')):
     spec = '' if arg is None else f':{arg}'
@@ -107,9 +107,12 @@ def test_the_default_is_the_road_scenes_config_with_realism_and_ego_motion():
     cfg = config_lib.load_config(str(synthetic / 'default.py') + spec)
     config_lib.check_config(cfg)
     assert cfg.datasets.main.synthetic.realism == 1.0 and cfg.model.ego_motion == ego
+    assert (cfg.loss.pos_iou, cfg.loss.neg_iou) == (0.4, 0.3)
     assert road.datasets.main.synthetic.realism == 0.0 and road.model.ego_motion == 'none'
+    assert (road.loss.pos_iou, road.loss.neg_iou) == (0.5, 0.4)      # YOLACT's, the ablations'
     cfg.datasets.main.synthetic.realism = 0.0
     cfg.model.ego_motion = 'none'
+    cfg.loss.pos_iou, cfg.loss.neg_iou = 0.5, 0.4
     assert cfg.to_dict() == road.to_dict()
 
 
