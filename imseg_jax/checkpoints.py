@@ -106,23 +106,23 @@ def flat_config(cfg: ml_collections.ConfigDict) -> dict:
   return dict(walk(json.loads(cfg.to_json()), ''))
 
 
-def model_differences(saved, cfg) -> list[str]:
-  """The keys in which config `cfg` trains another model than config `saved`: every differing
-  key but RESUMABLE_KEYS and the data sets' roots (sorted)."""
+def model_differences(saved, cfg) -> dict[str, tuple]:
+  """{key: (value in `saved`, value in `cfg`)} of the keys in which config `cfg` trains another
+  model than config `saved`: every differing key but RESUMABLE_KEYS and the data sets' roots
+  (sorted; None for a key one of them lacks)."""
   saved, new = flat_config(saved), flat_config(cfg)
-  return [key for key in sorted(set(saved) | set(new))
+  return {key: (saved.get(key), new.get(key)) for key in sorted(set(saved) | set(new))
           if saved.get(key) != new.get(key) and not key.startswith(RESUMABLE_KEYS)
-          and not (key.startswith('datasets.') and key.endswith('.root'))]
+          and not (key.startswith('datasets.') and key.endswith('.root'))}
 
 
 def check_resume_config(workdir: str, cfg) -> None:
   """UserError if `cfg` (resolved) differs from the config `workdir`'s checkpoints were trained
   with (its config.json) in a key a resumed run may not change (RESUMABLE_KEYS), naming each."""
-  saved = read_config(workdir)
-  changed = model_differences(saved, cfg)
+  changed = model_differences(read_config(workdir), cfg)
   if changed:
-    saved, new = flat_config(saved), flat_config(cfg)
-    shown = '; '.join(f'{key}: {saved.get(key)!r} -> {new.get(key)!r}' for key in changed[:5])
+    shown = '; '.join(f'{key}: {old!r} -> {new!r}'
+                      for key, (old, new) in list(changed.items())[:5])
     more = f' (and {len(changed) - 5} more)' if len(changed) > 5 else ''
     raise UserError(f'{workdir} holds checkpoints trained with another config: {shown}{more}. '
                     'Resume with the config it was trained with (only the training length, '

@@ -65,12 +65,8 @@ def flow_detections(residual: np.ndarray, threshold: float = THRESHOLD,
   magnitude = np.linalg.norm(residual, axis=-1)
   masks = clean_instances(magnitude > threshold, min_area=min_area, open_kernel=OPEN_KERNEL,
                           close_kernel=1)
-  boxes, scores = [], []
-  for mask in masks:
-    ys, xs = np.nonzero(mask)
-    boxes.append([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1])
-    mean = float(magnitude[mask].mean())
-    scores.append(mean / (mean + threshold))
+  boxes = [fmt.mask_box(mask) for mask in masks]
+  scores = [mean / (mean + threshold) for mean in (float(magnitude[m].mean()) for m in masks)]
   return {'masks': masks, 'boxes': np.array(boxes, np.float64).reshape(-1, 4),
           'scores': np.array(scores, np.float64), 'classes': np.ones(len(masks), np.int64)}
 

@@ -97,10 +97,9 @@ def frame_annotations(ids: np.ndarray) -> list[dict]:
     if object_id in (0, VOID):
       continue
     mask = ids == object_id
-    ys, xs = np.nonzero(mask.any(1))[0], np.nonzero(mask.any(0))[0]
+    x0, y0, x1, y1 = fmt.mask_box(mask)
     anns.append({'category_id': 1, 'moving': 1, 'iscrowd': 0, 'instance_id': int(object_id),
-                 'bbox': [float(xs[0]), float(ys[0]), float(xs[-1] + 1 - xs[0]),
-                          float(ys[-1] + 1 - ys[0])],
+                 'bbox': [x0, y0, x1 - x0, y1 - y0],
                  'area': float(mask.sum()), 'segmentation': fmt.mask_to_rle(mask)})
   num, labels, stats, _ = cv2.connectedComponentsWithStats((ids == VOID).astype(np.uint8),
                                                            connectivity=8)

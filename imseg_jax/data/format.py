@@ -161,6 +161,12 @@ def mask_problems(ann: dict, mask: np.ndarray) -> list[str]:
 # Masks.
 
 
+def mask_box(mask: np.ndarray) -> tuple[float, float, float, float]:
+  """The tight box (x0, y0, x1, y1) of a non-empty mask [H, W], in pixels, ends exclusive."""
+  ys, xs = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+  return float(xs[0]), float(ys[0]), float(xs[-1] + 1), float(ys[-1] + 1)
+
+
 def mask_to_rle(mask: np.ndarray) -> dict:
   """Encodes a binary mask [H, W] as COCO compressed RLE with `counts` as str."""
   mask = np.asarray(mask)

@@ -184,11 +184,6 @@ def _box_slices(box) -> tuple[slice, slice]:
   return slice(int(y0), math.ceil(y1)), slice(int(x0), math.ceil(x1))
 
 
-def _mask_box(mask: np.ndarray) -> tuple[float, float, float, float]:
-  ys, xs = np.nonzero(mask.any(1))[0], np.nonzero(mask.any(0))[0]
-  return float(xs[0]), float(ys[0]), float(xs[-1] + 1), float(ys[-1] + 1)
-
-
 def _box_iou(a, b) -> float:
   w = min(a[2], b[2]) - max(a[0], b[0])
   h = min(a[3], b[3]) - max(a[1], b[1])
@@ -239,7 +234,7 @@ def object_masks(objects: list[dict], hw: tuple[int, int], instance_masks, class
   if instance_masks is not None:
     stack = np.ascontiguousarray(np.moveaxis(instance_masks, -1, 0))   # [k, H, W]
     kept = [mask for mask in stack if mask.any()]
-    boxes = [_mask_box(mask) for mask in kept]
+    boxes = [fmt.mask_box(mask) for mask in kept]
     for i, j in match_instance_masks(boxes, objects).items():
       masks[i], sources[i] = kept[j], 'instance'
       if class_map is not None:

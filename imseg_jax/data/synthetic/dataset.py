@@ -46,10 +46,9 @@ def object_annotations(objects: list[dict], labels: np.ndarray, first_label: int
     area = int(mask.sum())
     if area < MIN_AREA:
       continue
-    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    x0, y0, x1, y1 = (int(v) for v in fmt.mask_box(mask))
     out.append({'category_id': categories.index(obj['category']) + 1,
-                'bbox': [int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1),
-                         int(rows[-1] - rows[0] + 1)],
+                'bbox': [x0, y0, x1 - x0, y1 - y0],
                 'area': area, 'iscrowd': 0, 'segmentation': fmt.mask_to_rle(mask),
                 'moving': int(obj['moving']), 'object_index': k})
   return out
