@@ -17,6 +17,7 @@ import os
 import subprocess
 import sys
 
+from flax import traverse_util
 import jax
 import ml_collections
 import orbax.checkpoint as ocp
@@ -97,13 +98,7 @@ RESUMABLE_KEYS = ('train.num_steps', 'train.log_every', 'train.ckpt_every', 'tra
 
 def flat_config(cfg: ml_collections.ConfigDict) -> dict:
   """{'a.b': value} of a config, values as JSON gives them back (tuples as lists)."""
-  def walk(tree, prefix):
-    for key, value in tree.items():
-      if isinstance(value, dict):
-        yield from walk(value, f'{prefix}{key}.')
-      else:
-        yield f'{prefix}{key}', value
-  return dict(walk(json.loads(cfg.to_json()), ''))
+  return traverse_util.flatten_dict(json.loads(cfg.to_json()), sep='.')
 
 
 def model_differences(saved, cfg) -> dict[str, tuple]:

@@ -31,6 +31,7 @@ import os
 import sys
 import tempfile
 
+from flax import traverse_util
 import jax
 import jax.numpy as jnp
 import ml_collections
@@ -239,8 +240,8 @@ def compare(reference: dict, candidate: dict, heads) -> dict:
   without any).
   """
   worst = 0.0
-  flat_ref = {k: v for k, v in _flat(reference)}
-  for name, cand in _flat(candidate):
+  flat_ref = traverse_util.flatten_dict(reference, sep='/')
+  for name, cand in traverse_util.flatten_dict(candidate, sep='/').items():
     ref = np.asarray(flat_ref[name])
     if np.issubdtype(ref.dtype, np.floating):
       scale = max(float(np.abs(ref).max(initial=0.0)), np.finfo(np.float32).tiny)
@@ -259,14 +260,6 @@ def compare(reference: dict, candidate: dict, heads) -> dict:
     result[head] = {'detections_equal': equal, 'detections': int(valid.sum()),
                     'box_diff': box_diff, 'mask_iou': min(ious, default=1.0)}
   return result
-
-
-def _flat(tree, prefix=''):
-  for key, value in tree.items():
-    if isinstance(value, dict):
-      yield from _flat(value, f'{prefix}{key}/')
-    else:
-      yield f'{prefix}{key}', value
 
 
 def verify(path: str, cfg, model, variables, runtime: str | None = None, seed: int = 0) -> dict:
