@@ -16,7 +16,9 @@ computation is not included, as in the paper's FPS. `--config.a.b=value` overrid
 `--train` times training instead (`run_train_benchmark`): on one fixed synthetic batch of the
 config's shapes (`--size` overrides data.height x data.width), the train-mode forward of the
 network, its forward + backward (backward = the difference), the loss of the first task alone and
-with its gradient, the optimiser update and the whole jitted train step.
+with its gradient, the optimiser update and the whole jitted train step. `--profile` adds where
+the forward + backward spends its CPU time, per model part and layer, from XLA:CPU's per-op trace
+(`profile_ops`).
 
   python -m imseg_jax.benchmark --config configs/kitti/rgbof_mobilenet_v2.py --prepare
 
@@ -36,9 +38,12 @@ input size and batch, on the same random inputs, in interleaved rounds (`time_ro
 from __future__ import annotations
 
 import argparse
+import collections
 import functools
+import glob
 import json
 import os
+import re
 import statistics
 import sys
 import tempfile
@@ -215,7 +220,104 @@ def synthetic_train_batch(cfg, batch: int, seed: int = 0) -> dict:
   return out
 
 
-def run_train_benchmark(cfg, batch: int, repeats: int) -> dict:
+def _op_sources(hlo_text: str) -> dict[str, str]:
+  """{instruction name: the `op_name` of the JAX code that emitted it} for the entry
+  computation of an optimised HLO module's text; a fusion gets its fused root's (XLA-made
+  instructions, like the kernel gradients of dense convolutions, have none: '')."""
+  roots, entry, current = {}, {}, None
+  for line in hlo_text.splitlines():
+    header = re.match(r'(ENTRY )?%([\w.\-]+) ', line)
+    if header and not line.startswith(' '):
+      current = 'ENTRY' if header.group(1) else header.group(2)
+      continue
+    inst = re.match(r'\s+(ROOT )?%([\w.\-]+) = ', line)
+    if not inst:
+      continue
+    name = re.search(r'op_name="([^"]*)"', line)
+    name = name.group(1) if name else ''
+    if current == 'ENTRY':
+      called = re.search(r'calls=%([\w.\-]+)', line)
+      entry[inst.group(2)] = (called.group(1) if called else None, name)
+    elif inst.group(1):
+      roots[current] = name
+  return {inst: roots.get(called, '') if called else name for inst, (called, name) in entry.items()}
+
+
+def _op_part(op_name: str) -> tuple[str, str, str]:
+  """(direction, model part, layer) of an op from its `op_name`: 'backward' for ops of the
+  transposed (reverse-mode) computation; the part is the first module below the model (e.g.
+  'motion_backbone'), the layer the last one or two ('depthwise/bn'), without stage indices;
+  direction '?' for ops XLA made without a source (e.g. dense convolutions' kernel gradients)."""
+  if not op_name:
+    return '?', '(no source)', ''
+  direction = 'backward' if 'transpose(' in op_name else 'forward'
+  path = op_name.split('/')
+  model = [i for i, p in enumerate(path) if 'Yolact' in p]
+  modules = []
+  for p in path[model[-1] + 1:-1] if model else []:
+    if '(' in p or p in ('while', 'body', 'cond', 'closed_call'):  # transforms, loops
+      break
+    modules.append(p)
+  if not modules:
+    return direction, '(outside the modules)', ''
+  layer = [m for m in modules[1:] if not re.fullmatch(r'(stage|block|layer)\d+(_\d+)?', m)]
+  return direction, modules[0], '/'.join(layer[-2:])
+
+
+def profile_ops(fn, args, repeats: int) -> dict:
+  """Where jitted `fn(*args)` spends its time on XLA:CPU: every op's CPU time (summed over the
+  threads that ran it, so ops split over cores count each core's share) over `repeats` profiled
+  calls, per call, by (direction, model part, layer) of `_op_part`.
+
+  The ops are traced with `jax.profiler` on an executable compiled with XLA:CPU's per-op trace
+  events on; their sources come from the HLO's metadata (`_op_sources`).
+  """
+  if jax.default_backend() != 'cpu':
+    raise errors.UserError('--profile reads XLA:CPU\'s per-op trace events; on '
+                           f'{jax.default_backend()} profile with jax.profiler and TensorBoard')
+  compiled = fn.lower(*args).compile(compiler_options={'xla_cpu_enable_xprof_traceme': True})
+  jax.block_until_ready(compiled(*args))
+  with tempfile.TemporaryDirectory() as trace_dir:
+    jax.profiler.start_trace(trace_dir)
+    for _ in range(repeats):
+      jax.block_until_ready(compiled(*args))
+    jax.profiler.stop_trace()
+    trace = glob.glob(os.path.join(trace_dir, '**', '*.xplane.pb'), recursive=True)
+    data = jax.profiler.ProfileData.from_file(trace[0])
+  sources = _op_sources(compiled.as_text())
+  ms = collections.Counter()
+  for plane in data.planes:
+    for line in plane.lines:
+      for event in line.events:
+        if event.name in sources:
+          ms[_op_part(sources[event.name])] += event.duration_ns / 1e6 / repeats
+  rows = [{'direction': d, 'part': p, 'layer': l, 'cpu_ms': t} for (d, p, l), t in ms.items()]
+  return {'rows': sorted(rows, key=lambda r: -r['cpu_ms']), 'total_cpu_ms': sum(ms.values()),
+          'repeats': repeats}
+
+
+def format_profile_report(profile: dict, top: int = 20) -> str:
+  """Per model part: forward and backward CPU ms and their ratio; then the `top` layers."""
+  parts = collections.defaultdict(collections.Counter)
+  for r in profile['rows']:
+    parts[r['part']][r['direction']] += r['cpu_ms']
+  total = profile['total_cpu_ms']
+  lines = [f'forward + backward by model part (CPU ms per call, summed over threads; '
+           f'{total:.1f} in all; "?": ops without a source, forward or backward):',
+           f'  {"part":<22}{"forward":>9}{"backward":>10}{"ratio":>7}{"share":>7}']
+  for part, t in sorted(parts.items(), key=lambda kv: -kv[1].total()):
+    fwd, bwd = (f'{t[k]:.1f}' if k in t else '-' for k in ('forward', 'backward'))
+    if '?' in t:
+      fwd = f'? {t["?"]:.1f}'
+    ratio = f'{t["backward"] / t["forward"]:.2f}' if t['forward'] else '-'
+    lines.append(f'  {part:<22}{fwd:>9}{bwd:>10}{ratio:>7}{100 * t.total() / total:6.1f}%')
+  lines.append(f'largest {top} (direction, part, layer):')
+  for r in profile['rows'][:top]:
+    lines.append(f'  {r["cpu_ms"]:7.1f} ms  {r["direction"]:<9}{r["part"]:<22}{r["layer"]}')
+  return '\n'.join(lines)
+
+
+def run_train_benchmark(cfg, batch: int, repeats: int, profile: bool = False) -> dict:
   """Training times in ms (median and min over `repeats`) of config `cfg` on one fixed batch of
   `batch` frames at data.height x data.width (`synthetic_train_batch`), first task of the schedule:
 
@@ -224,6 +326,7 @@ def run_train_benchmark(cfg, batch: int, repeats: int) -> dict:
   backward: their difference; loss: `losses.head_loss` on fixed network outputs; loss_grad: its
   value and gradient w.r.t. those outputs; optimizer: the update of the trained parts from fixed
   gradients (as in `trainer.train_step`); step: the jitted `trainer.train_step` itself.
+  With `profile`, also `profile_ops` of forward_backward (key 'profile').
   """
   setup = train_state.make_setup(cfg)
   task = trainer.task_schedule(cfg)[0]
@@ -270,6 +373,8 @@ def run_train_benchmark(cfg, batch: int, repeats: int) -> dict:
   ms = {k: v['median_ms'] for k, v in times.items()}
   ms['backward'] = ms['forward_backward'] - ms['forward']
   device = jax.devices()[0]
+  extra = {'profile': profile_ops(jax.jit(forward_backward), (trained_params,), repeats)
+           } if profile else {}
   return {
       'task': task,
       'input': {'batch': batch, 'height': cfg.data.height, 'width': cfg.data.width,
@@ -280,6 +385,7 @@ def run_train_benchmark(cfg, batch: int, repeats: int) -> dict:
       'backward_over_forward': ms['backward'] / ms['forward'],
       'loss_optimizer_share': (ms['loss_grad'] + ms['optimizer']) / ms['step'],
       'images_per_s': batch * 1e3 / ms['step'],
+      **extra,
   }
 
 
@@ -296,6 +402,8 @@ def format_train_report(spec: str, r: dict) -> str:
   lines += [f'backward/forward  {r["backward_over_forward"]:.2f}',
             f'loss+optimizer    {100 * r["loss_optimizer_share"]:.1f}% of the step',
             f'throughput        {r["images_per_s"]:.1f} images/s (batch / step median)']
+  if 'profile' in r:
+    lines.append(format_profile_report(r['profile']))
   return '\n'.join(lines)
 
 
@@ -399,6 +507,9 @@ def main(argv=None) -> int:
   parser.add_argument('--json', action='store_true', help='print one JSON object')
   parser.add_argument('--train', action='store_true',
                       help='time the train step and its parts (`run_train_benchmark`) instead')
+  parser.add_argument('--profile', action='store_true',
+                      help='--train: also where the forward + backward spends its time, per '
+                           'model part and layer (XLA:CPU)')
   parser.add_argument('--prepare', action='store_true',
                       help='time the training input preparation (`run_prepare_benchmark`) instead')
   parser.add_argument('--frame-size', type=config_lib.parse_size, default=KITTI_HW,
@@ -410,6 +521,8 @@ def main(argv=None) -> int:
     parser.error('--batch, --repeats and --frames must be >= 1')
   if args.train and args.prepare:
     parser.error('--train and --prepare time different things; choose one')
+  if args.profile and not args.train:
+    parser.error('--profile profiles the training forward + backward: add --train')
   try:
     overrides = config_lib.split_overrides(rest)
   except ValueError as e:
@@ -432,7 +545,7 @@ def main(argv=None) -> int:
           else format_prepare_report(args.config, result))
     return 0
   if args.train:
-    result = run_train_benchmark(cfg, args.batch, args.repeats)
+    result = run_train_benchmark(cfg, args.batch, args.repeats, args.profile)
     print(json.dumps({'config': args.config, **result}) if args.json
           else format_train_report(args.config, result))
     return 0

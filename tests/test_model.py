@@ -334,9 +334,22 @@ def test_benchmark_cli_prints_json(tiny_multitask, capsys):
 
 
 def test_train_benchmark_cli_prints_json(capsys):
+  """The train benchmark's times, and with --profile the forward + backward's CPU time by model
+  part and direction: every part is there both ways and the rows add up to the total."""
   assert benchmark.main(['--config', TINY + ':rgb', '--train', '--size', '32x32', '--batch', '2',
-                         '--repeats', '1', '--json']) == 0
+                         '--repeats', '1', '--json', '--profile']) == 0
   result = json.loads(capsys.readouterr().out)
+  profile = result['profile']
+  rows = profile['rows']
+  assert sum(r['cpu_ms'] for r in rows) == pytest.approx(profile['total_cpu_ms'])
+  assert profile['total_cpu_ms'] > 0
+  seen = {(r['direction'], r['part']) for r in rows}
+  for part in ('backbone', 'fpn', 'protonet', 'motion_head'):
+    assert {('forward', part), ('backward', part)} <= seen
+  layers = {r['layer'] for r in rows if r['part'] == 'backbone'}
+  assert {'depthwise/conv', 'depthwise/bn', 'expand/conv', 'project/conv'} <= layers
+  report = benchmark.format_profile_report(profile)
+  assert 'by model part' in report and 'protonet' in report
   ms = result['median_ms']
   assert result['task'] == 'motion' and result['input']['height'] == 32
   for key in ('forward', 'forward_backward', 'loss', 'loss_grad', 'optimizer', 'step'):
@@ -344,6 +357,27 @@ def test_train_benchmark_cli_prints_json(capsys):
   assert ms['backward'] == pytest.approx(ms['forward_backward'] - ms['forward'])
   assert result['backward_over_forward'] == pytest.approx(ms['backward'] / ms['forward'])
   assert 0 < result['loss_optimizer_share']
+
+
+def test_benchmark_op_sources_and_parts():
+  hlo = """HloModule m
+%fused_computation.1 (p: f32[4]) -> f32[4] {
+  %p = f32[4]{0} parameter(0)
+  ROOT %n = f32[4]{0} negate(%p), metadata={op_name="jit(f)/transpose(jvp(Yolact))/protonet/conv3/neg"}
+}
+ENTRY %main.2 (a: f32[4]) -> f32[4] {
+  %a = f32[4]{0} parameter(0)
+  %fusion.1 = f32[4]{0} fusion(%a), kind=kLoop, calls=%fused_computation.1
+  %copy.3 = f32[4]{0} copy(%fusion.1)
+  ROOT %w = f32[4]{0} add(%copy.3, %a), metadata={op_name="jit(f)/jvp(Yolact)/Yolact._pyramid/backbone/stage2_0/depthwise/conv/while"}
+}
+"""
+  sources = benchmark._op_sources(hlo)
+  assert sources['fusion.1'].endswith('protonet/conv3/neg') and sources['copy.3'] == ''
+  assert 'n' not in sources and 'p' not in sources          # only the entry computation's
+  assert benchmark._op_part(sources['fusion.1']) == ('backward', 'protonet', 'conv3')
+  assert benchmark._op_part(sources['w']) == ('forward', 'backbone', 'depthwise/conv')
+  assert benchmark._op_part('') == ('?', '(no source)', '')
 
 
 def test_prepare_benchmark_cli_prints_json(capsys, tmp_path):
@@ -374,6 +408,9 @@ def test_benchmark_cli_config_errors(tmp_path, capsys):
   assert benchmark.main(['--config', TINY, '--config.model.no_such_key=1']) == 2
   err = capsys.readouterr().err
   assert 'no_such_key' in err and 'valid keys' in err
+  with pytest.raises(SystemExit):
+    benchmark.main(['--config', TINY, '--profile'])
+  assert '--profile profiles the training forward + backward' in capsys.readouterr().err
 
 
 class _BatchNormOnly(nn.Module):
