@@ -17,7 +17,7 @@ computation is not included, as in the paper's FPS. `--config.a.b=value` overrid
 config's shapes (`--size` overrides data.height x data.width), the train-mode forward of the
 network, its forward + backward (backward = the difference), the loss of the first task alone and
 with its gradient, the optimiser update and the whole jitted train step. `--profile` adds where
-the forward + backward spends its CPU time, per model part and layer, from XLA:CPU's per-op trace
+the forward + backward spends its time, per model part and layer, from XLA:CPU's per-op trace
 (`profile_ops`).
 
   python -m imseg_jax.benchmark --config configs/kitti/rgbof_mobilenet_v2.py --prepare
@@ -265,9 +265,10 @@ def _op_part(op_name: str) -> tuple[str, str, str]:
 
 
 def profile_ops(fn, args, repeats: int) -> dict:
-  """Where jitted `fn(*args)` spends its time on XLA:CPU: every op's CPU time (summed over the
-  threads that ran it, so ops split over cores count each core's share) over `repeats` profiled
-  calls, per call, by (direction, model part, layer) of `_op_part`.
+  """Where jitted `fn(*args)` spends its time on XLA:CPU: every op's trace-event time, summed over
+  the threads that ran it (an op split over cores counts each core's share; a thread waiting
+  inside an op counts too, so it is not pure CPU work), over `repeats` profiled calls, per call,
+  by (direction, model part, layer) of `_op_part`.
 
   The ops are traced with `jax.profiler` on an executable compiled with XLA:CPU's per-op trace
   events on; their sources come from the HLO's metadata (`_op_sources`).
@@ -291,18 +292,19 @@ def profile_ops(fn, args, repeats: int) -> dict:
       for event in line.events:
         if event.name in sources:
           ms[_op_part(sources[event.name])] += event.duration_ns / 1e6 / repeats
-  rows = [{'direction': d, 'part': p, 'layer': l, 'cpu_ms': t} for (d, p, l), t in ms.items()]
-  return {'rows': sorted(rows, key=lambda r: -r['cpu_ms']), 'total_cpu_ms': sum(ms.values()),
-          'repeats': repeats}
+  rows = [{'direction': d, 'part': p, 'layer': l, 'thread_ms': t} for (d, p, l), t in ms.items()]
+  return {'rows': sorted(rows, key=lambda r: -r['thread_ms']),
+          'total_thread_ms': sum(ms.values()), 'repeats': repeats}
 
 
 def format_profile_report(profile: dict, top: int = 20) -> str:
-  """Per model part: forward and backward CPU ms and their ratio; then the `top` layers."""
+  """Per model part: forward and backward ms (summed over threads) and their ratio; then the
+  `top` layers."""
   parts = collections.defaultdict(collections.Counter)
   for r in profile['rows']:
-    parts[r['part']][r['direction']] += r['cpu_ms']
-  total = profile['total_cpu_ms']
-  lines = [f'forward + backward by model part (CPU ms per call, summed over threads; '
+    parts[r['part']][r['direction']] += r['thread_ms']
+  total = profile['total_thread_ms']
+  lines = [f'forward + backward by model part (ms per call, summed over threads; '
            f'{total:.1f} in all; "?": ops without a source, forward or backward):',
            f'  {"part":<22}{"forward":>9}{"backward":>10}{"ratio":>7}{"share":>7}']
   for part, t in sorted(parts.items(), key=lambda kv: -kv[1].total()):
@@ -313,7 +315,7 @@ def format_profile_report(profile: dict, top: int = 20) -> str:
     lines.append(f'  {part:<22}{fwd:>9}{bwd:>10}{ratio:>7}{100 * t.total() / total:6.1f}%')
   lines.append(f'largest {top} (direction, part, layer):')
   for r in profile['rows'][:top]:
-    lines.append(f'  {r["cpu_ms"]:7.1f} ms  {r["direction"]:<9}{r["part"]:<22}{r["layer"]}')
+    lines.append(f'  {r["thread_ms"]:7.1f} ms  {r["direction"]:<9}{r["part"]:<22}{r["layer"]}')
   return '\n'.join(lines)
 
 

@@ -334,15 +334,15 @@ def test_benchmark_cli_prints_json(tiny_multitask, capsys):
 
 
 def test_train_benchmark_cli_prints_json(capsys):
-  """The train benchmark's times, and with --profile the forward + backward's CPU time by model
+  """The train benchmark's times, and with --profile the forward + backward's op time by model
   part and direction: every part is there both ways and the rows add up to the total."""
   assert benchmark.main(['--config', TINY + ':rgb', '--train', '--size', '32x32', '--batch', '2',
                          '--repeats', '1', '--json', '--profile']) == 0
   result = json.loads(capsys.readouterr().out)
   profile = result['profile']
   rows = profile['rows']
-  assert sum(r['cpu_ms'] for r in rows) == pytest.approx(profile['total_cpu_ms'])
-  assert profile['total_cpu_ms'] > 0
+  assert sum(r['thread_ms'] for r in rows) == pytest.approx(profile['total_thread_ms'])
+  assert profile['total_thread_ms'] > 0
   seen = {(r['direction'], r['part']) for r in rows}
   for part in ('backbone', 'fpn', 'protonet', 'motion_head'):
     assert {('forward', part), ('backward', part)} <= seen
@@ -360,20 +360,22 @@ def test_train_benchmark_cli_prints_json(capsys):
 
 
 def test_benchmark_op_sources_and_parts():
+  """A fusion takes its fused root's source, XLA-made ops have none, only the entry computation's
+  instructions count, and a loop ends an op's module path."""
   hlo = """HloModule m
 %fused_computation.1 (p: f32[4]) -> f32[4] {
   %p = f32[4]{0} parameter(0)
-  ROOT %n = f32[4]{0} negate(%p), metadata={op_name="jit(f)/transpose(jvp(Yolact))/protonet/conv3/neg"}
+  ROOT %n = f32[4] negate(%p), metadata={op_name="f/transpose(jvp(Yolact))/protonet/conv3/neg"}
 }
 ENTRY %main.2 (a: f32[4]) -> f32[4] {
   %a = f32[4]{0} parameter(0)
   %fusion.1 = f32[4]{0} fusion(%a), kind=kLoop, calls=%fused_computation.1
-  %copy.3 = f32[4]{0} copy(%fusion.1)
-  ROOT %w = f32[4]{0} add(%copy.3, %a), metadata={op_name="jit(f)/jvp(Yolact)/Yolact._pyramid/backbone/stage2_0/depthwise/conv/while"}
+  %c.3 = f32[4]{0} copy(%fusion.1)
+  ROOT %w = f32[4] add(%c.3, %a), metadata={op_name="Yolact/backbone/stage2_0/depthwise/conv/while"}
 }
 """
   sources = benchmark._op_sources(hlo)
-  assert sources['fusion.1'].endswith('protonet/conv3/neg') and sources['copy.3'] == ''
+  assert sources['fusion.1'].endswith('protonet/conv3/neg') and sources['c.3'] == ''
   assert 'n' not in sources and 'p' not in sources          # only the entry computation's
   assert benchmark._op_part(sources['fusion.1']) == ('backward', 'protonet', 'conv3')
   assert benchmark._op_part(sources['w']) == ('forward', 'backbone', 'depthwise/conv')
