@@ -66,7 +66,8 @@ def flow_detections(residual: np.ndarray, threshold: float = THRESHOLD,
   masks = clean_instances(magnitude > threshold, min_area=min_area, open_kernel=OPEN_KERNEL,
                           close_kernel=1)
   boxes = [fmt.mask_box(mask) for mask in masks]
-  scores = [mean / (mean + threshold) for mean in (float(magnitude[m].mean()) for m in masks)]
+  means = [float(magnitude[mask].mean()) for mask in masks]
+  scores = [mean / (mean + threshold) for mean in means]
   return {'masks': masks, 'boxes': np.array(boxes, np.float64).reshape(-1, 4),
           'scores': np.array(scores, np.float64), 'classes': np.ones(len(masks), np.int64)}
 
