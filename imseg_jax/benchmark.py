@@ -65,6 +65,7 @@ from imseg_jax import train_state
 from imseg_jax import trainer
 from imseg_jax.data import pipeline
 from imseg_jax.data.synthetic import dataset as synthetic
+from imseg_jax.models import layers
 from imseg_jax.models import yolact
 
 
@@ -150,6 +151,12 @@ def _flops(compiled) -> float | None:
   return float(analysis['flops']) if analysis and 'flops' in analysis else None
 
 
+def _jit(fn):
+  """`fn` jitted with the model's compiler options (`layers.compiler_options`), as training and
+  prediction jit it."""
+  return jax.jit(fn, compiler_options=layers.compiler_options())
+
+
 def run_benchmark(cfg, height: int, width: int, batch: int, repeats: int) -> dict:
   """Every measured number for config `cfg` at input height x width and batch size `batch`."""
   model = yolact.build_model(cfg.model, len(cfg.data.categories))
@@ -164,10 +171,10 @@ def run_benchmark(cfg, height: int, width: int, batch: int, repeats: int) -> dic
   def network(variables, image, motion):
     return model.apply(variables, image, motion, train=False)
 
-  forward = jax.jit(network).lower(variables, image, motion).compile()
+  forward = _jit(network).lower(variables, image, motion).compile()
   out = forward(variables, image, motion)
-  post = jax.jit(functools.partial(predict.detect_heads, anchors=anchors, eval_cfg=cfg.eval,
-                                   heads=tuple(cfg.model.heads))).lower(out).compile()
+  post = _jit(functools.partial(predict.detect_heads, anchors=anchors, eval_cfg=cfg.eval,
+                                heads=tuple(cfg.model.heads))).lower(out).compile()
   inputs = (variables, image, motion)
   latency = {
       'network': time_calls(forward, inputs, repeats),
@@ -276,7 +283,8 @@ def profile_ops(fn, args, repeats: int) -> dict:
   if jax.default_backend() != 'cpu':
     raise errors.UserError('--profile reads XLA:CPU\'s per-op trace events; on '
                            f'{jax.default_backend()} profile with jax.profiler and TensorBoard')
-  compiled = fn.lower(*args).compile(compiler_options={'xla_cpu_enable_xprof_traceme': True})
+  compiled = fn.lower(*args).compile(compiler_options={**(layers.compiler_options() or {}),
+                                                       'xla_cpu_enable_xprof_traceme': True})
   jax.block_until_ready(compiled(*args))
   with tempfile.TemporaryDirectory() as trace_dir:
     jax.profiler.start_trace(trace_dir)
@@ -345,7 +353,7 @@ def run_train_benchmark(cfg, batch: int, repeats: int, profile: bool = False) ->
     return {'prototypes': outputs['prototypes'], **outputs[task]}
 
   trained_params = {k: state.params[k] for k in trained}
-  outputs = jax.jit(network)(trained_params)
+  outputs = _jit(network)(trained_params)
   cotangent = jax.tree.map(lambda x: jnp.cos(jnp.arange(x.size, dtype=x.dtype)).reshape(x.shape),
                            outputs)
 
@@ -357,25 +365,25 @@ def run_train_benchmark(cfg, batch: int, repeats: int, profile: bool = False) ->
     return losses.head_loss(head_out, outputs['prototypes'], losses.task_targets(data, task),
                             setup.anchors, cfg.loss, rng)
 
-  grads = jax.jit(forward_backward)(trained_params)[0]
+  grads = _jit(forward_backward)(trained_params)[0]
 
   def optimizer(grads):
     return trainer.update_parts(setup, state, grads, trained)
 
-  step = jax.jit(functools.partial(trainer.train_step, setup, task=task))
+  step = _jit(functools.partial(trainer.train_step, setup, task=task))
   times = {
-      'forward': time_calls(jax.jit(network), (trained_params,), repeats),
-      'forward_backward': time_calls(jax.jit(forward_backward), (trained_params,), repeats),
-      'loss': time_calls(jax.jit(loss), (outputs,), repeats),
-      'loss_grad': time_calls(jax.jit(jax.value_and_grad(loss, has_aux=True)), (outputs,),
+      'forward': time_calls(_jit(network), (trained_params,), repeats),
+      'forward_backward': time_calls(_jit(forward_backward), (trained_params,), repeats),
+      'loss': time_calls(_jit(loss), (outputs,), repeats),
+      'loss_grad': time_calls(_jit(jax.value_and_grad(loss, has_aux=True)), (outputs,),
                               repeats),
-      'optimizer': time_calls(jax.jit(optimizer), (grads,), repeats),
+      'optimizer': time_calls(_jit(optimizer), (grads,), repeats),
       'step': time_calls(step, (state, data, rng), repeats),
   }
   ms = {k: v['median_ms'] for k, v in times.items()}
   ms['backward'] = ms['forward_backward'] - ms['forward']
   device = jax.devices()[0]
-  extra = {'profile': profile_ops(jax.jit(forward_backward), (trained_params,), repeats)
+  extra = {'profile': profile_ops(_jit(forward_backward), (trained_params,), repeats)
            } if profile else {}
   return {
       'task': task,

@@ -27,6 +27,7 @@ from imseg_jax.data import augment as augment_lib
 from imseg_jax.data import format as fmt
 from imseg_jax.data import inputs
 from imseg_jax.errors import UserError
+from imseg_jax.models import layers
 
 
 def make_predict_fn(model, cfg):
@@ -59,7 +60,7 @@ def _cached_predict_fn(model, key: str):
     out = model.apply(variables, image, motion, train=False)
     return {'prototypes': out['prototypes'], **detect_heads(out, anchors, eval_cfg, heads)}
 
-  return jax.jit(predict)
+  return jax.jit(predict, compiler_options=layers.compiler_options())
 
 
 def detect_heads(out: dict, anchors, eval_cfg, heads) -> dict:

@@ -185,7 +185,8 @@ class Runner:
         step = jax.shard_map(functools.partial(step, axis_name='data'), mesh=self.mesh,
                              in_specs=(spec, data, spec), out_specs=(spec, spec),
                              check_vma=False)
-      self._steps[task] = jax.jit(step, donate_argnums=(0,))
+      self._steps[task] = jax.jit(step, donate_argnums=(0,),
+                                   compiler_options=layers.compiler_options())
       if not self.replicated.is_fully_addressable:   # the mesh spans processes: compiled
         # first, then run together (gloo's 30 s, imseg_jax/hosts.py)
         self._steps[task] = self._steps[task].lower(state, batch, rng).compile()

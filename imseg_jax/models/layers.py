@@ -83,6 +83,31 @@ def _use_slices() -> bool:
   return jax.default_backend() == 'cpu' if name == 'auto' else name == 'slices'
 
 
+# YNNPACK, XLA:CPU's default library for dots, convolutions and reductions, computes the
+# gradients of dense convolutions 3-4x slower than XLA's own (Eigen) convolution kernels: the
+# default's protonet 3x3 kernel gradient at 8x32x40x64 took 41 ms against 11 ms on the 2-core
+# Xeon (AVX-512F). Keeping YNNPACK for dots and reductions only, the forward convolutions run as
+# fast as before and the default's train step 0.88x as long (docs/architecture.md).
+_CPU_COMPILER_OPTIONS = {'xla_cpu_experimental_ynn_fusion_type':
+                         'LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT,LIBRARY_FUSION_TYPE_REDUCE'}
+
+
+def compiler_options() -> dict | None:
+  """`compiler_options` for jitting the model: on XLA:CPU, dense convolutions run on XLA's own
+  kernels instead of YNNPACK (_CPU_COMPILER_OPTIONS); None on other backends, or where this
+  jaxlib's XLA:CPU does not know the option (checked once by compiling a tiny function)."""
+  return _cpu_compiler_options() if jax.default_backend() == 'cpu' else None
+
+
+@functools.lru_cache(maxsize=1)
+def _cpu_compiler_options() -> dict | None:
+  try:
+    jax.jit(jnp.negative).lower(jnp.zeros(1)).compile(compiler_options=_CPU_COMPILER_OPTIONS)
+  except jax.errors.JaxRuntimeError:      # an older XLA:CPU: unknown option or value
+    return None
+  return dict(_CPU_COMPILER_OPTIONS)
+
+
 def make_divisible(value: float, divisor: int = 8) -> int:
   """torchvision's channel rounding: nearest multiple of divisor, at least divisor, >= 90%."""
   rounded = max(divisor, int(value + divisor / 2) // divisor * divisor)
@@ -166,10 +191,42 @@ def _depthwise_fwd(x, kernel, strides, padding):
   return _depthwise_forward(x, kernel, strides, padding), (x, kernel)
 
 
+def _depthwise_input_grad(g: jax.Array, kernel: jax.Array, in_hw: tuple[int, int],
+                          strides: int, padding: int) -> jax.Array:
+  """Gradient w.r.t. the input [B, H, W, C] of the output gradient g [B, Ho, Wo, C].
+
+  Padded input row u = s * t + r receives g[t - m] * k[r + s * m] for every tap r + s * m < k,
+  so each of the s * s phases (r, r') is a small stride-1 sum of shifted slices of g (9 slices
+  in all for a 3x3 kernel, whatever the stride), and the phases interleave into the rows and
+  columns. Autodiff's transpose of the strided slices instead pads each tap's product with
+  interior zeros, and XLA:CPU fuses the computation of g into each of the k * k pads (for the
+  default's stride-2 layers: 15 ms where this takes a few). g is materialised once
+  (`optimization_barrier`) for the same reason.
+  """
+  g = jax.lax.optimization_barrier(g)
+  k, s = kernel.shape[0], strides
+  b, ho, wo, c = g.shape
+  taps = -(-k // s)                                  # most taps per phase
+  t_h, t_w = (-(-(n + 2 * padding) // s) for n in in_hw)  # rows/cols per phase
+  gp = jnp.pad(g, ((0, 0), (taps - 1, max(0, t_h - ho)), (taps - 1, max(0, t_w - wo)), (0, 0)))
+  phases = []
+  for r in range(s):
+    for q in range(s):
+      acc = jnp.zeros((b, t_h, t_w, c), g.dtype)
+      for m in range((k - r + s - 1) // s):
+        for n in range((k - q + s - 1) // s):
+          start = (0, taps - 1 - m, taps - 1 - n, 0)
+          acc = acc + jax.lax.slice(gp, start, (b, start[1] + t_h, start[2] + t_w, c)) * (
+              kernel[r + s * m, q + s * n, 0])
+      phases.append(acc)
+  grad = jnp.stack(phases).reshape(s, s, b, t_h, t_w, c).transpose(2, 3, 0, 4, 1, 5)
+  grad = grad.reshape(b, s * t_h, s * t_w, c)
+  return grad[:, padding:padding + in_hw[0], padding:padding + in_hw[1]]
+
+
 def _depthwise_bwd(strides, padding, residuals, g):
   x, kernel = residuals
-  _, input_vjp = jax.vjp(lambda x: _depthwise_forward(x, kernel, strides, padding), x)
-  (grad_x,) = input_vjp(g)
+  grad_x = _depthwise_input_grad(g, kernel, x.shape[1:3], strides, padding)
   grad_kernel = _depthwise_kernel_grad(x, g, kernel.shape[0], strides, padding)
   return grad_x, grad_kernel.astype(kernel.dtype)
 
