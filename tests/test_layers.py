@@ -1,6 +1,7 @@
 """Fast CPU layers equal the reference XLA convolutions, in values and gradients."""
 
 import functools
+import re
 
 import flax.linen as nn
 import jax
@@ -168,3 +169,45 @@ def test_make_divisible():
   assert layers.make_divisible(1280 * 1.1) == 1408
   assert layers.make_divisible(320 * 1.2) == 384
   assert layers.make_divisible(2) == 8
+
+
+def test_compiler_options_move_dense_conv_gradients_off_ynnpack():
+  """On XLA:CPU the model's jits keep YNNPACK for dots and reductions only: a dense convolution
+  and its gradients then compile to XLA's own convolutions, with the same values."""
+  options = layers.compiler_options()
+  if jax.default_backend() != 'cpu':
+    assert options is None
+    return
+  assert options == layers._CPU_COMPILER_OPTIONS
+  # 32 channels: YNNPACK takes convolutions of this size, not the smaller ones of other tests.
+  x, kernel = _normal((1, 8, 10, 32)), _normal((3, 3, 32, 32), seed=1)
+
+  def grads(x, kernel):
+    def dot(x, k):
+      y = layers.conv(x, k)
+      return jnp.sum(y * jnp.cos(jnp.arange(y.size, dtype=y.dtype)).reshape(y.shape))
+    return jax.grad(dot, argnums=(0, 1))(x, kernel)
+
+  plain = jax.jit(grads).lower(x, kernel).compile()
+  ours = jax.jit(grads, compiler_options=options).lower(x, kernel).compile()
+  for a, b in zip(plain(x, kernel), ours(x, kernel)):
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5 * np.abs(b).max())
+  assert _convolutions_in_ynn(ours.as_text()) == 0
+  assert _convolutions_in_ynn(plain.as_text()) > 0  # what the option changes (this jaxlib)
+
+
+def _convolutions_in_ynn(hlo_text: str) -> int:
+  """How many YNNPACK fusions of an optimised HLO module compute a convolution."""
+  bodies = dict(re.findall(r'\n%([\w.\-]+) [^\n]*\{\n(.*?)\n\}', hlo_text, re.S))
+  called = re.findall(r'kind=kCustom, calls=%([\w.\-]+)[^\n]*__ynn_fusion', hlo_text)
+  return sum(' convolution(' in bodies.get(name, '') for name in called)
+
+
+def test_compiler_options_none_where_xla_lacks_the_option(monkeypatch):
+  monkeypatch.setattr(layers, '_CPU_COMPILER_OPTIONS',
+                      {'xla_cpu_experimental_ynn_fusion_type': 'NOT_A_FUSION_TYPE'})
+  layers._cpu_compiler_options.cache_clear()
+  try:
+    assert layers._cpu_compiler_options() is None
+  finally:
+    layers._cpu_compiler_options.cache_clear()

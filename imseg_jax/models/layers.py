@@ -5,8 +5,9 @@ On XLA:CPU a grouped `conv_general_dilated` is very slow for depthwise convoluti
 (docs/reference.md §6). So depthwise convolutions and max pooling are computed as k*k shifted
 (strided) slices of the padded input, and 1x1 convolutions as `x @ W`; dense k x k convolutions
 stay on `conv_general_dilated`, which runs near the machine's peak. The depthwise and 1x1 layers
-have custom gradients (`jax.custom_vjp`, so reverse mode only) for the kernel: autodiff's
-formulations of those are 3-10x slower on XLA:CPU than the forward pass warrants.
+have custom gradients (`jax.custom_vjp`, so reverse mode only) for the kernel, and the depthwise
+layer for its input too: autodiff's formulations of those are 3-10x slower on XLA:CPU than the
+forward pass warrants. `compiler_options()` is what the model's jits compile with.
 
 Those formulations pay off on XLA:CPU only; on GPU/TPU the library convolutions are faster. The
 formulation is chosen at trace time by `layer_impl` (`model.layer_impl`, which `Yolact` sets
@@ -87,7 +88,7 @@ def _use_slices() -> bool:
 # gradients of dense convolutions 3-4x slower than XLA's own (Eigen) convolution kernels: the
 # default's protonet 3x3 kernel gradient at 8x32x40x64 took 41 ms against 11 ms on the 2-core
 # Xeon (AVX-512F). Keeping YNNPACK for dots and reductions only, the forward convolutions run as
-# fast as before and the default's train step 0.88x as long (docs/architecture.md).
+# fast as before and the default's train step takes less time (README, "Speed").
 _CPU_COMPILER_OPTIONS = {'xla_cpu_experimental_ynn_fusion_type':
                          'LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT,LIBRARY_FUSION_TYPE_REDUCE'}
 
