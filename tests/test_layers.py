@@ -179,7 +179,7 @@ def test_compiler_options_move_dense_conv_gradients_off_ynnpack():
     assert options is None
     return
   assert options == layers._CPU_COMPILER_OPTIONS
-  # 32 channels: YNNPACK takes convolutions of this size, not the smaller ones of other tests.
+  # 32 channels: jaxlib 0.10's YNNPACK takes convolutions of this size, not the smaller ones.
   x, kernel = _normal((1, 8, 10, 32)), _normal((3, 3, 32, 32), seed=1)
 
   def grads(x, kernel):
@@ -192,8 +192,9 @@ def test_compiler_options_move_dense_conv_gradients_off_ynnpack():
   ours = jax.jit(grads, compiler_options=options).lower(x, kernel).compile()
   for a, b in zip(plain(x, kernel), ours(x, kernel)):
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5 * np.abs(b).max())
+  # (Without the options jaxlib 0.10 puts these convolutions in YNNPACK fusions; whether it does
+  # may depend on the CPU, so only the options' side is asserted.)
   assert _convolutions_in_ynn(ours.as_text()) == 0
-  assert _convolutions_in_ynn(plain.as_text()) > 0  # what the option changes (this jaxlib)
 
 
 def _convolutions_in_ynn(hlo_text: str) -> int:
