@@ -178,11 +178,8 @@ def test_compiler_options_move_dense_conv_gradients_off_ynnpack():
   if jax.default_backend() != 'cpu':
     assert options is None
     return
-  if options is None:       # a jaxlib without the option: compiling with it must fail
-    with pytest.raises(jax.errors.JaxRuntimeError):
-      jax.jit(jnp.negative).lower(jnp.zeros(1)).compile(
-          compiler_options=layers._CPU_COMPILER_OPTIONS)
-    return
+  if options is None:   # (the None path itself: the test below)
+    pytest.skip("this jaxlib's XLA:CPU does not know the YNN fusion option")
   assert options == layers._CPU_COMPILER_OPTIONS
   # 32 channels: jaxlib 0.10's YNNPACK takes convolutions of this size, not the smaller ones.
   x, kernel = _normal((1, 8, 10, 32)), _normal((3, 3, 32, 32), seed=1)
