@@ -163,6 +163,34 @@ def test_batchnorm_training_updates_running_stats():
       eval_out, (x - stats['mean']) / np.sqrt(stats['var'] + 1e-5), rtol=1e-5, atol=1e-5)
 
 
+def test_batchnorm_training_gradients_equal_autodiff_of_the_batch_statistics():
+  """The training BatchNorm's closed-form gradient against autodiff of the textbook layer."""
+  x = 3.0 + 2.0 * _normal((4, 5, 6, 3))
+  weights = _normal((4, 5, 6, 3))
+  scale, bias = jnp.array([0.5, -1.5, 2.0]), jnp.array([0.1, 0.2, -0.3])
+
+  def textbook(x, scale, bias):
+    mean = x.mean(axis=(0, 1, 2))
+    var = jnp.square(x - mean).mean(axis=(0, 1, 2))
+    return (x - mean) / jnp.sqrt(var + 1e-5) * scale + bias
+
+  bn = layers.BatchNorm(frozen=False)
+  stats = bn.init(jax.random.key(0), x)['batch_stats']
+
+  def ours(x, scale, bias):
+    out, _ = bn.apply({'params': {'scale': scale, 'bias': bias}, 'batch_stats': stats}, x,
+                      train=True, mutable=['batch_stats'])
+    return out
+
+  def loss(f):
+    return lambda *args: jnp.sum(jnp.tanh(f(*args)) * weights)
+
+  expected = jax.grad(loss(textbook), (0, 1, 2))(x, scale, bias)
+  got = jax.jit(jax.grad(loss(ours), (0, 1, 2)))(x, scale, bias)
+  for e, g in zip(expected, got):
+    np.testing.assert_allclose(g, e, rtol=1e-4, atol=1e-5 * float(jnp.abs(e).max()))
+
+
 def test_make_divisible():
   assert layers.make_divisible(32) == 32
   assert layers.make_divisible(32 * 0.35) == 16  # 8 would lose more than 10%

@@ -372,24 +372,70 @@ class BatchNorm(nn.Module):
     bias = self.param('bias', nn.initializers.zeros, (channels,))
     running_mean = self.variable('batch_stats', 'mean', jnp.zeros, (channels,), jnp.float32)
     running_var = self.variable('batch_stats', 'var', jnp.ones, (channels,), jnp.float32)
+    # In float32 also for bfloat16 x: the gradients of the statistics and of scale and bias sum
+    # over every pixel, which bfloat16 sums get wrong by tens of percent.
     if train and not self.frozen:
-      xf = x.astype(jnp.float32)
       axis = _BATCH_AXIS.get()
-      average = (lambda v: v) if axis is None else (lambda v: jax.lax.pmean(v, axis))
-      mean = average(xf.mean(axis=(0, 1, 2)))
-      var = average(jnp.square(xf - mean).mean(axis=(0, 1, 2)))
+      y, mean, var = _train_norm(x, scale, bias, self.epsilon, axis)
       if not self.is_initializing():
         count = x.size // channels * (1 if axis is None else jax.lax.axis_size(axis))
         unbiased = var * (count / max(count - 1, 1))
         running_mean.value = self.momentum * running_mean.value + (1 - self.momentum) * mean
         running_var.value = self.momentum * running_var.value + (1 - self.momentum) * unbiased
     else:
-      mean, var = running_mean.value, running_var.value
-    mul = scale * jax.lax.rsqrt(var + self.epsilon)  # [C]
-    add = bias - mean * mul
-    # In float32 also for bfloat16 x: the gradients of the statistics and of scale and bias sum
-    # over every pixel, which bfloat16 sums get wrong by tens of percent.
-    return (x.astype(jnp.float32) * mul + add).astype(self.dtype)
+      y = _normalise(x, scale, bias, running_mean.value, running_var.value, self.epsilon)
+    return y.astype(self.dtype)
+
+
+def _normalise(x, scale, bias, mean, var, epsilon):
+  """(x - mean) / sqrt(var + epsilon) * scale + bias in float32, as one multiply-add."""
+  mul = scale * jax.lax.rsqrt(var + epsilon)  # [C]
+  return x.astype(jnp.float32) * mul + (bias - mean * mul)
+
+
+def _average(axis: str | None) -> Callable[[jax.Array], jax.Array]:
+  """The mean over the mapped axis (identity for None)."""
+  return (lambda v: v) if axis is None else (lambda v: jax.lax.pmean(v, axis))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def _train_norm(x, scale, bias, epsilon, axis):
+  """Training-mode BatchNorm of x [B, H, W, C]: (float32 output, batch mean, batch variance),
+  the statistics over the mapped `axis` too.
+
+  Its gradient is the closed form dx = scale / sigma * (g - mean(g) - xhat * mean(g * xhat)),
+  dscale = sum(g * xhat), dbias = sum(g): two per-channel sums and one elementwise pass, where
+  autodiff of the two-pass statistics gave XLA:CPU more reductions and broadcasts per layer (the
+  default's train step 4% faster, README "Speed"). The statistics' own cotangents are dropped:
+  they feed only the running statistics, never the loss.
+  """
+  return _train_norm_fwd(x, scale, bias, epsilon, axis)[0]
+
+
+def _train_norm_fwd(x, scale, bias, epsilon, axis):
+  xf = x.astype(jnp.float32)
+  mean = _average(axis)(xf.mean(axis=(0, 1, 2)))
+  var = _average(axis)(jnp.square(xf - mean).mean(axis=(0, 1, 2)))
+  y = _normalise(x, scale, bias, mean, var, epsilon)
+  return (y, mean, var), (x, scale, mean, jax.lax.rsqrt(var + epsilon))
+
+
+def _train_norm_bwd(epsilon, axis, residuals, cotangents):
+  del epsilon
+  x, scale, mean, inv = residuals
+  g = cotangents[0]
+  xhat = (x.astype(jnp.float32) - mean) * inv
+  sum_g, sum_gx = g.sum(axis=(0, 1, 2)), (g * xhat).sum(axis=(0, 1, 2))
+  # Mapped, as autodiff of the pmean'd statistics gives: the input gradient uses the whole
+  # batch's sums (the gradient of the sum of every device's loss), scale's and bias's are this
+  # device's own (the train step sums the parameters' gradients over devices).
+  count = x.size // x.shape[-1]
+  grad_x = (scale * inv) * (g - _average(axis)(sum_g) / count
+                            - xhat * (_average(axis)(sum_gx) / count))
+  return grad_x.astype(x.dtype), sum_gx, sum_g
+
+
+_train_norm.defvjp(_train_norm_fwd, _train_norm_bwd)
 
 
 class ConvBN(nn.Module):
