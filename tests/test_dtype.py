@@ -24,8 +24,8 @@ TINY = 'configs/synthetic/tiny.py'
 H = W = 64
 
 
-def _config(repo_root, dtype):
-  cfg = config_lib.load_config(str(repo_root / TINY))
+def _config(repo_root, dtype, variant=''):
+  cfg = config_lib.load_config(str(repo_root / TINY) + variant)
   config_lib.apply_override(cfg, f'model.dtype={dtype}')
   return cfg
 
@@ -83,11 +83,12 @@ def test_bfloat16_training_steps_track_float32(repo_root, cache):
   Frozen BatchNorm, as with pretrained weights: with trainable BatchNorm the random tiny network
   on a batch of 2 is chaotic (a 4e-3 relative input perturbation already moves float32's third
   loss by 8%); `test_bfloat16_layers_keep_float32_statistics_and_gradients` covers trainable
-  BatchNorm.
+  BatchNorm. The RGB-only model (one stream compiles in half the time); the forward test above
+  covers the two-stream one.
   """
   configs = {}
   for dtype in config_lib.DTYPES:
-    cfg = _config(repo_root, dtype)
+    cfg = _config(repo_root, dtype, ':rgb')
     config_lib.apply_override(cfg, 'model.frozen_bn=true')
     configs[dtype] = datasets.resolve_datasets(cfg)
   batch = trainer.model_batch(next(trainer.make_train_iterators(configs['float32'])['motion']))

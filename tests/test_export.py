@@ -1,7 +1,8 @@
-"""Export: StableHLO and ONNX files of a tiny random-weight multi-task workdir (with the embedded
-default's ego-motion compensation), their parity with
+"""Export: StableHLO and ONNX files of a tiny random-weight multi-task workdir, their parity with
 the Flax model under every runtime, the standalone loader, inference and benchmarks on the files,
-and the command's errors."""
+the command's errors, and the embedded default's ego-motion compensation converted on its own
+(jax2onnx's conversion time grows with the square of the graph: inside the model the fit's
+solves made the module's ONNX export take four minutes on the 2-core CPU)."""
 
 import json
 import os
@@ -28,8 +29,7 @@ TOLERANCE = 1e-4  # largest difference relative to the largest activation (docs/
 @pytest.fixture(scope='module')
 def tiny(tmp_path_factory, repo_root):
   """(workdir, root, (cfg, model, variables)) of a random-weight tiny multi-task checkpoint."""
-  workdir, root = make_workdir(tmp_path_factory.mktemp('export'), repo_root,
-                               ['model.ego_motion=planar'])
+  workdir, root = make_workdir(tmp_path_factory.mktemp('export'), repo_root)
   return workdir, root, checkpoints.load_for_inference(workdir)
 
 
@@ -88,12 +88,35 @@ def test_onnx_depthwise_convolutions_are_grouped_convs(tiny, files):
   # ReLU6 is one Clip (export.fuse_clips), not a Max/Min pair.
   assert any(n.op_type == 'Clip' for n in graph.node)
   # jax2onnx puts two Transposes around each Conv; export.optimize_graph cancels those between
-  # convolutions (and folds the batch norms' Mul/Add into them: square roots are left only in the
-  # ego-motion fit's Cholesky factorisations, at most one per parameter of each of its five
-  # solves, where the model has one batch norm per convolution).
+  # convolutions and folds the batch norms' Mul/Add (and their square roots) into them.
   ops = [n.op_type for n in graph.node]
   assert ops.count('Transpose') < ops.count('Conv')
-  assert ops.count('Sqrt') <= ego_motion.NUM_PARAMS * 5 < ops.count('Conv')
+  assert 'Sqrt' not in ops
+
+
+def test_ego_motion_compensation_converts_to_onnx(tmp_path):
+  """The planar fit (unrolled Cholesky solves, explicit dot_generals) as jax2onnx converts it,
+  simplified like a model export, under onnxruntime and OpenVINO: the same residual flow."""
+  import jax  # pylint: disable=import-outside-toplevel
+  import jax2onnx  # pylint: disable=import-outside-toplevel
+  import onnxruntime  # pylint: disable=import-outside-toplevel
+  import openvino  # pylint: disable=import-outside-toplevel
+  y, x = np.mgrid[:16, :20].astype(np.float32)
+  flow = np.stack([0.3 + 0.02 * x - 0.01 * y, -0.2 + 0.015 * y], -1)[None]
+  flow[0, 4:8, 5:9] += 2.0                                    # a mover
+  expected = np.asarray(jax.jit(ego_motion.compensate)(flow))
+  # A fresh jit, as export.export_onnx does: jax2onnx traces with its own primitives.
+  proto = export.optimize_graph(jax2onnx.to_onnx(
+      jax.jit(ego_motion.compensate), [jax.ShapeDtypeStruct(flow.shape, np.float32)],
+      model_name='ego_motion', opset=export.ONNX_OPSET))
+  path = tmp_path / 'ego_motion.onnx'
+  path.write_bytes(proto.SerializeToString())
+  assert np.abs(expected[0, 4:8, 5:9]).min() > 1.0 > np.abs(expected[0, 10:]).max()
+  session = onnxruntime.InferenceSession(str(path), providers=['CPUExecutionProvider'])
+  compiled = openvino.Core().compile_model(str(path), 'CPU')
+  for got in (session.run(None, {session.get_inputs()[0].name: flow})[0],
+              compiled(flow)[compiled.output(0)]):
+    np.testing.assert_allclose(got, expected, atol=1e-4 * np.abs(expected).max())
 
 
 def test_loader_runs_stablehlo_without_flax_or_the_package(files):

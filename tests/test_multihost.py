@@ -24,7 +24,9 @@ from imseg_jax import evaluate
 from imseg_jax import hosts
 from imseg_jax.data import datasets
 
-TINY = 'configs/synthetic/tiny.py'
+# The RGB-only tiny model: one stream compiles in about half the time of two, and every step of
+# these jobs compiles in each process.
+TINY = 'configs/synthetic/tiny.py:rgb'
 
 EQUALITY_SCRIPT = textwrap.dedent('''
     import functools, json, sys, time

@@ -56,21 +56,33 @@ def _stack_last(arrays) -> jax.Array:
 
 
 def _cholesky_solve(a: jax.Array, b: jax.Array) -> jax.Array:
-  """x of a x = b for symmetric positive definite a [B, n, n], b [B, n], n small (unrolled)."""
+  """x of a x = b for symmetric positive definite a [B, n, n], b [B, n], n small.
+
+  Unrolled over the n columns of the Cholesky factor L, each a vector operation over its rows,
+  and the two triangular solves likewise (column j of L is zero above row j): a few operations
+  per column, so the traced function stays small (ONNX conversion time grows with the square of
+  the number of operations; the element-by-element factorisation made the 5 solves of a fit
+  2,600 of them).
+  """
   n = a.shape[-1]
-  low = [[None] * n for _ in range(n)]
+  below = jnp.tril(jnp.ones((n, n), a.dtype))         # below[:, j]: rows j..n-1 of column j
+  cols = []                                           # columns of L, [B, n] each
   for j in range(n):
-    diag = a[:, j, j] - sum(low[j][k] ** 2 for k in range(j))
-    low[j][j] = jnp.sqrt(jnp.maximum(diag, 1e-12))
-    for i in range(j + 1, n):
-      low[i][j] = (a[:, i, j] - sum(low[i][k] * low[j][k] for k in range(j))) / low[j][j]
-  z = []
-  for i in range(n):                                   # L z = b
-    z.append((b[:, i] - sum(low[i][k] * z[k] for k in range(i))) / low[i][i])
-  x = [None] * n
-  for i in reversed(range(n)):                         # L^T x = z
-    x[i] = (z[i] - sum(low[k][i] * x[k] for k in range(i + 1, n))) / low[i][i]
-  return _stack_last(x)
+    v = a[:, :, j]
+    for k, col in enumerate(cols):
+      v = v - col * col[:, j:j + 1]
+    diag = jnp.sqrt(jnp.maximum(v[:, j:j + 1], 1e-12))
+    cols.append(v / diag * below[:, j])
+  r, z = b, []                                        # L z = b, column by column
+  for j, col in enumerate(cols):
+    z.append(r[:, j:j + 1] / col[:, j:j + 1])
+    r = r - col * z[j]
+  low = jnp.concatenate([c[:, :, None] for c in cols], axis=-1)       # [B, n, n]
+  r, x = jnp.concatenate(z, axis=-1), [None] * n       # L^T x = z: row j of L is column j of L^T
+  for j in reversed(range(n)):
+    x[j] = r[:, j:j + 1] / low[:, j, j:j + 1]
+    r = r - low[:, j] * x[j]
+  return jnp.concatenate(x, axis=-1)
 
 
 def planar_fit(flow: jax.Array, *, stride: int = 4, iterations: int = 4) -> jax.Array:
