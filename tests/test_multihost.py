@@ -24,8 +24,8 @@ from imseg_jax import evaluate
 from imseg_jax import hosts
 from imseg_jax.data import datasets
 
-# The RGB-only tiny model: one stream compiles in about half the time of two, and every step of
-# these jobs compiles in each process.
+# The RGB-only tiny model: its train step lowers and compiles in about 30% less time than the
+# two-stream one's (43 against 61 s on the 2-core Xeon), and these jobs compile in every process.
 TINY = 'configs/synthetic/tiny.py:rgb'
 
 EQUALITY_SCRIPT = textwrap.dedent('''
