@@ -66,21 +66,21 @@ def _cholesky_solve(a: jax.Array, b: jax.Array) -> jax.Array:
   """
   n = a.shape[-1]
   below = jnp.tril(jnp.ones((n, n), a.dtype))         # below[:, j]: rows j..n-1 of column j
-  cols = []                                           # columns of L, [B, n] each
+  cols, diags = [], []                                # columns of L [B, n], L_jj [B, 1]
   for j in range(n):
     v = a[:, :, j]
-    for k, col in enumerate(cols):
+    for col in cols:
       v = v - col * col[:, j:j + 1]
-    diag = jnp.sqrt(jnp.maximum(v[:, j:j + 1], 1e-12))
-    cols.append(v / diag * below[:, j])
+    diags.append(jnp.sqrt(jnp.maximum(v[:, j:j + 1], 1e-12)))
+    cols.append(v / diags[j] * below[:, j])
   r, z = b, []                                        # L z = b, column by column
   for j, col in enumerate(cols):
-    z.append(r[:, j:j + 1] / col[:, j:j + 1])
+    z.append(r[:, j:j + 1] / diags[j])
     r = r - col * z[j]
   low = jnp.concatenate([c[:, :, None] for c in cols], axis=-1)       # [B, n, n]
   r, x = jnp.concatenate(z, axis=-1), [None] * n       # L^T x = z: row j of L is column j of L^T
   for j in reversed(range(n)):
-    x[j] = r[:, j:j + 1] / low[:, j, j:j + 1]
+    x[j] = r[:, j:j + 1] / diags[j]
     r = r - low[:, j] * x[j]
   return jnp.concatenate(x, axis=-1)
 
