@@ -150,6 +150,33 @@ def make_mesh() -> jax.sharding.Mesh:
   return jax.sharding.Mesh(np.array(jax.devices()), ('data',))
 
 
+# The jitted steps made in this process, by (config, mesh, task): a later run of the same config
+# in the process (tests, notebooks, an interrupted run resumed) reuses the trace and compilation
+# instead of tracing, lowering and loading them from the persistent cache again.
+_JITTED_STEPS: dict = {}
+_MAX_JITTED_STEPS = 8
+
+
+def jitted_step(setup: Setup, mesh: jax.sharding.Mesh, task: str):
+  """`train_step` of `task` jitted over `mesh`'s `data` axis (the state donated); one per
+  config, mesh and task in a process."""
+  key = (setup.cfg.to_json(sort_keys=True), mesh, task)
+  if key not in _JITTED_STEPS:
+    step = functools.partial(train_step, setup, task=task)
+    if mesh.size > 1:
+      # The outputs are replicated because every value in them is reduced over `data`
+      # (`train_step`); tests/test_trainer.py and test_multihost.py check them against one
+      # device. One device runs the step unmapped: the same values, 12% faster (measured).
+      spec, data = jax.sharding.PartitionSpec(), jax.sharding.PartitionSpec('data')
+      step = jax.shard_map(functools.partial(step, axis_name='data'), mesh=mesh,
+                           in_specs=(spec, data, spec), out_specs=(spec, spec), check_vma=False)
+    if len(_JITTED_STEPS) >= _MAX_JITTED_STEPS:
+      del _JITTED_STEPS[next(iter(_JITTED_STEPS))]    # the oldest
+    _JITTED_STEPS[key] = jax.jit(step, donate_argnums=(0,),
+                                 compiler_options=layers.compiler_options())
+  return _JITTED_STEPS[key]
+
+
 class Runner:
   """Jits `train_step` once per task, mapped over the mesh's `data` axis: the state replicated,
   the batch sharded over the devices of every process."""
@@ -176,17 +203,7 @@ class Runner:
 
   def step(self, state, batch, rng, task):
     if task not in self._steps:
-      step = functools.partial(train_step, self.setup, task=task)
-      if self.mesh.size > 1:
-        # The outputs are replicated because every value in them is reduced over `data`
-        # (`train_step`); tests/test_trainer.py and test_multihost.py check them against one
-        # device. One device runs the step unmapped: the same values, 12% faster (measured).
-        spec, data = jax.sharding.PartitionSpec(), jax.sharding.PartitionSpec('data')
-        step = jax.shard_map(functools.partial(step, axis_name='data'), mesh=self.mesh,
-                             in_specs=(spec, data, spec), out_specs=(spec, spec),
-                             check_vma=False)
-      self._steps[task] = jax.jit(step, donate_argnums=(0,),
-                                   compiler_options=layers.compiler_options())
+      self._steps[task] = jitted_step(self.setup, self.mesh, task)
       if not self.replicated.is_fully_addressable:   # the mesh spans processes: compiled
         # first, then run together (gloo's 30 s, imseg_jax/hosts.py)
         self._steps[task] = self._steps[task].lower(state, batch, rng).compile()

@@ -247,19 +247,20 @@ def test_bad_inputs_and_configs_are_rejected():
 
 
 def test_layer_impls_share_parameters_and_agree():
-  """'slices' and 'xla' models: one parameter tree, the same outputs and gradients."""
-  cfg = _tiny_model_cfg(backbone='shufflenet_v2')   # depthwise, 1x1, dense and max pooling
-  models = {impl: yolact.build_model(_tiny_model_cfg(backbone='shufflenet_v2', layer_impl=impl), 5)
+  """'slices' and 'xla' models: one parameter tree, the same outputs and gradients. One stream
+  (RGB-only): the layers are the same in both, at half the compile time of two."""
+  rgb = dict(backbone='shufflenet_v2', motion_mode='rgb')  # depthwise, 1x1, dense and max pooling
+  cfg = _tiny_model_cfg(**rgb)
+  models = {impl: yolact.build_model(_tiny_model_cfg(**rgb, layer_impl=impl), 5)
             for impl in ('slices', 'xla')}
-  variables = yolact.init_variables(models['xla'], jax.random.key(0), 32, 32, 2)
-  assert jax.tree.structure(yolact.init_variables(models['slices'], jax.random.key(0), 32, 32, 2)
-                            ) == jax.tree.structure(variables)
+  variables = yolact.init_variables(models['xla'], jax.random.key(0), 32, 32, 0)
+  assert jax.tree.structure(jax.eval_shape(lambda: yolact.init_variables(
+      models['slices'], jax.random.key(0), 32, 32, 0))) == jax.tree.structure(variables)
   rng = np.random.default_rng(0)
   image = jnp.asarray(rng.normal(size=(2, 32, 32, 3)), jnp.float32)
-  motion = jnp.asarray(rng.normal(size=(2, 32, 32, 2)), jnp.float32)
 
   def loss(model, params):
-    out = model.apply({**variables, 'params': params}, image, motion)
+    out = model.apply({**variables, 'params': params}, image, None)
     return sum(jnp.sum(jnp.sin(x)) for x in jax.tree.leaves(out)), out
 
   results = {impl: jax.jit(jax.value_and_grad(functools.partial(loss, m), has_aux=True))(

@@ -169,6 +169,7 @@ def _tiny_cfg(motion_mode='rgb_of', backbone='mobilenet_v2'):
   cfg = config_lib.load_config(str(pathlib.Path(__file__).parents[1] / 'configs/synthetic/tiny.py'))
   cfg.model.backbone = backbone
   cfg.model.width_multiplier = FIXTURE_MODELS['mobilenet_v2']['width_multiplier']
+  cfg.model.depth_multiplier = 1.0                  # the fixtures have every block
   cfg.model.motion_mode = motion_mode
   return cfg
 
@@ -213,6 +214,13 @@ def test_wrong_file_errors(tmp_path):
   with pytest.raises(ValueError, match=r'mobilenet_v2.pth: features.0.0.weight has shape'):
     pretrained.load_backbone('mobilenet_v2', wide['params'], wide['batch_stats'], mobilenet,
                              'mobilenet_v2.pth')
+
+
+def test_weights_need_the_whole_depth():
+  cfg = _tiny_cfg()
+  cfg.model.depth_multiplier = 0.5
+  with pytest.raises(ValueError, match='model.depth_multiplier is 0.5: set it to 1'):
+    pretrained.load_pretrained({'params': {}}, cfg.model, str(FIXTURES / 'mobilenet_v2.pth'))
 
 
 def test_init_state_loads_model_pretrained():

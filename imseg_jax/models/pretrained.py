@@ -388,6 +388,9 @@ def load_backbone(name: str, params: dict, batch_stats: dict, state: dict[str, n
 def load_pretrained(variables: dict, model_cfg, path: str) -> dict:
   """`variables` ({'params', 'batch_stats'} of the whole model) with every backbone replaced by
   the torchvision weights in `path`; the FPN, protonet and heads keep their initialisation."""
+  if model_cfg.depth_multiplier != 1:
+    raise ValueError(f'model.pretrained: the torchvision weights are for the whole network; '
+                     f'model.depth_multiplier is {model_cfg.depth_multiplier}: set it to 1')
   try:
     state = read_state_dict(path)
   except FileNotFoundError as e:

@@ -93,10 +93,12 @@ class Yolact(nn.Module):
   layer_impl: str = 'auto'   # `layers.layer_impl` of every layer (same parameters either way)
   ego_motion: str = 'none'   # 'planar': flow minus its robust planar fit (`ego_motion.py`)
   dtype: str = 'float32'     # what every layer computes in (config.DTYPES); parameters stay float32
+  depth_multiplier: float = 1.0   # MobileNetV2's blocks per stage x this (`backbones.get_backbone`)
 
   def setup(self):
     make_backbone = functools.partial(backbones.get_backbone, self.backbone_name,
                                       width_multiplier=self.width_multiplier,
+                                      depth_multiplier=self.depth_multiplier,
                                       frozen_bn=self.frozen_bn,
                                       drop_path_rate=self.drop_path_rate, dtype=self.dtype)
     self.backbone = make_backbone()
@@ -187,6 +189,7 @@ def build_model(model_cfg, num_semantic_classes: int) -> Yolact:
   return Yolact(
       backbone_name=model_cfg.backbone,
       width_multiplier=float(model_cfg.width_multiplier),
+      depth_multiplier=float(model_cfg.depth_multiplier),
       frozen_bn=bool(model_cfg.frozen_bn),
       drop_path_rate=float(model_cfg.drop_path_rate),
       motion_mode=model_cfg.motion_mode,

@@ -33,10 +33,13 @@ def _check_name(name: str) -> None:
                      f'valid names: {", ".join(BACKBONES)}')
 
 
-def get_backbone(name: str, *, width_multiplier: float = 1.0, frozen_bn: bool = True,
-                 drop_path_rate: float = 0.0, dtype=jnp.float32) -> nn.Module:
+def get_backbone(name: str, *, width_multiplier: float = 1.0, depth_multiplier: float = 1.0,
+                 frozen_bn: bool = True, drop_path_rate: float = 0.0,
+                 dtype=jnp.float32) -> nn.Module:
   """The backbone module `name` (see BACKBONES); width_multiplier < 1 gives thinner variants.
 
+  depth_multiplier < 1: MobileNetV2 with fewer blocks per stage (ceil(n x it), at least one), as
+  in the tests' tiny model, whose compile time falls with the block count; no pretrained weights.
   drop_path_rate: stochastic depth, which only the EfficientNets have (see efficientnet.py).
   """
   _check_name(name)
@@ -46,6 +49,12 @@ def get_backbone(name: str, *, width_multiplier: float = 1.0, frozen_bn: bool = 
   if not 0 <= drop_path_rate < 1:
     raise ValueError(f'imseg_jax/models/backbones: model.drop_path_rate must be in [0, 1), '
                      f'got {drop_path_rate}')
+  if not 0 < depth_multiplier <= 1:
+    raise ValueError(f'imseg_jax/models/backbones: model.depth_multiplier must be in (0, 1], '
+                     f'got {depth_multiplier}')
+  if depth_multiplier != 1 and name != 'mobilenet_v2':
+    raise ValueError(f'imseg_jax/models/backbones: model.depth_multiplier is {depth_multiplier}, '
+                     f'but only mobilenet_v2 takes one; set it to 1 for {name}')
   if drop_path_rate and not name.startswith('efficientnet'):
     raise ValueError(f'imseg_jax/models/backbones: model.drop_path_rate is {drop_path_rate}, but '
                      f'{name} has no stochastic depth (only the EfficientNets); set it to 0')
@@ -53,7 +62,7 @@ def get_backbone(name: str, *, width_multiplier: float = 1.0, frozen_bn: bool = 
   if name.startswith('resnet'):
     return resnet.ResNet(depth=int(name[len('resnet'):]), **common)
   if name == 'mobilenet_v2':
-    return mobilenet_v2.MobileNetV2(**common)
+    return mobilenet_v2.MobileNetV2(depth_multiplier=depth_multiplier, **common)
   if name == 'shufflenet_v2':
     return shufflenet_v2.ShuffleNetV2(**common)
   return efficientnet.EfficientNet(variant=name[-2:], drop_path_rate=drop_path_rate, **common)
