@@ -121,18 +121,19 @@ def test_tiny_forward_and_batch_stats(name, frozen):
   assert not any(changed) if frozen else all(changed)
 
 
-def test_mobilenet_depth_multiplier_keeps_the_first_blocks_of_each_stage():
+def test_depth_multiplier_keeps_the_first_blocks_of_each_stage():
   x = jax.ShapeDtypeStruct((1, 32, 32, 3), jnp.float32)
-  blocks = lambda depth: sorted(k for k in jax.eval_shape(
-      backbones.get_backbone('mobilenet_v2', width_multiplier=0.25, depth_multiplier=depth).init,
+  blocks = lambda name, depth: sorted(k for k in jax.eval_shape(
+      backbones.get_backbone(name, width_multiplier=0.25, depth_multiplier=depth).init,
       jax.random.key(0), x)['params'] if k.startswith('stage'))
-  assert len(blocks(1.0)) == 17                          # 1 + 2 + 3 + 4 + 3 + 3 + 1
-  assert blocks(0.25) == [f'stage{s}_0' for s in range(1, 8)]
-  assert len(blocks(0.5)) == 1 + 1 + 2 + 2 + 2 + 2 + 1     # ceil(n / 2)
+  assert len(blocks('mobilenet_v2', 1.0)) == 17              # 1 + 2 + 3 + 4 + 3 + 3 + 1
+  assert blocks('mobilenet_v2', 0.25) == [f'stage{s}_0' for s in range(1, 8)]
+  assert len(blocks('mobilenet_v2', 0.5)) == 1 + 1 + 2 + 2 + 2 + 2 + 1    # ceil(n / 2)
+  assert len(blocks('resnet50', 0.5)) == 2 + 2 + 3 + 2          # 3, 4, 6, 3 blocks
+  assert len(blocks('shufflenet_v2', 0.25)) == 1 + 2 + 1        # 4, 8, 4 blocks
+  assert len(blocks('efficientnet_b1', 0.5)) == 1 + 2 + 2 + 2 + 2 + 3 + 1   # of 2, 3, 3, 4, 4, 5, 2
   with pytest.raises(ValueError, match=r'depth_multiplier must be in \(0, 1\]'):
     backbones.get_backbone('mobilenet_v2', depth_multiplier=0)
-  with pytest.raises(ValueError, match='only mobilenet_v2 takes one'):
-    backbones.get_backbone('shufflenet_v2', depth_multiplier=0.5)
 
 
 def _drop_path_rates(name, rate):

@@ -83,7 +83,7 @@ def test_bfloat16_training_steps_track_float32(repo_root, cache):
   Frozen BatchNorm, as with pretrained weights: with trainable BatchNorm the random tiny network
   on a batch of 2 is chaotic (a 4e-3 relative input perturbation already moves float32's third
   loss by 8%); `test_bfloat16_layers_keep_float32_statistics_and_gradients` covers trainable
-  BatchNorm. The RGB-only model (its step compiles in about 30% less time than two streams'); the
+  BatchNorm. The RGB-only model (its step compiles in less time than two streams'); the
   forward test above covers the two-stream one.
   """
   configs = {}

@@ -31,8 +31,11 @@ NAMES = ('car', 'van', 'truck', 'pedestrian', 'cyclist')
 
 @pytest.fixture(scope='module')
 def tiny(tmp_path_factory, repo_root):
-  """(workdir, root, (cfg, model, variables), predictor) of a random-weight checkpoint."""
-  workdir, root = make_workdir(tmp_path_factory.mktemp('infer'), repo_root)
+  """(workdir, root, (cfg, model, variables), predictor) of a random-weight checkpoint. The whole
+  MobileNetV2 depth: with these random weights its motion detection 1 overlaps a semantic one,
+  so the prototype figure has both heads' coefficients."""
+  workdir, root = make_workdir(tmp_path_factory.mktemp('infer'), repo_root,
+                               ['model.depth_multiplier=1.0'])
   loaded = checkpoints.load_for_inference(workdir)
   return workdir, root, loaded, predict.Predictor(*loaded)
 

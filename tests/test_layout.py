@@ -108,8 +108,8 @@ def test_evaluation_and_inference_never_import_training():
 def test_installed_wheel_trains_the_embedded_default(tmp_path):
   """`pip install .` (not editable) into a folder, then the default config trains 2 steps from
   another directory: the embedded default is found inside the installed package. RGB-only (one
-  stream, no ego-motion fit), which compiles faster than the two-stream model (the test: 130 s
-  against 156 s alone on the 2-core Xeon): what is tested is the installation, not the model."""
+  stream, no ego-motion fit) with one backbone block per stage, which compiles faster than the
+  default model: what is tested is the installation, not the model."""
   wheels, target, work = tmp_path / 'wheels', tmp_path / 'site', tmp_path / 'elsewhere'
   work.mkdir()
   pip = [sys.executable, '-m', 'pip', '--disable-pip-version-check', '-q']
@@ -120,7 +120,8 @@ def test_installed_wheel_trains_the_embedded_default(tmp_path):
   overrides = ['--config.train.num_steps=2', '--config.datasets.main.synthetic.num_train=4',
                '--config.datasets.main.synthetic.num_val=2', '--config.train.batch_size=2',
                '--config.eval.batch_size=2', '--config.train.num_overlays=1',
-               '--config.model.motion_mode=rgb', '--config.model.ego_motion=none']
+               '--config.model.motion_mode=rgb', '--config.model.ego_motion=none',
+               '--config.model.depth_multiplier=0.25']
   check = ('import imseg_jax, sys; from imseg_jax import train; '
            f'assert imseg_jax.__file__.startswith({str(target)!r}), imseg_jax.__file__; '
            'sys.exit(train.main(sys.argv[1:]))')

@@ -24,8 +24,8 @@ from imseg_jax import evaluate
 from imseg_jax import hosts
 from imseg_jax.data import datasets
 
-# The RGB-only tiny model: its train step lowers and compiles in about 30% less time than the
-# two-stream one's (43 against 61 s on the 2-core Xeon), and these jobs compile in every process.
+# The RGB-only tiny model: its train step lowers and compiles in a little less time than the
+# two-stream one's (25 against 27 s on the 2-core Xeon), and these jobs compile in every process.
 TINY = 'configs/synthetic/tiny.py:rgb'
 
 EQUALITY_SCRIPT = textwrap.dedent('''

@@ -33,6 +33,7 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import functools
+import math
 from typing import Callable, Iterator
 
 import flax.linen as nn
@@ -107,6 +108,12 @@ def _cpu_compiler_options() -> dict | None:
   except jax.errors.JaxRuntimeError:      # an older XLA:CPU: unknown option or value
     return None
   return dict(_CPU_COMPILER_OPTIONS)
+
+
+def stage_blocks(blocks: int, depth_multiplier: float) -> int:
+  """A stage's block count in a shallower backbone: ceil(blocks x depth_multiplier), at least 1
+  (`model.depth_multiplier`; 1 is the published network)."""
+  return max(1, math.ceil(blocks * depth_multiplier))
 
 
 def make_divisible(value: float, divisor: int = 8) -> int:

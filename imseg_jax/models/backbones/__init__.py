@@ -38,7 +38,7 @@ def get_backbone(name: str, *, width_multiplier: float = 1.0, depth_multiplier: 
                  dtype=jnp.float32) -> nn.Module:
   """The backbone module `name` (see BACKBONES); width_multiplier < 1 gives thinner variants.
 
-  depth_multiplier < 1: MobileNetV2 with fewer blocks per stage (ceil(n x it), at least one), as
+  depth_multiplier < 1: the first ceil(n x it) of each stage's n blocks (`layers.stage_blocks`), as
   in the tests' tiny model, whose compile time falls with the block count; no pretrained weights.
   drop_path_rate: stochastic depth, which only the EfficientNets have (see efficientnet.py).
   """
@@ -52,17 +52,15 @@ def get_backbone(name: str, *, width_multiplier: float = 1.0, depth_multiplier: 
   if not 0 < depth_multiplier <= 1:
     raise ValueError(f'imseg_jax/models/backbones: model.depth_multiplier must be in (0, 1], '
                      f'got {depth_multiplier}')
-  if depth_multiplier != 1 and name != 'mobilenet_v2':
-    raise ValueError(f'imseg_jax/models/backbones: model.depth_multiplier is {depth_multiplier}, '
-                     f'but only mobilenet_v2 takes one; set it to 1 for {name}')
   if drop_path_rate and not name.startswith('efficientnet'):
     raise ValueError(f'imseg_jax/models/backbones: model.drop_path_rate is {drop_path_rate}, but '
                      f'{name} has no stochastic depth (only the EfficientNets); set it to 0')
-  common = dict(width_multiplier=width_multiplier, frozen_bn=frozen_bn, dtype=dtype)
+  common = dict(width_multiplier=width_multiplier, depth_multiplier=depth_multiplier,
+                frozen_bn=frozen_bn, dtype=dtype)
   if name.startswith('resnet'):
     return resnet.ResNet(depth=int(name[len('resnet'):]), **common)
   if name == 'mobilenet_v2':
-    return mobilenet_v2.MobileNetV2(depth_multiplier=depth_multiplier, **common)
+    return mobilenet_v2.MobileNetV2(**common)
   if name == 'shufflenet_v2':
     return shufflenet_v2.ShuffleNetV2(**common)
   return efficientnet.EfficientNet(variant=name[-2:], drop_path_rate=drop_path_rate, **common)

@@ -98,6 +98,7 @@ class EfficientNet(nn.Module):
   """
   variant: str = 'b0'
   width_multiplier: float = 1.0
+  depth_multiplier: float = 1.0
   drop_path_rate: float = 0.0
   frozen_bn: bool = True
   dtype: jnp.dtype = jnp.float32
@@ -111,7 +112,8 @@ class EfficientNet(nn.Module):
     common = dict(frozen_bn=self.frozen_bn, dtype=self.dtype)
     x = layers.ConvBN(layers.make_divisible(_STEM_CHANNELS * width), 3, 2, act=nn.silu,
                       name='stem', **common)(x, train)
-    depths = [math.ceil(stage[-1] * depth) for stage in _STAGES]
+    depths = [layers.stage_blocks(math.ceil(stage[-1] * depth), self.depth_multiplier)
+              for stage in _STAGES]
     index = 0                                  # the block's position over all stages
     stage_outputs = {}
     for stage, (expansion, kernel, strides, channels, _) in enumerate(_STAGES, start=1):

@@ -6,8 +6,6 @@ C3, C4, C5 are the outputs of the last inverted-residual block at strides 8, 16,
 
 from __future__ import annotations
 
-import math
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -56,8 +54,7 @@ class InvertedResidual(nn.Module):
 
 
 class MobileNetV2(nn.Module):
-  """MobileNetV2 feature extractor: x [B, H, W, Cin] -> {'C3', 'C4', 'C5'}; depth_multiplier < 1
-  keeps ceil(n x it) of each stage's n blocks (the first ones)."""
+  """MobileNetV2 feature extractor: x [B, H, W, Cin] -> {'C3', 'C4', 'C5'}."""
   width_multiplier: float = 1.0
   depth_multiplier: float = 1.0
   frozen_bn: bool = True
@@ -70,7 +67,7 @@ class MobileNetV2(nn.Module):
                       name='stem', **common)(x, train)
     stage_outputs = {}
     for stage, (expansion, channels, blocks, strides) in enumerate(_SETTINGS, start=1):
-      for block in range(max(1, math.ceil(blocks * self.depth_multiplier))):
+      for block in range(layers.stage_blocks(blocks, self.depth_multiplier)):
         x = InvertedResidual(_channels(channels, self.width_multiplier),
                              strides if block == 0 else 1, expansion,
                              name=f'stage{stage}_{block}', **common)(x, train)

@@ -49,6 +49,7 @@ class ResNet(nn.Module):
   """ResNet feature extractor: x [B, H, W, Cin] -> {'C3', 'C4', 'C5'} (strides 8, 16, 32)."""
   depth: int = 101
   width_multiplier: float = 1.0
+  depth_multiplier: float = 1.0
   frozen_bn: bool = True
   dtype: jnp.dtype = jnp.float32
 
@@ -63,7 +64,7 @@ class ResNet(nn.Module):
     x = layers.max_pool(x, 3, 2)
     outputs = {}
     for stage, blocks in enumerate(_BLOCKS[self.depth], start=1):
-      for block in range(blocks):
+      for block in range(layers.stage_blocks(blocks, self.depth_multiplier)):
         strides = 2 if stage > 1 and block == 0 else 1
         x = Bottleneck(base * 2 ** (stage - 1), strides, name=f'stage{stage}_{block}',
                        **common)(x, train)

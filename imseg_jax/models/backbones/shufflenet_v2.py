@@ -61,6 +61,7 @@ class ShuffleUnit(nn.Module):
 class ShuffleNetV2(nn.Module):
   """ShuffleNetV2 feature extractor: x [B, H, W, Cin] -> {'C3', 'C4', 'C5'}."""
   width_multiplier: float = 1.0
+  depth_multiplier: float = 1.0
   frozen_bn: bool = True
   dtype: jnp.dtype = jnp.float32
 
@@ -72,7 +73,7 @@ class ShuffleNetV2(nn.Module):
     outputs = []
     stages = zip(_stage_channels(self.width_multiplier), _STAGE_BLOCKS)
     for stage, (channels, blocks) in enumerate(stages, start=1):
-      for block in range(blocks):
+      for block in range(layers.stage_blocks(blocks, self.depth_multiplier)):
         x = ShuffleUnit(channels, 2 if block == 0 else 1, name=f'stage{stage}_{block}',
                         **common)(x, train)
       outputs.append(x)
