@@ -60,6 +60,15 @@ def test_task_schedule_alternates_k_steps(repo_root):
     trainer.task_schedule(cfg)
 
 
+def test_runs_of_one_config_share_the_jitted_step(repo_root):
+  mesh = trainer.make_mesh()
+  step = lambda cfg, task='motion': trainer.jitted_step(train_state.make_setup(cfg), mesh, task)
+  first = step(tiny_config(repo_root))
+  assert step(tiny_config(repo_root)) is first                # an equal config, another setup
+  assert step(tiny_config(repo_root, **{'train.lr': 0.5})) is not first
+  assert step(tiny_config(repo_root, 'multitask'), 'semantic') is not first
+
+
 def test_lr_schedule_warmup_and_decay():
   cfg = config_lib.base_config().train
   cfg.lr, cfg.warmup_init, cfg.warmup_steps, cfg.lr_steps = 1e-3, 1e-4, 10, (20, 30)
