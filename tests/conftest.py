@@ -1,8 +1,7 @@
 """Test-wide settings: a persistent XLA compilation cache shared by every test (and the
 subprocesses tests start), so identical computations compile once per CI run on the 2-core CPU;
 full-precision float32 matmuls and convolutions, so tight tolerances also hold on GPUs (whose
-default precision rounds float32 operands to TF32 or bfloat16); the files with the longest tests
-collected first (SLOW_FIRST)."""
+default precision rounds float32 operands to TF32 or bfloat16)."""
 
 import os
 import pathlib
@@ -35,15 +34,3 @@ def cache(tmp_path_factory):
     os.environ.pop('IMSEG_JAX_CACHE')
   else:
     os.environ['IMSEG_JAX_CACHE'] = old
-
-
-# The files with the longest tests, longest first: pytest-xdist (`--dist loadfile`) hands whole
-# files to the two workers in collection order, so a long file collected last (test_multihost's
-# two-process jobs take minutes) would leave one worker running alone at the end.
-SLOW_FIRST = ('test_multihost.py', 'test_reproduce.py', 'test_layout.py', 'test_model.py',
-              'test_trainer.py', 'test_dtype.py')
-
-
-def pytest_collection_modifyitems(items):
-  rank = {name: i for i, name in enumerate(SLOW_FIRST)}
-  items.sort(key=lambda item: rank.get(item.path.name, len(rank)))   # stable: the rest in order
