@@ -177,7 +177,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.model = ml_collections.ConfigDict()
   c.model.backbone = 'resnet101'           # resnet50|resnet101|mobilenet_v2|shufflenet_v2|efficientnet_b0..b3
   c.model.width_multiplier = 1.0           # backbone width (1.0 = the published network)
-  c.model.depth_multiplier = 1.0           # backbone blocks per stage x this, rounded up (tests' tiny model)
+  c.model.depth_multiplier = 1.0           # backbone blocks per stage x this (rounded up)
   c.model.motion_mode = 'rgb_of'           # 'rgb' (RGB-only) | 'rgb_rgb' (frame + paired frame) | 'rgb_of'
   c.model.shared_streams = False           # WS: both inputs through one backbone and FPN
   c.model.fusion = 'sum_fpn'               # 'sum_fpn' | 'concat_fpn' | 'sum_features' | 'concat_features'

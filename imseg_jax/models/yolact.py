@@ -93,7 +93,7 @@ class Yolact(nn.Module):
   layer_impl: str = 'auto'   # `layers.layer_impl` of every layer (same parameters either way)
   ego_motion: str = 'none'   # 'planar': flow minus its robust planar fit (`ego_motion.py`)
   dtype: str = 'float32'     # what every layer computes in (config.DTYPES); parameters stay float32
-  depth_multiplier: float = 1.0   # the backbone's blocks per stage x this (`backbones.get_backbone`)
+  depth_multiplier: float = 1.0   # backbone blocks per stage x this (`backbones.get_backbone`)
 
   def setup(self):
     make_backbone = functools.partial(backbones.get_backbone, self.backbone_name,
