@@ -353,8 +353,7 @@ def run_train_benchmark(cfg, batch: int, repeats: int, profile: bool = False) ->
     return {'prototypes': outputs['prototypes'], **outputs[task]}
 
   trained_params = {k: state.params[k] for k in trained}
-  network_jit = _jit(network)                   # each function jitted once: one compile each
-  outputs = network_jit(trained_params)
+  outputs = _jit(network)(trained_params)
   cotangent = jax.tree.map(lambda x: jnp.cos(jnp.arange(x.size, dtype=x.dtype)).reshape(x.shape),
                            outputs)
 
@@ -366,16 +365,15 @@ def run_train_benchmark(cfg, batch: int, repeats: int, profile: bool = False) ->
     return losses.head_loss(head_out, outputs['prototypes'], losses.task_targets(data, task),
                             setup.anchors, cfg.loss, rng)
 
-  forward_backward_jit = _jit(forward_backward)
-  grads = forward_backward_jit(trained_params)[0]
+  grads = _jit(forward_backward)(trained_params)[0]
 
   def optimizer(grads):
     return trainer.update_parts(setup, state, grads, trained)
 
   step = _jit(functools.partial(trainer.train_step, setup, task=task))
   times = {
-      'forward': time_calls(network_jit, (trained_params,), repeats),
-      'forward_backward': time_calls(forward_backward_jit, (trained_params,), repeats),
+      'forward': time_calls(_jit(network), (trained_params,), repeats),
+      'forward_backward': time_calls(_jit(forward_backward), (trained_params,), repeats),
       'loss': time_calls(_jit(loss), (outputs,), repeats),
       'loss_grad': time_calls(_jit(jax.value_and_grad(loss, has_aux=True)), (outputs,),
                               repeats),
@@ -385,7 +383,7 @@ def run_train_benchmark(cfg, batch: int, repeats: int, profile: bool = False) ->
   ms = {k: v['median_ms'] for k, v in times.items()}
   ms['backward'] = ms['forward_backward'] - ms['forward']
   device = jax.devices()[0]
-  extra = {'profile': profile_ops(forward_backward_jit, (trained_params,), repeats)
+  extra = {'profile': profile_ops(_jit(forward_backward), (trained_params,), repeats)
            } if profile else {}
   return {
       'task': task,
