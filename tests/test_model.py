@@ -248,7 +248,7 @@ def test_bad_inputs_and_configs_are_rejected():
 
 def test_layer_impls_share_parameters_and_agree():
   """'slices' and 'xla' models: one parameter tree, the same outputs and gradients. One stream
-  (RGB-only): the layers are the same in both, at half the compile time of two."""
+  (RGB-only): the layers are the same in both, and one stream compiles faster."""
   rgb = dict(backbone='shufflenet_v2', motion_mode='rgb')  # depthwise, 1x1, dense and max pooling
   cfg = _tiny_model_cfg(**rgb)
   models = {impl: yolact.build_model(_tiny_model_cfg(**rgb, layer_impl=impl), 5)

@@ -77,7 +77,7 @@ def _cholesky_solve(a: jax.Array, b: jax.Array) -> jax.Array:
   for j, col in enumerate(cols):
     z.append(r[:, j:j + 1] / diags[j])
     r = r - col * z[j]
-  low = jnp.concatenate([c[:, :, None] for c in cols], axis=-1)       # [B, n, n]
+  low = _stack_last(cols)                             # [B, n, n]
   r, x = jnp.concatenate(z, axis=-1), [None] * n       # L^T x = z: row j of L is column j of L^T
   for j in reversed(range(n)):
     x[j] = r[:, j:j + 1] / diags[j]
