@@ -233,6 +233,56 @@ def test_crop_rate_on_a_small_box():
     augment_lib.augment(s, np.random.default_rng(0), aug_cfg(crop_iou_rule='iou'), (H, W))
 
 
+def reference_find_crop(boxes, crowd, h, w, rng, rule):
+  """SSD's crop search one trial at a time, as SSD and YOLACT write it."""
+  regular = ~crowd if (~crowd).any() else np.ones_like(crowd)
+  centres = (boxes[:, :2] + boxes[:, 2:]) / 2
+  for _ in range(augment_lib._CROP_MODE_TRIES):
+    mode = augment_lib._CROP_MODES[rng.integers(len(augment_lib._CROP_MODES))]
+    if mode is None:
+      return None
+    for _ in range(augment_lib._CROP_TRIALS):
+      cw, ch = rng.uniform(0.3 * w, w), rng.uniform(0.3 * h, h)
+      if not 0.5 <= ch / cw <= 2:
+        continue
+      left, top = rng.uniform(0, w - cw), rng.uniform(0, h - ch)
+      rect = np.array([int(left), int(top), int(left + cw), int(top + ch)], np.float32)
+      inside = ((rect[:2] < centres) & (centres < rect[2:])).all(axis=1)
+      if not len(boxes):
+        return rect, inside
+      b = boxes[regular]
+      lt, rb = np.maximum(b[:, :2], rect[:2]), np.minimum(b[:, 2:], rect[2:])
+      inter = np.prod(np.clip(rb - lt, 0, None), axis=1)
+      union = np.prod(b[:, 2:] - b[:, :2], axis=1) + np.prod(rect[2:] - rect[:2]) - inter
+      if not augment_lib._window_passes(inter / np.maximum(union, 1e-9), mode, rule):
+        continue
+      if (inside & regular).any():
+        return rect, inside
+  return None
+
+
+def test_crop_search_equals_the_trial_by_trial_search():
+  # The search checks each mode's trials at once and rewinds the generator to the first kept
+  # window: the same window, the same kept instances and the same draws after it.
+  gen = np.random.default_rng(7)
+  for case in range(300):
+    n, h, w = int(gen.integers(0, 6)), int(gen.integers(20, 200)), int(gen.integers(20, 200))
+    xy = gen.uniform(0, [w, h], size=(n, 2))
+    boxes = np.concatenate([xy, np.minimum(xy + gen.uniform(1, [w / 2, h / 2], (n, 2)), [w, h])],
+                           1).astype(np.float32)
+    crowd = gen.random(n) < 0.2
+    rule = config_lib.CROP_IOU_RULES[case % 2]
+    seed = int(gen.integers(1 << 30))
+    ours, theirs = np.random.default_rng(seed), np.random.default_rng(seed)
+    got = augment_lib._find_crop(boxes, crowd, h, w, ours, rule)
+    want = reference_find_crop(boxes, crowd, h, w, theirs, rule)
+    assert (got is None) == (want is None), case
+    if want is not None:
+      np.testing.assert_array_equal(got[0], want[0])
+      np.testing.assert_array_equal(got[1], want[1])
+    assert ours.random() == theirs.random(), case
+
+
 def test_disabled_is_resize_only_and_seeded_is_deterministic():
   s = make_sample()
   off = augment_lib.augment(s, np.random.default_rng(0), aug_cfg(enabled=False, mirror_prob=1.0),

@@ -321,18 +321,19 @@ def _photometric(rng: np.random.Generator, prob: float):
   return distort
 
 
-def _iou_with(boxes: np.ndarray, rect: np.ndarray) -> np.ndarray:
-  """IoU of corner boxes [N, 4] with one corner rectangle [4]."""
-  lt = np.maximum(boxes[:, :2], rect[:2])
-  rb = np.minimum(boxes[:, 2:], rect[2:])
-  inter = np.prod(np.clip(rb - lt, 0, None), axis=1)
-  area = np.prod(boxes[:, 2:] - boxes[:, :2], axis=1)
-  rect_area = np.prod(rect[2:] - rect[:2])
-  return inter / np.maximum(area + rect_area - inter, 1e-9)
+def _iou_with(boxes: np.ndarray, rects: np.ndarray) -> np.ndarray:
+  """IoU of corner boxes [N, 4] with corner rectangles [T, 4]: [T, N]."""
+  lt = np.maximum(boxes[None, :, :2], rects[:, None, :2])
+  rb = np.minimum(boxes[None, :, 2:], rects[:, None, 2:])
+  wh = np.clip(rb - lt, 0, None)
+  inter = wh[..., 0] * wh[..., 1]
+  area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+  rect_area = (rects[:, 2] - rects[:, 0]) * (rects[:, 3] - rects[:, 1])
+  return inter / np.maximum(area + rect_area[:, None] - inter, 1e-9)
 
 
-def _window_passes(overlap: np.ndarray, mode: tuple, rule: str) -> bool:
-  """Whether a crop window with IoUs `overlap` [N] against the boxes satisfies `mode`.
+def _window_passes(overlap: np.ndarray, mode: tuple, rule: str) -> np.ndarray:
+  """Whether crop windows with IoUs `overlap` [..., N] against the boxes satisfy `mode` [...].
 
   'ssd', SSD's intent: some box overlaps the window by at least the mode's min IoU (and none by
   more than its max). 'yolact', YOLACT's check as written: the window is rejected only when some
@@ -342,15 +343,40 @@ def _window_passes(overlap: np.ndarray, mode: tuple, rule: str) -> bool:
   """
   min_iou = -np.inf if mode[0] is None else mode[0]
   max_iou = np.inf if mode[1] is None else mode[1]
+  low, high = overlap.min(-1), overlap.max(-1)
   if rule == 'ssd':
-    return overlap.max() >= min_iou and overlap.min() <= max_iou
-  return not (overlap.min() < min_iou and overlap.max() > max_iou)
+    return (high >= min_iou) & (low <= max_iou)
+  return ~((low < min_iou) & (high > max_iou))
+
+
+def _crop_windows(rng: np.random.Generator, h: int, w: int):
+  """One mode's `_CROP_TRIALS` window draws in an h x w canvas: the windows of the right aspect
+  [T, 4] (integer corners), and the generator's doubles used up to the end of each, then by all.
+
+  A trial draws its width and height (`rng.uniform(0.3 * w, w)`, `rng.uniform(0.3 * h, h)`) and,
+  when their aspect is kept, its left and top. `uniform(low, high)` is low + (high - low) times
+  the next double, so the doubles are drawn at once and used in the same order."""
+  u = rng.random(4 * _CROP_TRIALS).tolist()
+  rects, used, i = [], [], 0
+  for _ in range(_CROP_TRIALS):
+    cw, ch = 0.3 * w + (w - 0.3 * w) * u[i], 0.3 * h + (h - 0.3 * h) * u[i + 1]
+    i += 2
+    if not 0.5 <= ch / cw <= 2:
+      continue
+    left, top = (w - cw) * u[i], (h - ch) * u[i + 1]
+    i += 2
+    rects.append((int(left), int(top), int(left + cw), int(top + ch)))
+    used.append(i)
+  return np.array(rects, np.float32).reshape(-1, 4), used + [i]
 
 
 def _find_crop(boxes: np.ndarray, crowd, h: int, w: int, rng: np.random.Generator,
                iou_rule: str) -> tuple[np.ndarray, np.ndarray] | None:
   """SSD's crop search in an h x w canvas with `boxes` [N, 4]: a window [4] (integer corners) and
-  the kept instances [N], or None."""
+  the kept instances [N], or None.
+
+  Each mode's trials are drawn at once and checked together; the generator is then rewound to
+  the end of the first window kept, so it draws on exactly as a trial-by-trial search would."""
   crowd = np.asarray(crowd, bool).reshape(-1)
   # The window must keep a regular (non-crowd) box centre; a frame of crowds only keeps any.
   regular = ~crowd if (~crowd).any() else np.ones_like(crowd)
@@ -359,18 +385,17 @@ def _find_crop(boxes: np.ndarray, crowd, h: int, w: int, rng: np.random.Generato
     mode = _CROP_MODES[rng.integers(len(_CROP_MODES))]
     if mode is None:
       return None
-    for _ in range(_CROP_TRIALS):
-      cw, ch = rng.uniform(0.3 * w, w), rng.uniform(0.3 * h, h)
-      if not 0.5 <= ch / cw <= 2:
-        continue
-      left, top = rng.uniform(0, w - cw), rng.uniform(0, h - ch)
-      rect = np.array([int(left), int(top), int(left + cw), int(top + ch)], np.float32)
-      inside = ((rect[:2] < centres) & (centres < rect[2:])).all(axis=1)   # [N]
-      if not boxes.shape[0]:
-        return rect, inside
-      if not _window_passes(_iou_with(boxes[regular], rect), mode, iou_rule):
-        continue
-      if not (inside & regular).any():
-        continue
-      return rect, inside
+    start = rng.bit_generator.state
+    rects, used = _crop_windows(rng, h, w)
+    inside = ((rects[:, None, :2] < centres) & (centres < rects[:, None, 2:])).all(-1)  # [T, N]
+    if boxes.shape[0]:
+      kept = (_window_passes(_iou_with(boxes[regular], rects), mode, iou_rule)
+              & (inside & regular).any(-1))
+    else:
+      kept = np.ones(len(rects), bool)
+    first = int(np.argmax(kept)) if kept.any() else len(rects)
+    rng.bit_generator.state = start               # then the doubles the search used
+    rng.random(used[first])
+    if first < len(rects):
+      return rects[first], inside[first]
   return None
