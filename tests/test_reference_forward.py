@@ -8,6 +8,8 @@ written with explicit NumPy convolutions in float64. Odd sizes make the top-down
 5 -> 9 and 3 -> 5 rows, 3 -> 5 and 2 -> 3 columns: no integer factor hides an off-by-one.
 """
 
+import functools
+
 import jax
 import numpy as np
 
@@ -90,7 +92,8 @@ def head_np(p, pyramid):
 
 
 def _random_params(variables, seed):
-  """The init's tree with every kernel and bias redrawn (non-zero biases catch a missing one)."""
+  """The init's tree (shapes: `jax.eval_shape` of the init, which compiles nothing) with every
+  kernel and bias drawn here (non-zero biases catch a missing one)."""
   rng = np.random.default_rng(seed)
   return jax.tree.map(lambda v: rng.normal(0, 0.5, v.shape).astype(np.float32), variables)
 
@@ -105,10 +108,11 @@ def test_fpn_protonet_head_against_numpy():
   feats = {l: rng.normal(0, 1, (2, *SIZES[l], CHANNELS[l])).astype(np.float32) for l in SIZES}
   fpn, protonet = FPN(FPN_CH), Protonet(PROTO_CH, K)
   head = PredictionHead(num_classes=C, num_prototypes=K, num_anchors=A, channels=HEAD_CH)
-  fpn_vars = _random_params(fpn.init(jax.random.key(0), feats), 1)
+  fpn_vars = _random_params(jax.eval_shape(fpn.init, jax.random.key(0), feats), 1)
   pyramid = jax.jit(fpn.apply)(fpn_vars, feats)
-  proto_vars = _random_params(protonet.init(jax.random.key(0), pyramid['P3']), 2)
-  head_vars = _random_params(head.init(jax.random.key(0), pyramid, train=True), 3)
+  proto_vars = _random_params(jax.eval_shape(protonet.init, jax.random.key(0), pyramid['P3']), 2)
+  head_vars = _random_params(
+      jax.eval_shape(functools.partial(head.init, train=True), jax.random.key(0), pyramid), 3)
   prototypes = jax.jit(protonet.apply)(proto_vars, pyramid['P3'])
   head_out = jax.jit(lambda v, p: head.apply(v, p, train=True))(head_vars, pyramid)
 
