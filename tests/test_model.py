@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from helpers import random_tree
 from imseg_jax import anchors as anchors_lib
 from imseg_jax import benchmark
 from imseg_jax import config as config_lib
@@ -253,9 +254,10 @@ def test_layer_impls_share_parameters_and_agree():
   cfg = _tiny_model_cfg(**rgb)
   models = {impl: yolact.build_model(_tiny_model_cfg(**rgb, layer_impl=impl), 5)
             for impl in ('slices', 'xla')}
-  variables = yolact.init_variables(models['xla'], jax.random.key(0), 32, 32, 0)
-  assert jax.tree.structure(jax.eval_shape(lambda: yolact.init_variables(
-      models['slices'], jax.random.key(0), 32, 32, 0))) == jax.tree.structure(variables)
+  shapes = {impl: jax.eval_shape(lambda m=m: yolact.init_variables(m, jax.random.key(0), 32, 32,
+                                                                   0)) for impl, m in models.items()}
+  assert jax.tree.structure(shapes['slices']) == jax.tree.structure(shapes['xla'])
+  variables = random_tree(shapes['xla'])        # any values: both impls get the same
   rng = np.random.default_rng(0)
   image = jnp.asarray(rng.normal(size=(2, 32, 32, 3)), jnp.float32)
 
