@@ -153,6 +153,14 @@ def base_config() -> ml_collections.ConfigDict:
   # default (prob 0 draws nothing: the same samples).
   c.data.augment.flow_speed_range = (1.0, 1.0)  # (lo, hi), 0 < lo <= hi
   c.data.augment.flow_speed_prob = 0.0
+  # Camouflaged movers (motion input 'rgb_of'; not YOLACT's; data/paste.py): with probability
+  # paste_prob, 1..paste_max patches of the frame's own pixels pasted elsewhere in it move at a
+  # speed log-uniform in paste_speed (output px per frame) and are labelled moving, and
+  # 0..paste_max decoys drawn the same way keep the flow under them: only motion tells them
+  # apart. Off by default (prob 0 draws nothing: the same samples).
+  c.data.augment.paste_prob = 0.0
+  c.data.augment.paste_max = 2
+  c.data.augment.paste_speed = (1.0, 6.0)  # (lo, hi), 0 < lo <= hi
   c.datasets = ml_collections.ConfigDict()
   c.datasets.main = ml_collections.ConfigDict()
   c.datasets.main.root = ''                # '' = generate the synthetic set into the cache dir
@@ -271,18 +279,20 @@ def check_augment(aug: ml_collections.ConfigDict) -> None:
   if aug.crop_iou_rule not in CROP_IOU_RULES:
     raise ValueError(f'data.augment.crop_iou_rule must be one of {CROP_IOU_RULES}, '
                      f'got {aug.crop_iou_rule!r}')
-  for key in ('scale_range', 'flow_blur_sigma', 'flow_speed_range'):
+  for key in ('scale_range', 'flow_blur_sigma', 'flow_speed_range', 'paste_speed'):
     value = aug[key]
     if (not isinstance(value, (tuple, list)) or len(value) != 2
         or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
       raise ValueError(f'data.augment.{key} must be two numbers (lo, hi), got {value!r}')
     if not 0 < value[0] <= value[1]:
       raise ValueError(f'data.augment.{key} (lo, hi) must have 0 < lo <= hi, got {tuple(value)}')
-  for key in ('scale_prob', 'flow_blur_prob', 'flow_speed_prob'):
+  for key in ('scale_prob', 'flow_blur_prob', 'flow_speed_prob', 'paste_prob'):
     if not 0 <= aug[key] <= 1:
       raise ValueError(f'data.augment.{key} must be in [0, 1], got {aug[key]!r}')
   if not aug.flow_noise >= 0:
     raise ValueError(f'data.augment.flow_noise must be >= 0 (px), got {aug.flow_noise!r}')
+  if isinstance(aug.paste_max, bool) or not isinstance(aug.paste_max, int) or aug.paste_max < 1:
+    raise ValueError(f'data.augment.paste_max must be an integer >= 1, got {aug.paste_max!r}')
 
 
 def check_config(cfg: ml_collections.ConfigDict) -> None:
@@ -306,6 +316,11 @@ def check_config(cfg: ml_collections.ConfigDict) -> None:
         f'train.frame_dropout is {dropout} but model.motion_mode is {model.motion_mode!r}: '
         'without the frame only optical flow (rgb_of) still shows what moves; the RGB-only model '
         'has nothing else and the paired frame alone shows no motion.')
+  if cfg.data.augment.paste_prob and model.motion_mode != 'rgb_of':
+    raise ValueError(
+        f'data.augment.paste_prob is {cfg.data.augment.paste_prob} but model.motion_mode is '
+        f'{model.motion_mode!r}: a pasted mover moves only in the optical flow (rgb_of); without '
+        'it nothing tells a mover from a decoy.')
   if model.pretrained:
     return
   if model.frozen_bn:

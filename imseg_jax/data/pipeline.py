@@ -30,6 +30,7 @@ from imseg_jax.data import files
 from imseg_jax.data import flow as flow_lib
 from imseg_jax.data import format as fmt
 from imseg_jax.data import inputs
+from imseg_jax.data import paste
 from imseg_jax.data import tfds_builder
 from imseg_jax.errors import DataError
 
@@ -247,6 +248,8 @@ def _prepare(position: int, index: int, *, source, data_cfg, motion_mode: str, t
   if train:
     rng = np.random.default_rng((seed, position // epoch_length, index))
     sample = augment_lib.augment(raw, rng, data_cfg.augment, out_hw)
+    if motion_mode == 'rgb_of':
+      sample = paste.paste_movers(sample, rng, data_cfg.augment, data_cfg.max_instances)
   else:
     sample = augment_lib.resize_sample(raw, out_hw)
   return _fixed_sample(sample, data_cfg, motion_mode, mask_sizes)
