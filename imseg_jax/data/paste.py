@@ -81,14 +81,17 @@ def _shape_mask(rng: np.random.Generator, h: int, w: int, min_side: int) -> np.n
   else:
     aspect = np.exp(rng.uniform(np.log(0.5), np.log(2.0)))
     ph, pw = side * np.sqrt(aspect), side / np.sqrt(aspect)
-  ph, pw = max(ph, min_side), max(pw, min_side)
-  canvas = np.zeros((int(ph) + 2, int(pw) + 2), np.uint8)
-  cy0, cx0 = canvas.shape[0] / 2, canvas.shape[1] / 2
+  least = min_side * (2 if kind == 'blob' else 1)      # a blob's ellipses fill half its box
+  ph, pw = max(least, int(round(ph))), max(least, int(round(pw)))
+  canvas = np.zeros((ph, pw), np.uint8)
+  # Pixel centres run from 0 to side - 1: an ellipse about the middle with these semi-axes
+  # touches all four sides of the canvas.
+  cy0, cx0 = (ph - 1) / 2, (pw - 1) / 2
   if kind == 'blob':
     ellipses = [((cx0 + rng.uniform(-0.2, 0.2) * pw, cy0 + rng.uniform(-0.2, 0.2) * ph),
                  (pw * rng.uniform(0.2, 0.3), ph * rng.uniform(0.2, 0.3))) for _ in range(3)]
   else:
-    ellipses = [((cx0, cy0), (pw / 2, ph / 2))]
+    ellipses = [((cx0, cy0), (cx0, cy0))]
   for (cx, cy), (ax, ay) in ellipses:
     # Drawn at 1/16 px (shift 4), so that small shapes keep their sub-pixel size.
     cv2.ellipse(canvas, (int(cx * 16), int(cy * 16)), (int(ax * 16), int(ay * 16)),
