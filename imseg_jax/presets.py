@@ -65,15 +65,21 @@ def synthetic_default(motion_mode: str | None = None) -> ml_collections.ConfigDi
   """The embedded default: `road_scenes`' model, schedule and budget, trained on the realism
   scenes (`datasets.main.synthetic.realism = 1.0`: fixed, pole-mounted and slow cameras, walkers
   with swinging limbs, camera effects), the RGB+OF model's motion stream seeing the flow minus
-  its robust planar fit (`model.ego_motion = 'planar'`), anchors matched at IoU 0.4 for its small
+  its robust planar fit (`model.ego_motion = 'planar'`) and half its samples given camouflaged
+  movers and decoys (`data.augment.paste_prob = 0.5`), anchors matched at IoU 0.4 for its small
   movers. Against `road_scenes` it keeps more of its AP off its renderer and finds movers in real
   video (docs/real_footage.md).
   `motion_mode` 'rgb' or 'rgb_rgb' gives the baselines on the same scenes and budget.
   """
   c = road_scenes(motion_mode)
   c.datasets.main.synthetic.realism = 1.0
-  if c.model.motion_mode == 'rgb_of':            # the compensation needs flow
+  if c.model.motion_mode == 'rgb_of':            # the compensation and the pasted movers need flow
     c.model.ego_motion = 'planar'
+    # Movers whose look is the frame's own background, beside decoys of the same look: only the
+    # flow tells them apart. In two seeds the held-out family's movers found at the threshold rose
+    # from 38% to 45-46% (the unseen animal from 13% to 21-25%) and vtest's walkers at the
+    # training size from 8% to 17-21% (docs/real_footage.md).
+    c.data.augment.paste_prob = 0.5
   # Anchors match at IoU 0.4 (neutral from 0.3) instead of YOLACT's 0.5 / 0.4: at 128x160 half
   # the movers have no anchor at IoU 0.5 (the 12 px P3 anchors sit 8 px apart) and trained on
   # the one anchor the matching forces on them. With more positives the default's scores on

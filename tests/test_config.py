@@ -99,19 +99,21 @@ def test_check_config_refuses_frozen_batch_norm_without_weights():
                                                      'default.py')))
 
 
-def test_the_default_is_the_road_scenes_config_with_realism_ego_motion_and_looser_matching():
+def test_the_default_is_the_road_scenes_config_with_realism_ego_motion_paste_and_looser_matching():
   synthetic = ROOT / 'configs' / 'synthetic'
-  for arg, ego in ((None, 'planar'), ('rgb', 'none'), ('rgb_rgb', 'none')):
+  for arg, ego, paste in ((None, 'planar', 0.5), ('rgb', 'none', 0.0), ('rgb_rgb', 'none', 0.0)):
     spec = '' if arg is None else f':{arg}'
     road = config_lib.load_config(str(synthetic / 'road_scenes.py') + spec)
     cfg = config_lib.load_config(str(synthetic / 'default.py') + spec)
     config_lib.check_config(cfg)
     assert cfg.datasets.main.synthetic.realism == 1.0 and cfg.model.ego_motion == ego
+    assert cfg.data.augment.paste_prob == paste and road.data.augment.paste_prob == 0.0
     assert (cfg.loss.pos_iou, cfg.loss.neg_iou) == (0.4, 0.3)
     assert road.datasets.main.synthetic.realism == 0.0 and road.model.ego_motion == 'none'
     assert (road.loss.pos_iou, road.loss.neg_iou) == (0.5, 0.4)      # YOLACT's, the ablations'
     cfg.datasets.main.synthetic.realism = 0.0
     cfg.model.ego_motion = 'none'
+    cfg.data.augment.paste_prob = 0.0
     cfg.loss.pos_iou, cfg.loss.neg_iou = 0.5, 0.4
     assert cfg.to_dict() == road.to_dict()
 
