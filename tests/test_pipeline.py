@@ -284,6 +284,24 @@ def test_num_workers_auto_and_bad_values(monkeypatch):
     pipeline.num_workers(data_cfg(num_workers=-2))
 
 
+def test_training_batches_get_camouflaged_movers_and_evaluation_batches_do_not(root):
+  """`data.augment.paste_prob` reaches the loader: training samples of RGB+OF gain moving
+  class-0 instances (data/paste.py), evaluation samples stay as they were."""
+  def first(paste_prob, train):
+    cfg = data_cfg(max_instances=6)
+    cfg.augment.paste_prob = paste_prob
+    loader = pipeline.make_loader(root, 'train', cfg, 'rgb_of', NUM_FRAMES, train=train, seed=0,
+                                  shard_index=0, shard_count=1)
+    return batches(loader, 1)[0]
+  plain, pasted = first(0.0, True), first(1.0, True)
+  extra = pasted['valid'] & ~plain['valid']
+  gained = pasted['valid'].sum(1) - plain['valid'].sum(1)
+  assert (gained >= 0).all() and (gained > 0).sum() >= NUM_FRAMES - 2   # unless a crop fills it
+  assert (pasted['moving'][extra] == 1).all() and (pasted['classes'][extra] == 0).all()
+  np.testing.assert_array_equal(pasted['classes'][plain['valid']], plain['classes'][plain['valid']])
+  assert_batches_equal(first(1.0, False), first(0.0, False))
+
+
 def test_masks_at_the_losses_sizes(root):
   sizes = {'masks': (8, 10), 'segm_masks': (4, 5)}
   make = lambda **kw: pipeline.make_loader(root, 'train', data_cfg(), 'rgb_of', 3, train=True,
