@@ -108,7 +108,7 @@ def test_evaluation_and_inference_never_import_training():
 def test_installed_wheel_trains_the_embedded_default(tmp_path):
   """`pip install .` (not editable) into a folder, then the default config trains 2 steps from
   another directory: the embedded default is found inside the installed package. RGB-only (one
-  stream, no ego-motion fit) with one backbone block per stage, which compiles faster than the
+  stream, no ego-motion fit, no pasted movers) with one backbone block per stage, which compiles faster than the
   default model: what is tested is the installation, not the model."""
   wheels, target, work = tmp_path / 'wheels', tmp_path / 'site', tmp_path / 'elsewhere'
   work.mkdir()
@@ -121,7 +121,7 @@ def test_installed_wheel_trains_the_embedded_default(tmp_path):
                '--config.datasets.main.synthetic.num_val=2', '--config.train.batch_size=2',
                '--config.eval.batch_size=2', '--config.train.num_overlays=1',
                '--config.model.motion_mode=rgb', '--config.model.ego_motion=none',
-               '--config.model.depth_multiplier=0.25']
+               '--config.data.augment.paste_prob=0', '--config.model.depth_multiplier=0.25']
   check = ('import imseg_jax, sys; from imseg_jax import train; '
            f'assert imseg_jax.__file__.startswith({str(target)!r}), imseg_jax.__file__; '
            'sys.exit(train.main(sys.argv[1:]))')
