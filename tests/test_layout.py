@@ -108,8 +108,8 @@ def test_evaluation_and_inference_never_import_training():
 def test_installed_wheel_trains_the_embedded_default(tmp_path):
   """`pip install .` (not editable) into a folder, then the default config trains 2 steps from
   another directory: the embedded default is found inside the installed package. RGB-only (one
-  stream, no ego-motion fit, no pasted movers) with one backbone block per stage, which compiles faster than the
-  default model: what is tested is the installation, not the model."""
+  stream, no ego-motion fit, no pasted movers) with one backbone block per stage, which compiles
+  faster than the default model: what is tested is the installation, not the model."""
   wheels, target, work = tmp_path / 'wheels', tmp_path / 'site', tmp_path / 'elsewhere'
   work.mkdir()
   pip = [sys.executable, '-m', 'pip', '--disable-pip-version-check', '-q']
