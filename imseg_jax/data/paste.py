@@ -45,23 +45,27 @@ def paste_movers(s: dict, rng: np.random.Generator, aug_cfg, max_instances: int)
   for i in range(num_movers + num_decoys):
     moving = i < num_movers
     shape = _shape_mask(rng, h, w, min_side)
-    placed = None if shape is None else _place(shape, taken, rng)
-    if placed is None or (moving and len(s['boxes']) + len(masks) >= max_instances):
+    at = None if shape is None else _place(shape, taken, rng)
+    if at is None or (moving and len(s['boxes']) + len(masks) >= max_instances):
       continue
-    mask, box = placed
-    source = _place(shape, np.zeros_like(taken), rng)[0]     # where its pixels come from
-    image[mask] = image[source]
+    (y, x), (ph, pw) = at, shape.shape
+    sy, sx = int(rng.integers(h - ph + 1)), int(rng.integers(w - pw + 1))    # its pixels' place
+    region = (slice(y, y + ph), slice(x, x + pw))
+    np.copyto(image[region], image[sy:sy + ph, sx:sx + pw].copy(), where=shape[..., None])
     if moving:
       speed = np.exp(rng.uniform(*np.log(aug_cfg.paste_speed)))
       angle = rng.uniform(0, 2 * np.pi)
-      flow[mask] += np.array([np.cos(angle), np.sin(angle)], np.float32) * np.float32(speed)
+      velocity = np.array([np.cos(angle), np.sin(angle)], np.float32) * np.float32(speed)
+      flow[region][shape] += velocity
+      mask = np.zeros((h, w), np.uint8)
+      mask[region] = shape
       masks.append(mask)
-      boxes.append(box)
-    taken = taken | mask
+      boxes.append((x, y, x + pw, y + ph))           # the shape is cropped to its tight box
+    taken[region] |= shape
   out = dict(s, image=image, flow=flow)
   if masks:
     n = len(masks)
-    out['masks'] = np.concatenate([s['masks'], np.stack(masks).astype(np.uint8)])
+    out['masks'] = np.concatenate([s['masks'], np.stack(masks)])
     out['boxes'] = np.concatenate([s['boxes'], np.asarray(boxes, np.float32)])
     out['classes'] = np.concatenate([s['classes'], np.zeros(n, s['classes'].dtype)])
     out['moving'] = np.concatenate([s['moving'], np.ones(n, s['moving'].dtype)])
@@ -104,9 +108,8 @@ def _shape_mask(rng: np.random.Generator, h: int, w: int, min_side: int) -> np.n
 
 
 def _place(shape: np.ndarray, taken: np.ndarray, rng: np.random.Generator):
-  """A frame-sized mask with `shape` at a random position wholly inside the frame and clear of
-  `taken`, with its box (x1, y1, x2, y2); None when `_PLACE_TRIES` positions all fail or the
-  shape does not fit."""
+  """A random top-left corner (y, x) at which `shape` lies wholly inside the frame and clear of
+  `taken` (bool [H, W]); None when `_PLACE_TRIES` corners all fail or the shape does not fit."""
   h, w = taken.shape
   ph, pw = shape.shape
   if ph > h or pw > w:
@@ -114,9 +117,5 @@ def _place(shape: np.ndarray, taken: np.ndarray, rng: np.random.Generator):
   for _ in range(_PLACE_TRIES):
     y, x = int(rng.integers(h - ph + 1)), int(rng.integers(w - pw + 1))
     if not (taken[y:y + ph, x:x + pw] & shape).any():
-      mask = np.zeros((h, w), bool)
-      mask[y:y + ph, x:x + pw] = shape
-      ys, xs = np.nonzero(shape)
-      box = (x + xs.min(), y + ys.min(), x + xs.max() + 1, y + ys.max() + 1)
-      return mask, box
+      return y, x
   return None
