@@ -18,7 +18,9 @@ config's shapes (`--size` overrides data.height x data.width), the train-mode fo
 network, its forward + backward (backward = the difference), the loss of the first task alone and
 with its gradient, the optimiser update and the whole jitted train step. `--profile` adds where
 the forward + backward spends its time, per model part and layer, from XLA:CPU's per-op trace
-(`profile_ops`).
+(`profile_ops`). `--loop STEPS` adds the real training loop on the config's training data at
+`--batch` (`run_loop_benchmark`): the loader's samples/s alone, the loop's images/s, the same
+loop on one fixed batch (what the input costs it) and the time `train.num_steps` would take.
 
   python -m imseg_jax.benchmark --config configs/kitti/rgbof_mobilenet_v2.py --prepare
 
@@ -63,6 +65,7 @@ from imseg_jax import losses
 from imseg_jax import predict
 from imseg_jax import train_state
 from imseg_jax import trainer
+from imseg_jax.data import datasets
 from imseg_jax.data import pipeline
 from imseg_jax.data.synthetic import dataset as synthetic
 from imseg_jax.models import layers
@@ -399,6 +402,71 @@ def run_train_benchmark(cfg, batch: int, repeats: int, profile: bool = False) ->
   }
 
 
+def run_loop_benchmark(cfg, steps: int, block: int = 5) -> dict:
+  """Rates of the real training loop on the config's training data (`datasets.resolve_datasets`:
+  a synthetic set is generated or read from its cache, a data set on disk must be there).
+
+  loader: samples/s of the training iterators alone (`trainer.make_train_iterators`, with their
+  reading threads and prefetch): `steps` batches of the task schedule, timed from the iterators'
+  creation, so no batch is read before the clock starts.
+  loop: images/s of `steps` steps as `trainer.train_and_evaluate` runs them (the jitted, donated
+  step of `trainer.Runner` on the batches of `trainer.DeviceBatches`, metrics read every step),
+  after one warm-up step per task (the compile). fixed: the same steps on one fixed batch per
+  task, so the loader's threads have nothing to do: the loop without the cost of its input.
+  The two alternate in blocks of `block` steps, so a shared machine's changing load weighs on
+  both alike. loader_share: the share of the loop's time that the input costs it.
+  """
+  cfg = datasets.resolve_datasets(cfg, False)
+  setup = train_state.make_setup(cfg)
+  runner = trainer.Runner(setup)
+  cycle = runner.cycle
+  local = trainer.local_batch_size(int(cfg.train.batch_size))
+  start = time.perf_counter()                 # before any batch can be read ahead
+  iterators = trainer.make_train_iterators(cfg)
+  for s in range(steps):
+    next(iterators[cycle[s % len(cycle)]])
+  loader_s = time.perf_counter() - start
+  for iterator in iterators.values():
+    iterator.close()
+
+  iterators = trainer.make_train_iterators(cfg)
+  fixed = {task: runner.shard_batch(trainer.model_batch(next(iterators[task])))
+           for task in set(cycle)}
+  state = runner.replicate(train_state.init_state(setup, jax.random.key(cfg.seed),
+                                                  load_pretrained=False))
+  warm = len(cycle)
+  batches = trainer.DeviceBatches(runner, iterators, 0, int(cfg.train.prefetch), warm + steps)
+  for step in range(warm):
+    _, state, metrics = runner.step_at(state, batches, step)
+    jax.device_get(metrics)
+  times = {'loop': [], 'fixed': []}
+  while len(times['fixed']) < steps:
+    for kind, done in times.items():
+      for _ in range(min(block, steps - len(done))):
+        begin = time.perf_counter()
+        if kind == 'loop':
+          _, state, metrics = runner.step_at(state, batches, warm + len(done))
+        else:
+          task = cycle[len(done) % len(cycle)]
+          rng = jax.random.fold_in(state.rng, len(done))
+          state, metrics = runner.step(state, fixed[task], rng, task)
+        jax.device_get(metrics)
+        done.append(time.perf_counter() - begin)
+  for iterator in iterators.values():
+    iterator.close()
+  batch = int(cfg.train.batch_size)
+  rates = {kind: batch * len(t) / sum(t) for kind, t in times.items()}
+  return {
+      'steps': steps, 'batch': batch, 'tasks': cycle,
+      'loader_samples_per_s': steps * local / loader_s,
+      'loop_images_per_s': rates['loop'], 'fixed_images_per_s': rates['fixed'],
+      'loop_step_ms': 1e3 * statistics.median(times['loop']),
+      'fixed_step_ms': 1e3 * statistics.median(times['fixed']),
+      'loader_share': 1 - rates['loop'] / rates['fixed'],
+      'train_minutes': int(cfg.train.num_steps) * batch / rates['loop'] / 60,
+  }
+
+
 def format_train_report(spec: str, r: dict) -> str:
   """The human-readable table of `run_train_benchmark`'s result."""
   i, ms = r['input'], r['median_ms']
@@ -414,7 +482,24 @@ def format_train_report(spec: str, r: dict) -> str:
             f'throughput        {r["images_per_s"]:.1f} images/s (batch / step median)']
   if 'profile' in r:
     lines.append(format_profile_report(r['profile']))
+  if 'loop' in r:
+    lines.append(format_loop_report(r['loop']))
   return '\n'.join(lines)
+
+
+def format_loop_report(r: dict) -> str:
+  """The human-readable lines of `run_loop_benchmark`'s result."""
+  return '\n'.join([
+      f'training loop     {r["steps"]} steps at batch {r["batch"]} on the training data '
+      f'(tasks {", ".join(sorted(set(r["tasks"])))})',
+      f'loader            {r["loader_samples_per_s"]:.1f} samples/s (the training iterators '
+      'alone)',
+      f'loop              {r["loop_images_per_s"]:.1f} images/s (step median '
+      f'{r["loop_step_ms"]:.1f} ms)',
+      f'loop, one batch   {r["fixed_images_per_s"]:.1f} images/s (step median '
+      f'{r["fixed_step_ms"]:.1f} ms): no input to prepare',
+      f'input cost        {100 * r["loader_share"]:.1f}% of the loop\'s time',
+      f'train.num_steps   {r["train_minutes"]:.1f} min at the loop\'s rate'])
 
 
 KITTI_HW = (375, 1242)
@@ -520,6 +605,9 @@ def main(argv=None) -> int:
   parser.add_argument('--profile', action='store_true',
                       help='--train: also where the forward + backward spends its time, per '
                            'model part and layer (XLA:CPU)')
+  parser.add_argument('--loop', type=int, default=0, metavar='STEPS',
+                      help='--train: also time STEPS steps of the real training loop on the '
+                           'config\'s training data, at --batch (`run_loop_benchmark`)')
   parser.add_argument('--prepare', action='store_true',
                       help='time the training input preparation (`run_prepare_benchmark`) instead')
   parser.add_argument('--frame-size', type=config_lib.parse_size, default=KITTI_HW,
@@ -533,6 +621,8 @@ def main(argv=None) -> int:
     parser.error('--train and --prepare time different things; choose one')
   if args.profile and not args.train:
     parser.error('--profile profiles the training forward + backward: add --train')
+  if args.loop < 0 or args.loop and not args.train:
+    parser.error('--loop STEPS (>= 1) times the training loop: add --train')
   try:
     overrides = config_lib.split_overrides(rest)
   except ValueError as e:
@@ -556,6 +646,10 @@ def main(argv=None) -> int:
     return 0
   if args.train:
     result = run_train_benchmark(cfg, args.batch, args.repeats, args.profile)
+    if args.loop:
+      with cfg.unlocked():
+        cfg.train.batch_size = args.batch
+      result['loop'] = run_loop_benchmark(cfg, args.loop)
     print(json.dumps({'config': args.config, **result}) if args.json
           else format_train_report(args.config, result))
     return 0

@@ -336,12 +336,22 @@ def test_benchmark_cli_prints_json(tiny_multitask, capsys):
   assert result['fps'] > 0
 
 
-def test_train_benchmark_cli_prints_json(capsys):
-  """The train benchmark's times, and with --profile the forward + backward's op time by model
-  part and direction: every part is there both ways and the rows add up to the total."""
+def test_train_benchmark_cli_prints_json(capsys, cache):
+  """The train benchmark's times; with --profile the forward + backward's op time by model part
+  and direction: every part is there both ways and the rows add up to the total; with --loop
+  the real loop's rates on the config's (generated) training data."""
   assert benchmark.main(['--config', TINY + ':rgb', '--train', '--size', '32x32', '--batch', '2',
-                         '--repeats', '1', '--json', '--profile']) == 0
+                         '--repeats', '1', '--json', '--profile', '--loop', '2']) == 0
   result = json.loads(capsys.readouterr().out)
+  loop = result['loop']
+  assert loop['steps'] == 2 and loop['batch'] == 2 and loop['tasks'] == ['motion']
+  for key in ('loader_samples_per_s', 'loop_images_per_s', 'fixed_images_per_s', 'loop_step_ms',
+              'fixed_step_ms'):
+    assert loop[key] > 0
+  assert loop['loader_share'] == pytest.approx(
+      1 - loop['loop_images_per_s'] / loop['fixed_images_per_s'])
+  assert loop['train_minutes'] == pytest.approx(4 * 2 / loop['loop_images_per_s'] / 60)
+  assert 'images/s' in benchmark.format_loop_report(loop)
   profile = result['profile']
   rows = profile['rows']
   assert sum(r['thread_ms'] for r in rows) == pytest.approx(profile['total_thread_ms'])
@@ -416,6 +426,9 @@ def test_benchmark_cli_config_errors(tmp_path, capsys):
   with pytest.raises(SystemExit):
     benchmark.main(['--config', TINY, '--profile'])
   assert '--profile profiles the training forward + backward' in capsys.readouterr().err
+  with pytest.raises(SystemExit):
+    benchmark.main(['--config', TINY, '--loop', '3'])
+  assert '--loop STEPS (>= 1) times the training loop: add --train' in capsys.readouterr().err
 
 
 class _BatchNormOnly(nn.Module):
