@@ -404,7 +404,7 @@ def run_train_benchmark(cfg, batch: int, repeats: int, profile: bool = False) ->
 
 def run_loop_benchmark(cfg, steps: int, block: int = 5) -> dict:
   """Rates of the real training loop on the config's training data (`datasets.resolve_datasets`:
-  a synthetic set is generated or read from its cache, a data set on disk must be there).
+  a synthetic set is read from its cache or generated first; a data set on disk must be there).
 
   loader: samples/s of the training iterators alone (`trainer.make_train_iterators`, with their
   reading threads and prefetch): `steps` batches of the task schedule, timed from the iterators'
@@ -416,7 +416,7 @@ def run_loop_benchmark(cfg, steps: int, block: int = 5) -> dict:
   The two alternate in blocks of `block` steps, so a shared machine's changing load weighs on
   both alike. loader_share: the share of the loop's time that the input costs it.
   """
-  cfg = datasets.resolve_datasets(cfg, False)
+  cfg = datasets.resolve_datasets(cfg)          # a progress bar while a set is generated
   setup = train_state.make_setup(cfg)
   runner = trainer.Runner(setup)
   cycle = runner.cycle
