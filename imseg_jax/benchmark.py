@@ -411,7 +411,7 @@ def run_loop_benchmark(cfg, steps: int, block: int = 5) -> dict:
   creation, so no batch is read before the clock starts.
   loop: images/s of `steps` steps as `trainer.train_and_evaluate` runs them (the jitted, donated
   step of `trainer.Runner` on the batches of `trainer.DeviceBatches`, metrics read every step),
-  after one warm-up step per task (the compile). fixed: the same steps on one fixed batch per
+  after one cycle of the task schedule to warm up (the compiles). fixed: the same steps on one fixed batch per
   task, so the loader's threads have nothing to do: the loop without the cost of its input.
   The two alternate in blocks of `block` steps, so a shared machine's changing load weighs on
   both alike. loader_share: the share of the loop's time that the input costs it.
