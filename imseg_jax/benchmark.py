@@ -411,8 +411,9 @@ def run_loop_benchmark(cfg, steps: int, block: int = 5) -> dict:
   creation, so no batch is read before the clock starts.
   loop: images/s of `steps` steps as `trainer.train_and_evaluate` runs them (the jitted, donated
   step of `trainer.Runner` on the batches of `trainer.DeviceBatches`, metrics read every step),
-  after one cycle of the task schedule to warm up (the compiles). fixed: the same steps on one fixed batch per
-  task, so the loader's threads have nothing to do: the loop without the cost of its input.
+  after one cycle of the task schedule to warm up (the compiles). fixed: the same steps on one
+  fixed batch per task, so the loader's threads have nothing to do: the loop without the cost of
+  its input.
   The two alternate in blocks of `block` steps, so a shared machine's changing load weighs on
   both alike. loader_share: the share of the loop's time that the input costs it.
   """
@@ -420,7 +421,8 @@ def run_loop_benchmark(cfg, steps: int, block: int = 5) -> dict:
   setup = train_state.make_setup(cfg)
   runner = trainer.Runner(setup)
   cycle = runner.cycle
-  local = trainer.local_batch_size(int(cfg.train.batch_size))
+  batch = int(cfg.train.batch_size)
+  local = trainer.local_batch_size(batch)
   start = time.perf_counter()                 # before any batch can be read ahead
   iterators = trainer.make_train_iterators(cfg)
   for s in range(steps):
@@ -454,7 +456,6 @@ def run_loop_benchmark(cfg, steps: int, block: int = 5) -> dict:
         done.append(time.perf_counter() - begin)
   for iterator in iterators.values():
     iterator.close()
-  batch = int(cfg.train.batch_size)
   rates = {kind: batch * len(t) / sum(t) for kind, t in times.items()}
   return {
       'steps': steps, 'batch': batch, 'tasks': cycle,
