@@ -66,7 +66,7 @@ def synthetic_default(motion_mode: str | None = None) -> ml_collections.ConfigDi
   scenes (`datasets.main.synthetic.realism = 1.0`: fixed, pole-mounted and slow cameras, walkers
   with swinging limbs, camera effects), the RGB+OF model's motion stream seeing the flow minus
   its robust planar fit (`model.ego_motion = 'planar'`) and half its samples given camouflaged
-  movers and decoys (`data.augment.paste_prob = 0.5`), anchors matched at IoU 0.4 for its small
+  movers and decoys (`data.augment.paste_prob = 0.5`), anchors matched at IoU 0.3 for its small
   movers. Against `road_scenes` it keeps more of its AP off its renderer and finds movers in real
   video (docs/real_footage.md).
   `motion_mode` 'rgb' or 'rgb_rgb' gives the baselines on the same scenes and budget.
@@ -80,13 +80,16 @@ def synthetic_default(motion_mode: str | None = None) -> ml_collections.ConfigDi
     # from 38% to 45-46% (the unseen animal from 13% to 21-25%) and vtest's walkers at the
     # training size from 8% to 17-21% (docs/real_footage.md).
     c.data.augment.paste_prob = 0.5
-  # Anchors match at IoU 0.4 (neutral from 0.3) instead of YOLACT's 0.5 / 0.4: at 128x160 half
+  # Anchors match at IoU 0.3 (neutral from 0.2) instead of YOLACT's 0.5 / 0.4: at 128x160 half
   # the movers have no anchor at IoU 0.5 (the 12 px P3 anchors sit 8 px apart) and trained on
   # the one anchor the matching forces on them. With more positives the default's scores on
-  # small movers rose: vtest moving IoU 2.8 -> 24.5-30.1 and held-out AP 9.46 -> 13.47-14.06
-  # in two seeds (docs/heldout.md).
-  c.loss.pos_iou = 0.4
-  c.loss.neg_iou = 0.3
+  # small movers rose: at IoU 0.4 / 0.3, vtest moving IoU 2.8 -> 24.5-30.1 and held-out AP
+  # 9.46 -> 13.47-14.06 in two seeds (docs/heldout.md); at 0.3 / 0.2 with the camouflaged
+  # movers, against 0.4 / 0.3, in two seeds the held-out movers found at the threshold
+  # 44.6-45.9% -> 50.8-52.8%, vtest's walkers 17.1-21.2% -> 25.8-30.4% and its own mask AP
+  # 39.85-40.79 -> 42.51-43.35 (docs/real_footage.md).
+  c.loss.pos_iou = 0.3
+  c.loss.neg_iou = 0.2
   return c
 
 
