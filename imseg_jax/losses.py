@@ -197,7 +197,16 @@ def _frame_mask_loss(prototypes, coeffs, gt_masks, gt_boxes, gt_index, positive,
   return rescale * jnp.where(kept, per_mask, 0.0).sum(), num_kept
 
 
-def mask_loss(prototypes, mask_coeffs, gt_masks, gt_boxes, gt_index, state, loss_cfg, rng):
+# Static bound of the mask loss's slots per frame tried first: a batch whose frames all have at most
+# this many positives computes this many masks a frame instead of max_masks (one `lax.cond` for the
+# batch; the same kept positives, so the same loss). In 300 of the default's training batches
+# (IoU 0.3 matching) the frame with the most positives had 19 at the median and 42 at most; 98%
+# of the batches stayed within 32.
+_MASK_SLOTS = 32
+
+
+def mask_loss(prototypes, mask_coeffs, gt_masks, gt_boxes, gt_index, state, loss_cfg, rng,
+              slots: int = _MASK_SLOTS):
   """YOLACT's lincomb mask loss.
 
   prototypes [B, Hp, Wp, K], mask_coeffs [B, A, K], gt_masks [B, N, H, W], gt_boxes [B, N, 4]
@@ -206,12 +215,23 @@ def mask_loss(prototypes, mask_coeffs, gt_masks, gt_boxes, gt_index, state, loss
   random subset drawn with `rng`, the frame's sum rescaled by num_pos / num_kept). Each mask's BCE
   of sigmoid(P @ c^T) is summed inside its matched GT box grown by 1 prototype pixel and divided by
   the box area in prototype pixels (at least 1).
+  A frame computes a mask per slot, kept or not. When every frame has at most `slots` (< max_masks)
+  positives, each gets `slots` slots instead of max_masks: every positive is kept either way.
   Returns (mask_weight * summed loss, {'num_kept'}).
   """
   keys = jax.random.split(rng, state.shape[0])
-  frame_loss = functools.partial(_frame_mask_loss, max_masks=loss_cfg.max_masks)
-  sums, kept = jax.vmap(frame_loss)(prototypes, mask_coeffs, gt_masks, gt_boxes, gt_index,
-                                    state == 1, keys)
+  positive = state == 1
+
+  def frames(max_masks):
+    frame_loss = functools.partial(_frame_mask_loss, max_masks=max_masks)
+    return jax.vmap(frame_loss)(prototypes, mask_coeffs, gt_masks, gt_boxes, gt_index, positive,
+                                keys)
+
+  if slots >= min(loss_cfg.max_masks, state.shape[1]):
+    sums, kept = frames(loss_cfg.max_masks)
+  else:
+    sums, kept = jax.lax.cond(positive.sum(axis=1).max() <= slots, lambda: frames(slots),
+                              lambda: frames(loss_cfg.max_masks))
   return loss_cfg.mask_weight * sums.sum(), {'num_kept': kept.sum()}
 
 

@@ -324,6 +324,28 @@ def test_mask_subset_is_rescaled():
   assert int(stats['num_kept']) == 5
 
 
+def test_mask_loss_slots_keep_every_positive():
+  # Fewer slots a frame than max_masks: the same loss and gradient when every frame's positives
+  # fit (frames 5 and 1 positives, 6 slots), the max_masks computation when one does not (3).
+  protos, coeffs, masks, boxes, gt_index, _ = _mask_inputs(5)
+  state = np.array([[1, 1, 0, 1, -1, 1, 0, 1, 0, 0], [0, 0, 1, 0, 0, 0, 0, 0, -1, 0]], np.int32)
+  cfg = _loss_cfg(max_masks=8)
+  expected = 6.125 * _mask_np(protos, coeffs, masks, boxes, gt_index, state)
+
+  def value_and_grad(slots):
+    loss = lambda c: losses.mask_loss(protos, c, masks, boxes, gt_index, state, cfg,
+                                      jax.random.key(2), slots=slots)
+    return jax.jit(jax.value_and_grad(loss, has_aux=True))(coeffs)
+
+  (full, stats), grad = value_and_grad(8)
+  for slots in (6, 3):
+    (total, kept), slot_grad = value_and_grad(slots)
+    np.testing.assert_allclose(total, expected, rtol=1e-4)
+    np.testing.assert_allclose(total, full, rtol=1e-6)
+    np.testing.assert_allclose(slot_grad, grad, rtol=1e-5, atol=1e-7)
+    assert int(kept['num_kept']) == int(stats['num_kept']) == 6
+
+
 def test_segm_loss_against_numpy():
   rng = np.random.default_rng(5)
   logits = rng.normal(0, 2, (2, H3, H3, 2)).astype(np.float32)
