@@ -10,10 +10,10 @@ from static objects, so the RGB-only variant shows what motion input is worth; t
 motion stream sees the flow minus a robust fit of the camera's planar motion, half its samples get
 camouflaged movers (patches of the frame's own background that move in the flow, beside decoys
 that do not), and anchors match at IoU 0.3 rather than YOLACT's 0.5 (its movers are a few
-pixels). Sized to train, evaluate and write overlays in under 20 minutes on 2 CPU cores. Trained
-from scratch (no ImageNet weights), so unlike the paper's KITTI configs it uses trainable
-BatchNorm and AdamW, and movers whose flow differs from the static world's by at least 3 px (at
-256 px width).
+pixels). Sized for 2 CPU cores: training, evaluation and overlays took 12 minutes on a 2-core Xeon
+with AMX and 22-25 minutes on one without (README, Results). Trained from scratch (no ImageNet
+weights), so unlike the paper's KITTI configs it uses trainable BatchNorm and AdamW, and movers
+whose flow differs from the static world's by at least 3 px (at 256 px width).
 `configs/synthetic/road_scenes.py` is the same model on the original scenes, without the
 compensation.
 
