@@ -67,8 +67,9 @@ def synthetic_default(motion_mode: str | None = None) -> ml_collections.ConfigDi
   with swinging limbs, camera effects), the RGB+OF model's motion stream seeing the flow minus
   its robust planar fit (`model.ego_motion = 'planar'`) and half its samples given camouflaged
   movers and decoys (`data.augment.paste_prob = 0.5`), anchors matched at IoU 0.3 for its small
-  movers. Against `road_scenes` it keeps more of its AP off its renderer and finds movers in real
-  video (docs/real_footage.md).
+  movers and prototypes at stride 2 (`model.protonet_upsample = 4`) for its thin ones. Against
+  `road_scenes` it keeps more of its AP off its renderer and finds movers in real video
+  (docs/real_footage.md).
   `motion_mode` 'rgb' or 'rgb_rgb' gives the baselines on the same scenes and budget.
   """
   c = road_scenes(motion_mode)
@@ -90,6 +91,11 @@ def synthetic_default(motion_mode: str | None = None) -> ml_collections.ConfigDi
   # 39.85-40.79 -> 42.51-43.35 (docs/real_footage.md).
   c.loss.pos_iou = 0.3
   c.loss.neg_iou = 0.2
+  # Prototypes at stride 2 (64x80), not YOLACT's 4: at stride 4 a walker's legs or an animal are a
+  # prototype pixel or two wide. With the matching above, in two seeds the held-out movers found
+  # at the threshold rose from 50.8-52.8% to 61.3-63.7%, the unseen animal from 23-25% to 43-56%,
+  # for about 1.3 times the step (docs/real_footage.md).
+  c.model.protonet_upsample = 4
   return c
 
 

@@ -8,12 +8,13 @@ The synthetic set (generated once, cached) holds the realism scenes: fixed, pole
 driving cameras, walkers and riders with swinging limbs, camera effects. Only motion tells moving
 from static objects, so the RGB-only variant shows what motion input is worth; the RGB+OF model's
 motion stream sees the flow minus a robust fit of the camera's planar motion, half its samples get
-camouflaged movers (patches of the frame's own background that move in the flow, beside decoys
-that do not), and anchors match at IoU 0.3 rather than YOLACT's 0.5 (its movers are a few
-pixels). Sized for 2 CPU cores: training, evaluation and overlays took 12 minutes on a 2-core Xeon
-with AMX and 22-25 minutes on one without (README, Results). Trained from scratch (no ImageNet
-weights), so unlike the paper's KITTI configs it uses trainable BatchNorm and AdamW, and movers
-whose flow differs from the static world's by at least 3 px (at 256 px width).
+camouflaged movers (patches of the frame's own background that move in the flow, beside decoys that
+do not), anchors match at IoU 0.3 rather than YOLACT's 0.5 (its movers are a few pixels) and its
+prototypes are at stride 2 rather than 4 (its thin movers). Sized for 2 CPU cores: with prototypes
+at stride 4, training, evaluation and overlays took 12 minutes on a 2-core Xeon with AMX and 22-25
+minutes on one without; stride 2 costs about 1.3 times the step (README, Results). Trained from
+scratch (no ImageNet weights), so unlike the paper's KITTI configs it uses trainable BatchNorm and
+AdamW, and movers whose flow differs from the static world's by at least 3 px (at 256 px width).
 `configs/synthetic/road_scenes.py` is the same model on the original scenes, without the
 compensation.
 
