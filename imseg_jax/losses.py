@@ -112,6 +112,16 @@ def hard_negatives(scores: jax.Array, candidates: jax.Array, num_keep,
   return candidates & kept
 
 
+def _within_bound(needed, bound: int, full: int, compute):
+  """`compute(bound)` when the traced scalar `needed` <= `bound`, else `compute(full)`: one
+  `lax.cond`, so only one branch runs. The static bounds of OHEM and the mask loss: a smaller
+  static shape for the usual batch, the full one for the rest. `compute(full)` alone when
+  `bound` >= `full`."""
+  if bound >= full:
+    return compute(full)
+  return jax.lax.cond(needed <= bound, lambda: compute(bound), lambda: compute(full))
+
+
 def _batch_hard_negatives(scores, candidates, num_keep, max_keep: int | None = None):
   """`hard_negatives` of every frame: scores, candidates [B, A], num_keep [B] or a scalar.
 
@@ -121,10 +131,9 @@ def _batch_hard_negatives(scores, candidates, num_keep, max_keep: int | None = N
   num_keep = jnp.broadcast_to(num_keep, scores.shape[:1])
   select = lambda k: jax.vmap(functools.partial(hard_negatives, max_keep=k))(
       scores, candidates, num_keep)
-  if max_keep is not None or scores.shape[1] <= _OHEM_TOP_K:
+  if max_keep is not None:
     return select(max_keep)
-  return jax.lax.cond(jnp.max(num_keep) <= _OHEM_TOP_K, lambda: select(_OHEM_TOP_K),
-                      lambda: select(None))
+  return _within_bound(jnp.max(num_keep), _OHEM_TOP_K, scores.shape[1], select)
 
 
 def _log_probs(class_logits):
@@ -227,11 +236,8 @@ def mask_loss(prototypes, mask_coeffs, gt_masks, gt_boxes, gt_index, state, loss
     return jax.vmap(frame_loss)(prototypes, mask_coeffs, gt_masks, gt_boxes, gt_index, positive,
                                 keys)
 
-  if slots >= min(loss_cfg.max_masks, state.shape[1]):
-    sums, kept = frames(loss_cfg.max_masks)
-  else:
-    sums, kept = jax.lax.cond(positive.sum(axis=1).max() <= slots, lambda: frames(slots),
-                              lambda: frames(loss_cfg.max_masks))
+  sums, kept = _within_bound(positive.sum(axis=1).max(), slots,
+                             min(loss_cfg.max_masks, state.shape[1]), frames)
   return loss_cfg.mask_weight * sums.sum(), {'num_kept': kept.sum()}
 
 
