@@ -17,11 +17,17 @@ import pkgutil
 import sys
 
 import ml_collections
+import numpy as np
 
 CATEGORIES = ('car', 'van', 'truck', 'pedestrian', 'cyclist')
 HEADS = ('motion', 'semantic')             # the model's heads; `model.heads` lists a subset
 DTYPES = ('float32', 'bfloat16')           # `model.dtype`: what the network computes in
 CROP_IOU_RULES = ('yolact', 'ssd')         # `data.augment.crop_iou_rule` (data/augment.py)
+
+
+def is_int(value) -> bool:
+  """An integer (NumPy's too), not a bool: what every count in a config, option or file must be."""
+  return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
 
 
 def cache_dir() -> str:
@@ -291,7 +297,7 @@ def check_augment(aug: ml_collections.ConfigDict) -> None:
       raise ValueError(f'data.augment.{key} must be in [0, 1], got {aug[key]!r}')
   if not aug.flow_noise >= 0:
     raise ValueError(f'data.augment.flow_noise must be >= 0 (px), got {aug.flow_noise!r}')
-  if isinstance(aug.paste_max, bool) or not isinstance(aug.paste_max, int) or aug.paste_max < 1:
+  if not is_int(aug.paste_max) or aug.paste_max < 1:
     raise ValueError(f'data.augment.paste_max must be an integer >= 1, got {aug.paste_max!r}')
 
 

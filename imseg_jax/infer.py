@@ -177,7 +177,7 @@ def open_input(inputs: list[str], pair_gap: int = 1):
   footage whose objects move less per frame than the training scenes' (a high frame rate, slow
   or distant movers).
   """
-  if isinstance(pair_gap, bool) or not isinstance(pair_gap, int) or pair_gap < 1:
+  if not config_lib.is_int(pair_gap) or pair_gap < 1:
     raise UserError(f'--pair-gap must be an integer >= 1, got {pair_gap!r}')
   paths = [p for item in inputs for p in item.split(',') if p]
   if not paths or len(paths) > 2:

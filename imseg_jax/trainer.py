@@ -231,7 +231,7 @@ class DeviceBatches:
   """
 
   def __init__(self, runner: Runner, iterators: dict, step: int, depth: int, end: int):
-    if isinstance(depth, bool) or not isinstance(depth, int) or depth < 0:
+    if not config_lib.is_int(depth) or depth < 0:
       raise ValueError(f'train.prefetch must be an integer >= 0, got {depth!r}')
     self._runner, self._iterators, self._depth, self._end = runner, iterators, depth, end
     self._ahead = collections.deque()   # (step, task, batch, its iterator's state before it)

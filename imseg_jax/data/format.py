@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 from pycocotools import mask as mask_util
 
+from imseg_jax.config import is_int
 from imseg_jax.data import files
 from imseg_jax.data import flow as flow_lib
 from imseg_jax.errors import DataError
@@ -50,11 +51,6 @@ FILE_NAME_KEYS = ('file_name', 'pair_file_name', 'flow_file_name')
 BBOX_TOLERANCE = 1e-3          # px: boxes may touch the border up to float rounding
 AREA_TOLERANCE = 0.5           # an `area` further than this share from its mask's pixels is wrong
 MIN_MASK_IN_BOX = 0.5          # a bbox must hold at least this share of its mask's pixels
-
-
-def is_int(value) -> bool:
-  """An integer (NumPy too), not a bool."""
-  return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
 
 
 def _is_number(value) -> bool:
@@ -214,7 +210,7 @@ def _rle_counts(segmentation: dict, h: int, w: int) -> np.ndarray:
   if isinstance(counts, str):
     values = _compressed_counts(counts)
   elif isinstance(counts, (list, tuple)):
-    if not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in counts):
+    if not all(is_int(v) for v in counts):
       raise DataError('uncompressed RLE counts must be integers')
     values = np.asarray(counts, np.int64).reshape(-1)
   else:
@@ -281,7 +277,7 @@ def annotation_masks(anns: list[dict], h: int, w: int) -> np.ndarray:
 def is_moving(ann: dict) -> bool:
   """True for an independently moving object (`moving == 1`); DataError unless 0 or 1."""
   value = ann.get('moving')
-  if isinstance(value, bool) or not isinstance(value, int) or value not in (0, 1):
+  if not is_int(value) or value not in (0, 1):
     raise DataError(f'annotation {ann.get("id")}: moving must be 0 or 1, got {value!r}')
   return value == 1
 

@@ -42,6 +42,7 @@ import tqdm
 
 from imseg_jax import errors
 from imseg_jax.config import CATEGORIES
+from imseg_jax.config import is_int
 from imseg_jax.data import files
 from imseg_jax.data import flow as flow_lib
 from imseg_jax.data import format as fmt
@@ -532,7 +533,7 @@ def generate(root, num_train: int = 0, num_val: int = 200, height: int = 128, wi
   `if __name__ == '__main__':` guard)."""
   args = root_arguments('layered', num_train, num_val, height, width, seed, negative_fraction,
                         min_separation, flow)           # the road scenes' checks and record
-  if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+  if not is_int(workers) or workers < 1:
     raise ValueError(f'layered data: workers must be an integer >= 1, got {workers!r}')
   with fmt.new_root(root, 'layered.json') as tmp:
     sizes = {'train': args['num_train'], 'val': args['num_val']}

@@ -25,6 +25,7 @@ import jax
 import numpy as np
 
 from imseg_jax import masks as mask_lib
+from imseg_jax.config import is_int
 from imseg_jax.data import augment as augment_lib
 from imseg_jax.data import files
 from imseg_jax.data import flow as flow_lib
@@ -313,7 +314,7 @@ def num_workers(data_cfg) -> int:
   CPU-only run (the train step uses every core) and otherwise half the cores, at most 8, leaving
   the rest to the main process's reading threads and the accelerator's host side."""
   value = data_cfg.num_workers
-  if isinstance(value, bool) or not isinstance(value, int) or value < -1:
+  if not is_int(value) or value < -1:
     raise ValueError(f'data.num_workers must be -1 (auto) or an integer >= 0, got {value!r}')
   if value == -1:
     return 0 if jax.default_backend() == 'cpu' else min((os.cpu_count() or 1) // 2, 8)

@@ -20,6 +20,7 @@ import os
 import sys
 
 from imseg_jax import errors as errors_lib
+from imseg_jax.config import is_int
 from imseg_jax.data import files
 from imseg_jax.data import flow as flow_lib
 from imseg_jax.data import format as fmt
@@ -82,7 +83,7 @@ def _entries(data: dict, key: str, json_file: str, errors: list[str]) -> list:
 def _check_categories(categories: list[dict], json_file: str, report: Report) -> dict[int, str]:
   names, seen_names = {}, set()
   for cat in categories:
-    if not fmt.is_int(cat.get('id')) or not isinstance(cat.get('name'), str):
+    if not is_int(cat.get('id')) or not isinstance(cat.get('name'), str):
       report.errors.append(f'{json_file}: category {cat!r} needs an integer id and a string name')
       continue
     if cat['id'] in names:
@@ -99,7 +100,7 @@ def _check_images(images: list[dict], json_file: str, report: Report) -> dict[in
   by_id = {}
   for image in images:
     ident = image.get('id')
-    if not fmt.is_int(ident):
+    if not is_int(ident):
       report.errors.append(f'{json_file}: image id {ident!r} is not an integer')
       continue
     if ident in by_id:
@@ -117,12 +118,12 @@ def _check_annotation(ann: dict, images: dict, categories: dict) -> list[str]:
   `format`'s rules of its fields and of its decoded mask."""
   where = f'annotation {ann.get("id")!r}'
   problems = []
-  if fmt.is_int(ann.get('category_id')) and ann['category_id'] not in categories:
+  if is_int(ann.get('category_id')) and ann['category_id'] not in categories:
     problems.append(f'{where} has unknown category {ann["category_id"]}')
   image_id = ann.get('image_id')
-  if fmt.is_int(image_id) and image_id not in images:
+  if is_int(image_id) and image_id not in images:
     problems.append(f'{where} points to unknown image {image_id}')
-  image = images.get(image_id) if fmt.is_int(image_id) else None
+  image = images.get(image_id) if is_int(image_id) else None
   if image is None:              # unknown, or an image entry reported as malformed already
     return problems
   w, h = image['width'], image['height']
@@ -150,7 +151,7 @@ def _validate_split(root: str, split: str, check_images: bool, pool, checked: se
   seen, good = set(), []
   for ann in annotations:
     ident = ann.get('id')
-    if fmt.is_int(ident):
+    if is_int(ident):
       if ident in seen:
         errors.append(f'{json_file}: duplicate annotation id {ident}')
       seen.add(ident)

@@ -20,6 +20,7 @@ import numpy as np
 import tqdm
 
 from imseg_jax.config import CATEGORIES
+from imseg_jax.config import is_int
 from imseg_jax.data import files
 from imseg_jax.data import flow as flow_lib
 from imseg_jax.data import format as fmt
@@ -114,7 +115,7 @@ def root_arguments(family: str, num_train, num_val, height, width, seed, negativ
   'layered', the start of every error); ValueError naming a bad one."""
   for name, value, low in (('num_train', num_train, 0), ('num_val', num_val, 0),
                            ('height', height, 16), ('width', width, 16), ('seed', seed, 0)):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+    if not is_int(value) or value < low:
       raise ValueError(f'{family} data: {name} must be an integer >= {low}, got {value!r}')
   if num_train + num_val == 0:
     raise ValueError(f'{family} data: num_train + num_val must be positive')
