@@ -62,6 +62,7 @@ from imseg_jax import config as config_lib
 from imseg_jax import errors
 from imseg_jax import exported as exported_lib
 from imseg_jax import losses
+from imseg_jax import masks as mask_lib
 from imseg_jax import predict
 from imseg_jax import train_state
 from imseg_jax import trainer
@@ -200,10 +201,11 @@ def run_benchmark(cfg, height: int, width: int, batch: int, repeats: int) -> dic
   }
 
 
-def synthetic_train_batch(cfg, batch: int, seed: int = 0) -> dict:
+def synthetic_train_batch(cfg, batch: int, seed: int = 0, mask_sizes: dict | None = None) -> dict:
   """A fixed pipeline-like batch of the config's shapes: random normal image (and motion), and
   frame i with i % 4 moving instances (frame 0 has none, so the false-positive term runs too),
-  each a random box with a filled ellipse as its full-resolution mask."""
+  each a random box with a filled ellipse as its mask: at the input size under `masks`, or, as
+  the training loader ships them, under each key of `mask_sizes` at its (height, width)."""
   rng = np.random.default_rng(seed)
   height, width, slots = cfg.data.height, cfg.data.width, cfg.data.max_instances
   channels = yolact.motion_channels(cfg.model)
@@ -227,6 +229,10 @@ def synthetic_train_batch(cfg, batch: int, seed: int = 0) -> dict:
       out['classes'][f, n] = 1 + n % len(cfg.data.categories)
       out['moving'][f, n] = 1
       out['valid'][f, n] = True
+  if mask_sizes:
+    full = out.pop('masks').reshape(batch * slots, height, width)
+    for key, size in mask_sizes.items():
+      out[key] = np.asarray(mask_lib.image_masks(full, size), np.uint8).reshape(batch, slots, *size)
   return out
 
 
@@ -330,63 +336,77 @@ def format_profile_report(profile: dict, top: int = 20) -> str:
   return '\n'.join(lines)
 
 
-def run_train_benchmark(cfg, batch: int, repeats: int, profile: bool = False) -> dict:
-  """Training times in ms (median and min over `repeats`) of config `cfg` on one fixed batch of
-  `batch` frames at data.height x data.width (`synthetic_train_batch`), first task of the schedule:
+def train_parts(cfg, batch: int) -> tuple[str, dict]:
+  """The parts of config `cfg`'s train step that `run_train_benchmark` times, on one fixed batch
+  of `batch` frames (`synthetic_train_batch`, masks at the losses' sizes as the training loader
+  ships them), first task of the schedule: (task, {name: (function, arguments)}), unjitted.
 
   forward: the network in train mode (batch statistics updated when BatchNorm is trainable);
   forward_backward: the network's VJP of a fixed cotangent w.r.t. the trained parameters (no loss);
-  backward: their difference; loss: `losses.head_loss` on fixed network outputs; loss_grad: its
-  value and gradient w.r.t. those outputs; optimizer: the update of the trained parts from fixed
-  gradients (as in `trainer.train_step`); step: the jitted `trainer.train_step` itself.
-  With `profile`, also `profile_ops` of forward_backward (key 'profile').
+  loss: `losses.head_loss` on fixed network outputs; loss_grad: its value and gradient w.r.t.
+  those outputs; optimizer: the update of the trained parts from fixed gradients (as in
+  `trainer.train_step`); step: `trainer.train_step` itself. Every part takes the state, the
+  batch and the cotangent as arguments, as the step does: as compile-time constants XLA would
+  fold what depends on them alone (the anchor matching, the ego-motion fit) out of the timed part.
   """
   setup = train_state.make_setup(cfg)
   task = trainer.task_schedule(cfg)[0]
   trained = ('trunk', config_lib.head_params_key(task))
   state = train_state.init_state(setup, jax.random.key(cfg.seed), load_pretrained=False)
-  data = jax.device_put(synthetic_train_batch(cfg, batch))
+  data = jax.device_put(synthetic_train_batch(
+      cfg, batch, mask_sizes=losses.mask_sizes(cfg.model, cfg.data.height, cfg.data.width)))
   mutable = [] if cfg.model.frozen_bn else ['batch_stats']
   rng = jax.random.key(1)
 
-  def network(trained_params):
+  def network(trained_params, state, data):
     params = train_state.merge_params({**state.params, **trained_params})
     outputs, _ = setup.model.apply({'params': params, 'batch_stats': state.batch_stats},
                                    data['image'], data.get('motion'), train=True, mutable=mutable)
     return {'prototypes': outputs['prototypes'], **outputs[task]}
 
-  trained_params = {k: state.params[k] for k in trained}
-  outputs = _jit(network)(trained_params)
-  cotangent = jax.tree.map(lambda x: jnp.cos(jnp.arange(x.size, dtype=x.dtype)).reshape(x.shape),
-                           outputs)
+  def forward_backward(trained_params, state, data, cotangent):
+    return jax.vjp(lambda p: network(p, state, data), trained_params)[1](cotangent)
 
-  def forward_backward(trained_params):
-    return jax.vjp(network, trained_params)[1](cotangent)
-
-  def loss(outputs):
+  def loss(outputs, data, rng):
     head_out = {k: v for k, v in outputs.items() if k != 'prototypes'}
     return losses.head_loss(head_out, outputs['prototypes'], losses.task_targets(data, task),
                             setup.anchors, cfg.loss, rng)
 
-  grads = _jit(forward_backward)(trained_params)[0]
-
-  def optimizer(grads):
+  def optimizer(grads, state):
     return trainer.update_parts(setup, state, grads, trained)
 
-  step = _jit(functools.partial(trainer.train_step, setup, task=task))
-  times = {
-      'forward': time_calls(_jit(network), (trained_params,), repeats),
-      'forward_backward': time_calls(_jit(forward_backward), (trained_params,), repeats),
-      'loss': time_calls(_jit(loss), (outputs,), repeats),
-      'loss_grad': time_calls(_jit(jax.value_and_grad(loss, has_aux=True)), (outputs,),
-                              repeats),
-      'optimizer': time_calls(_jit(optimizer), (grads,), repeats),
-      'step': time_calls(step, (state, data, rng), repeats),
+  trained_params = {k: state.params[k] for k in trained}
+  network_args = (trained_params, state, data)
+  outputs = _jit(network)(*network_args)
+  cotangent = jax.tree.map(lambda x: jnp.cos(jnp.arange(x.size, dtype=x.dtype)).reshape(x.shape),
+                           outputs)
+  backward_args = (*network_args, cotangent)
+  grads = _jit(forward_backward)(*backward_args)[0]
+  return task, {
+      'forward': (network, network_args),
+      'forward_backward': (forward_backward, backward_args),
+      'loss': (loss, (outputs, data, rng)),
+      'loss_grad': (jax.value_and_grad(loss, has_aux=True), (outputs, data, rng)),
+      'optimizer': (optimizer, (grads, state)),
+      'step': (functools.partial(trainer.train_step, setup, task=task), (state, data, rng)),
   }
+
+
+def run_train_benchmark(cfg, batch: int, repeats: int, profile: bool = False) -> dict:
+  """Training times in ms (median and min over `repeats`) of the jitted `train_parts` of config
+  `cfg` at batch `batch`, timed in interleaved rounds (`time_rounds`: on a shared machine a part
+  timed alone can meet another load than the step it is compared with); backward is
+  forward_backward minus forward. With `profile`, also `profile_ops` of forward_backward (key
+  'profile').
+  """
+  task, parts = train_parts(cfg, batch)
+  jitted = {name: (_jit(fn), args) for name, (fn, args) in parts.items()}
+  times = time_rounds({name: functools.partial(fn, *args) for name, (fn, args) in jitted.items()},
+                      repeats)
   ms = {k: v['median_ms'] for k, v in times.items()}
   ms['backward'] = ms['forward_backward'] - ms['forward']
   device = jax.devices()[0]
-  extra = {'profile': profile_ops(_jit(forward_backward), (trained_params,), repeats)
+  extra = {'profile': profile_ops(*jitted['forward_backward'], repeats)
            } if profile else {}
   return {
       'task': task,

@@ -18,6 +18,7 @@ from imseg_jax import anchors as anchors_lib
 from imseg_jax import benchmark
 from imseg_jax import config as config_lib
 from imseg_jax import losses
+from imseg_jax import masks as mask_lib
 from imseg_jax.models import layers
 from imseg_jax.models import pretrained
 from imseg_jax.models import two_stream
@@ -410,11 +411,35 @@ def test_prepare_benchmark_cli_prints_json(capsys, tmp_path):
 
 
 def test_synthetic_train_batch_has_positive_and_negative_frames():
+  """Frame i has i % 4 movers; with the losses' mask sizes the masks are the input-size ones
+  resized as the training loader resizes them."""
   cfg = config_lib.load_config(TINY)
   batch = benchmark.synthetic_train_batch(cfg, 5)
   assert batch['masks'].shape == (5, cfg.data.max_instances, 64, 64)
   np.testing.assert_array_equal(batch['valid'].sum(axis=1), [0, 1, 2, 3, 0])
   assert (batch['masks'].sum(axis=(2, 3)) > 0).sum() == 6 and batch['moving'].sum() == 6
+  sizes = {'masks': (16, 16), 'segm_masks': (8, 8)}
+  small = benchmark.synthetic_train_batch(cfg, 5, mask_sizes=sizes)
+  for key, size in sizes.items():
+    full = batch['masks'].reshape(-1, 64, 64)
+    np.testing.assert_array_equal(small[key], np.asarray(mask_lib.image_masks(full, size))
+                                  .reshape(5, cfg.data.max_instances, *size))
+  np.testing.assert_array_equal(small['image'], batch['image'])
+
+
+def test_train_parts_take_the_batch_as_arguments():
+  """No timed part of the train benchmark closes over the batch, the state or the cotangent (XLA
+  would fold what depends on them alone out of the timing): each one's largest constant is at
+  most the anchors, which the train step holds as a constant too."""
+  cfg = config_lib.load_config(TINY)
+  cfg.data.height = cfg.data.width = 32
+  task, parts = benchmark.train_parts(cfg, 2)
+  assert task == 'motion' and set(parts) == {'forward', 'forward_backward', 'loss', 'loss_grad',
+                                             'optimizer', 'step'}
+  anchors = anchors_lib.make_anchors(cfg.model, 32, 32)
+  for name, (fn, args) in parts.items():
+    consts = jax.make_jaxpr(fn)(*args).consts
+    assert max((np.size(c) for c in consts), default=0) <= anchors.size, name
 
 
 def test_benchmark_cli_config_errors(tmp_path, capsys):
