@@ -31,6 +31,9 @@ Metrics of each: pixel moving IoU (one confusion matrix over every pixel of ever
 `evaluate.confusion_update` / `confusion_iou`, 0..100), instance recall (the share of pseudo
 instances some predicted instance overlaps with mask IoU >= `MATCH_IOU`, 0..100) and the false
 instance rate (the share of predicted instances that overlap no pseudo instance at that IoU).
+Beside them, the share of pseudo instances that a mask at the model's mask resolution (its
+prototypes' at the input size, `mask_ceiling`) can match at all: about the best instance recall
+any model gets at that input size.
 The command prints a Markdown table and writes OUT/video_metrics.json and a few overlay PNGs
 (frame | pseudo ground truth | baseline | model). See docs/real_footage.md.
 """
@@ -56,6 +59,7 @@ from imseg_jax.data import flow as flow_lib
 from imseg_jax.errors import UserError
 from imseg_jax.evaluate import confusion_iou
 from imseg_jax.evaluate import confusion_update
+from imseg_jax.models import yolact
 from imseg_jax.predict import Predictor
 
 # Pseudo ground truth and baseline thresholds (options of the command; the reasons are here).
@@ -149,6 +153,21 @@ def flow_instances(flow: np.ndarray, threshold: float = FLOW_THRESHOLD, **clean)
   """The baseline's instances: flow magnitude above `threshold` pixels, cleaned as the pseudo
   ground truth."""
   return clean_instances(np.linalg.norm(flow, axis=-1) > threshold, **clean)
+
+
+def mask_ceiling(instances: np.ndarray, mask_hw: tuple[int, int]) -> np.ndarray:
+  """The mask IoU (float32 [N]) of each instance (bool [N, H, W]) with itself drawn at `mask_hw`:
+  averaged down to that resolution, upsampled back bilinearly and thresholded at 0.5, as the
+  model draws its masks at its prototypes' resolution and upsamples them to the frame. One below
+  `MATCH_IOU` is too thin or small for masks of that resolution: the share at or above it is
+  about the best instance recall a model with that mask resolution gets."""
+  out = np.zeros(len(instances), np.float32)
+  for i, mask in enumerate(np.asarray(instances, bool)):
+    small = cv2.resize(mask.astype(np.float32), (mask_hw[1], mask_hw[0]),
+                       interpolation=cv2.INTER_AREA)
+    back = cv2.resize(small, (mask.shape[1], mask.shape[0]), interpolation=cv2.INTER_LINEAR) > 0.5
+    out[i] = (back & mask).sum() / max((back | mask).sum(), 1)
+  return out
 
 
 # ----------------------------------------------------------------------------- scoring
@@ -245,6 +264,9 @@ def evaluate_video(predictor: Predictor, video: str, out: str | None = None, *, 
   predictor = infer.at_input_size(predictor, size, rgb[0].shape[:2])
   background = median_background(rgb)
   scores = {m: Score() for m in METHODS}
+  mask_hw = yolact.prototype_shape(*predictor.input_hw,
+                                   yolact.protonet_upsample(predictor.cfg.model))
+  ceiling = []
   shown = (set(np.linspace(0, len(rgb) - 1, num_overlays).round().astype(int)) if num_overlays
            else set())
   overlays = []
@@ -254,6 +276,7 @@ def evaluate_video(predictor: Predictor, video: str, out: str | None = None, *, 
                      dynamic_ncols=True):
     frame, (pair, is_next), name = rgb[i], pairs[i], names[i]
     gt = pseudo_instances(frame, background, diff_threshold, min_area=min_area)
+    ceiling.extend(mask_ceiling(gt, mask_hw))
     frame_flow = infer.frame_flow(frame, pair, is_next, name, flow, None)
     found = {'baseline': flow_instances(frame_flow, flow_threshold, min_area=min_area),
              'model': model_instances(predictor, frame, pair, is_next, name, frame_flow, flow,
@@ -275,6 +298,9 @@ def evaluate_video(predictor: Predictor, video: str, out: str | None = None, *, 
                    'open_kernel': OPEN_KERNEL, 'close_kernel': CLOSE_KERNEL,
                    'median_frames': min(len(rgb), MEDIAN_FRAMES), 'match_iou': MATCH_IOU},
       **{m: scores[m].metrics() for m in METHODS},
+      'mask_resolution': list(mask_hw),
+      'reachable_recall': (100.0 * float(np.mean(np.asarray(ceiling) >= MATCH_IOU))
+                           if ceiling else None),
       'overlays': overlays,
   }
   if out:
@@ -294,8 +320,12 @@ def format_table(result: dict) -> str:
     m = result[method]
     rows.append(f'| {label} | {pct(m["pixel"]["moving_iou"])} | {pct(m["instance_recall"])} | '
                 f'{pct(m["false_instance_rate"])} | {m["predicted_instances"]} |')
-  return '\n'.join(rows) + (f'\n\n{result["frames"]} frames from {result["first_frame"]}, '
-                            f'{result["baseline"]["pseudo_instances"]} pseudo instances')
+  mask_h, mask_w = result['mask_resolution']
+  return '\n'.join(rows) + (
+      f'\n\n{result["frames"]} frames from {result["first_frame"]}, '
+      f'{result["baseline"]["pseudo_instances"]} pseudo instances; at the model\'s mask '
+      f'resolution ({mask_h}x{mask_w}) {pct(result["reachable_recall"])}% of them can reach mask '
+      f'IoU {MATCH_IOU} (about the best instance recall at this input size)')
 
 
 # ----------------------------------------------------------------------------- command line

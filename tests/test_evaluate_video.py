@@ -109,6 +109,18 @@ def test_score_counts_matches_and_false_instances():
   assert m['pixel']['moving_iou'] == pytest.approx(100 * 140 / 225)
 
 
+def test_mask_ceiling_loses_thin_instances_at_low_resolution():
+  """A block survives a coarse mask resolution; a 2 px bar does not; at the frame's own
+  resolution every instance is itself."""
+  masks = np.zeros((2, 64, 64), bool)
+  masks[0, 8:40, 8:40] = True
+  masks[1, 10:50, 50:52] = True
+  coarse = ev.mask_ceiling(masks, (8, 8))
+  assert coarse[0] > 0.9 and coarse[1] < ev.MATCH_IOU
+  np.testing.assert_array_equal(ev.mask_ceiling(masks, (64, 64)), [1.0, 1.0])
+  assert ev.mask_ceiling(masks[:0], (8, 8)).shape == (0,)
+
+
 def test_clean_instances_drops_specks_and_orders_by_area():
   raw = np.zeros((40, 40), bool)
   raw[5:25, 5:25] = True
@@ -142,6 +154,9 @@ def test_command_end_to_end(tmp_path, video, workdir, capsys):
   result = json.loads((out / 'video_metrics.json').read_text())
   assert result['frames'] == 16 and result['first_frame'] == 'frame_000002'
   assert result['settings']['input_size'] == [64, 64]           # --size left out: training size
+  assert result['mask_resolution'] == [16, 16]                  # the prototypes' (stride 4)
+  assert 0 < result['reachable_recall'] <= 100
+  assert "at the model's mask resolution (16x16)" in printed
   assert result['baseline']['pseudo_instances'] == 2 * 16
   assert result['model']['pseudo_instances'] == 2 * 16
   assert result['baseline']['pixel']['moving_iou'] > 50
