@@ -65,8 +65,8 @@ def synthetic_default(motion_mode: str | None = None) -> ml_collections.ConfigDi
   """The embedded default: `road_scenes`' model, schedule and budget, trained on the realism
   scenes (`datasets.main.synthetic.realism = 1.0`: fixed, pole-mounted and slow cameras, walkers
   with swinging limbs, camera effects), the RGB+OF model's motion stream seeing the flow minus
-  its robust planar fit (`model.ego_motion = 'planar'`) and half its samples given camouflaged
-  movers and decoys (`data.augment.paste_prob = 0.5`), anchors matched at IoU 0.3 for its small
+  its robust planar fit (`model.ego_motion = 'planar'`) and every sample given camouflaged
+  movers and decoys (`data.augment.paste_prob = 1.0`), anchors matched at IoU 0.3 for its small
   movers and prototypes at stride 2 (`model.protonet_upsample = 4`) for its thin ones. Against
   `road_scenes` it keeps more of its AP off its renderer and finds movers in real video
   (docs/real_footage.md).
@@ -79,8 +79,10 @@ def synthetic_default(motion_mode: str | None = None) -> ml_collections.ConfigDi
     # Movers whose look is the frame's own background, beside decoys of the same look: only the
     # flow tells them apart. In two seeds the held-out family's movers found at the threshold rose
     # from 38% to 45-46% (the unseen animal from 13% to 21-25%) and vtest's walkers at the
-    # training size from 8% to 17-21% (docs/real_footage.md).
-    c.data.augment.paste_prob = 0.5
+    # training size from 8% to 17-21% (docs/real_footage.md), with them on half the samples. On
+    # every sample, with the matching and prototypes below, in two seeds against half: the unseen
+    # animal 43-56% -> 52-57%, vtest's walkers at the training size 28.5-30.7% -> 32.3-34.2%.
+    c.data.augment.paste_prob = 1.0
   # Anchors match at IoU 0.3 (neutral from 0.2) instead of YOLACT's 0.5 / 0.4: at 128x160 half
   # the movers have no anchor at IoU 0.5 (the 12 px P3 anchors sit 8 px apart) and trained on
   # the one anchor the matching forces on them. With more positives the default's scores on

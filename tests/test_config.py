@@ -101,7 +101,7 @@ def test_check_config_refuses_frozen_batch_norm_without_weights():
 
 def test_the_default_is_the_road_scenes_config_with_realism_ego_motion_paste_and_looser_matching():
   synthetic = ROOT / 'configs' / 'synthetic'
-  for arg, ego, paste in ((None, 'planar', 0.5), ('rgb', 'none', 0.0), ('rgb_rgb', 'none', 0.0)):
+  for arg, ego, paste in ((None, 'planar', 1.0), ('rgb', 'none', 0.0), ('rgb_rgb', 'none', 0.0)):
     spec = '' if arg is None else f':{arg}'
     road = config_lib.load_config(str(synthetic / 'road_scenes.py') + spec)
     cfg = config_lib.load_config(str(synthetic / 'default.py') + spec)
