@@ -346,8 +346,8 @@ def train_parts(cfg, batch: int) -> tuple[str, dict]:
   loss: `losses.head_loss` on fixed network outputs; loss_grad: its value and gradient w.r.t.
   those outputs; optimizer: the update of the trained parts from fixed gradients (as in
   `trainer.train_step`); step: `trainer.train_step` itself. Every part takes the state, the
-  batch and the cotangent as arguments, as the step does: as compile-time constants XLA would
-  fold what depends on them alone (the anchor matching, the ego-motion fit) out of the timed part.
+  batch and the cotangent as arguments, as the step does: as compile-time constants XLA folds
+  what depends on them alone (the loss's anchor matching) out of the timed part.
   """
   setup = train_state.make_setup(cfg)
   task = trainer.task_schedule(cfg)[0]
