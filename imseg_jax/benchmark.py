@@ -237,26 +237,33 @@ def synthetic_train_batch(cfg, batch: int, seed: int = 0, mask_sizes: dict | Non
 
 
 def _op_sources(hlo_text: str) -> dict[str, str]:
-  """{instruction name: the `op_name` of the JAX code that emitted it} for the entry
-  computation of an optimised HLO module's text; a fusion gets its fused root's (XLA-made
-  instructions, like the kernel gradients of dense convolutions, have none: '')."""
-  roots, entry, current = {}, {}, None
+  """{instruction name: the `op_name` of the JAX code that emitted it} for every instruction of
+  an optimised HLO module's text that runs as an op of its own: those of the entry computation
+  and of the loop bodies and branches it runs (the depthwise kernel gradients' row loops), a
+  fusion taking its fused root's (XLA-made instructions, like the kernel gradients of dense
+  convolutions, have none: ''). Control flow (while, conditional, call) is left out: its trace
+  event spans the ops of its body, which count themselves."""
+  roots, insts, fused, current = {}, {}, set(), None
   for line in hlo_text.splitlines():
-    header = re.match(r'(ENTRY )?%([\w.\-]+) ', line)
+    header = re.match(r'(?:ENTRY )?%([\w.\-]+) ', line)
     if header and not line.startswith(' '):
-      current = 'ENTRY' if header.group(1) else header.group(2)
+      current = header.group(1)
       continue
     inst = re.match(r'\s+(ROOT )?%([\w.\-]+) = ', line)
     if not inst:
       continue
     name = re.search(r'op_name="([^"]*)"', line)
     name = name.group(1) if name else ''
-    if current == 'ENTRY':
-      called = re.search(r'calls=%([\w.\-]+)', line)
-      entry[inst.group(2)] = (called.group(1) if called else None, name)
-    elif inst.group(1):
+    called = re.search(r' fusion\(.*calls=%([\w.\-]+)', line)
+    if called:
+      fused.add(called.group(1))
+    if inst.group(1):
       roots[current] = name
-  return {inst: roots.get(called, '') if called else name for inst, (called, name) in entry.items()}
+    control = re.search(r' (while|conditional|call)\(', line)
+    insts[inst.group(2)] = (current, called.group(1) if called else None, name, bool(control))
+  return {inst: roots.get(called, '') if called else name
+          for inst, (computation, called, name, control) in insts.items()
+          if computation not in fused and not control}
 
 
 def _op_part(op_name: str) -> tuple[str, str, str]:
@@ -297,8 +304,10 @@ def profile_ops(fn, args, repeats: int) -> dict:
   jax.block_until_ready(compiled(*args))
   with tempfile.TemporaryDirectory() as trace_dir:
     jax.profiler.start_trace(trace_dir)
+    start = time.perf_counter()
     for _ in range(repeats):
       jax.block_until_ready(compiled(*args))
+    wall_ms = (time.perf_counter() - start) * 1e3 / repeats
     jax.profiler.stop_trace()
     trace = glob.glob(os.path.join(trace_dir, '**', '*.xplane.pb'), recursive=True)
     data = jax.profiler.ProfileData.from_file(trace[0])
@@ -311,7 +320,7 @@ def profile_ops(fn, args, repeats: int) -> dict:
           ms[_op_part(sources[event.name])] += event.duration_ns / 1e6 / repeats
   rows = [{'direction': d, 'part': p, 'layer': l, 'thread_ms': t} for (d, p, l), t in ms.items()]
   return {'rows': sorted(rows, key=lambda r: -r['thread_ms']),
-          'total_thread_ms': sum(ms.values()), 'repeats': repeats}
+          'total_thread_ms': sum(ms.values()), 'wall_ms': wall_ms, 'repeats': repeats}
 
 
 def format_profile_report(profile: dict, top: int = 20) -> str:
@@ -322,7 +331,8 @@ def format_profile_report(profile: dict, top: int = 20) -> str:
     parts[r['part']][r['direction']] += r['thread_ms']
   total = profile['total_thread_ms']
   lines = [f'forward + backward by model part (ms per call, summed over threads; '
-           f'{total:.1f} in all; "?": ops without a source, forward or backward):',
+           f'{total:.1f} in all, in {profile["wall_ms"]:.1f} ms of wall time per traced call; '
+           '"?": ops without a source, forward or backward):',
            f'  {"part":<22}{"forward":>9}{"backward":>10}{"ratio":>7}{"share":>7}']
   for part, t in sorted(parts.items(), key=lambda kv: -kv[1].total()):
     fwd, bwd = (f'{t[k]:.1f}' if k in t else '-' for k in ('forward', 'backward'))

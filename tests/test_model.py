@@ -356,7 +356,7 @@ def test_train_benchmark_cli_prints_json(capsys, cache):
   profile = result['profile']
   rows = profile['rows']
   assert sum(r['thread_ms'] for r in rows) == pytest.approx(profile['total_thread_ms'])
-  assert profile['total_thread_ms'] > 0
+  assert profile['total_thread_ms'] > 0 and profile['wall_ms'] > 0
   seen = {(r['direction'], r['part']) for r in rows}
   for part in ('backbone', 'fpn', 'protonet', 'motion_head'):
     assert {('forward', part), ('backward', part)} <= seen
@@ -374,23 +374,35 @@ def test_train_benchmark_cli_prints_json(capsys, cache):
 
 
 def test_benchmark_op_sources_and_parts():
-  """A fusion takes its fused root's source, XLA-made ops have none, only the entry computation's
-  instructions count, and a loop ends an op's module path."""
+  """A fusion takes its fused root's source, XLA-made ops have none, a loop body's ops count (the
+  depthwise kernel gradients' row loops) but not the loop itself, the fused computations'
+  instructions do not, and a loop ends an op's module path."""
   hlo = """HloModule m
 %fused_computation.1 (p: f32[4]) -> f32[4] {
   %p = f32[4]{0} parameter(0)
   ROOT %n = f32[4] negate(%p), metadata={op_name="f/transpose(jvp(Yolact))/protonet/conv3/neg"}
 }
+%body.5 (t: f32[4]) -> f32[4] {
+  %t = f32[4]{0} parameter(0)
+  ROOT %b.6 = f32[4]{0} exp(%t), metadata={op_name="Yolact/motion_backbone/stage3_0/depthwise/conv/while/body/exp"}
+}
+%cond.7 (u: f32[4]) -> pred[] {
+  %u = f32[4]{0} parameter(0)
+  ROOT %k.8 = pred[] constant(false)
+}
 ENTRY %main.2 (a: f32[4]) -> f32[4] {
   %a = f32[4]{0} parameter(0)
   %fusion.1 = f32[4]{0} fusion(%a), kind=kLoop, calls=%fused_computation.1
   %c.3 = f32[4]{0} copy(%fusion.1)
-  ROOT %w = f32[4] add(%c.3, %a), metadata={op_name="Yolact/backbone/stage2_0/depthwise/conv/while"}
+  %while.4 = f32[4]{0} while(%c.3), condition=%cond.7, body=%body.5, metadata={op_name="Yolact/motion_backbone/stage3_0/depthwise/conv/while"}
+  ROOT %w = f32[4] add(%while.4, %a), metadata={op_name="Yolact/backbone/stage2_0/depthwise/conv/while"}
 }
 """
   sources = benchmark._op_sources(hlo)
   assert sources['fusion.1'].endswith('protonet/conv3/neg') and sources['c.3'] == ''
-  assert 'n' not in sources and 'p' not in sources          # only the entry computation's
+  assert 'n' not in sources and 'p' not in sources          # fused computations' instructions
+  assert 'while.4' not in sources                           # the loop: its body's ops count
+  assert benchmark._op_part(sources['b.6']) == ('forward', 'motion_backbone', 'depthwise/conv')
   assert benchmark._op_part(sources['fusion.1']) == ('backward', 'protonet', 'conv3')
   assert benchmark._op_part(sources['w']) == ('forward', 'backbone', 'depthwise/conv')
   assert benchmark._op_part('') == ('?', '(no source)', '')
