@@ -124,7 +124,8 @@ def base_config() -> ml_collections.ConfigDict:
   c.data.categories = CATEGORIES           # semantic labels 1..C follow this order (by name)
   c.data.flow_scale = 8.0                  # model sees flow (px at input resolution) / flow_scale
   c.data.max_instances = 32                # instances padded/truncated to this per frame
-  c.data.flow_source = 'file'              # 'file' (flow_file_name) or a compute method, e.g. 'dis-medium'
+  # 'file' (flow_file_name) or a compute method, e.g. 'dis-medium'
+  c.data.flow_source = 'file'
   # Grain worker processes: -1 auto (none on a CPU-only run, else half the cores up to 8), 0
   # in-process, or a count.
   c.data.num_workers = -1
@@ -133,7 +134,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.data.frame_cache = ''
   c.data.augment = ml_collections.ConfigDict()
   c.data.augment.enabled = True
-  c.data.augment.photometric_prob = 0.5    # each photometric change (RGB only) with this probability
+  c.data.augment.photometric_prob = 0.5    # each photometric change (RGB only) with this chance
   c.data.augment.expand_prob = 0.5
   c.data.augment.expand_max_ratio = 4.0
   c.data.augment.crop_prob = 1.0           # SSD random crop tried (YOLACT: always)
@@ -189,26 +190,33 @@ def base_config() -> ml_collections.ConfigDict:
 
   # Model.
   c.model = ml_collections.ConfigDict()
-  c.model.backbone = 'resnet101'           # resnet50|resnet101|mobilenet_v2|shufflenet_v2|efficientnet_b0..b3
+  # resnet50 | resnet101 | mobilenet_v2 | shufflenet_v2 | efficientnet_b0..b3
+  c.model.backbone = 'resnet101'
   c.model.width_multiplier = 1.0           # backbone width (1.0 = the published network)
   c.model.depth_multiplier = 1.0           # backbone blocks per stage x this (rounded up)
-  c.model.motion_mode = 'rgb_of'           # 'rgb' (RGB-only) | 'rgb_rgb' (frame + paired frame) | 'rgb_of'
+  # 'rgb' (RGB-only) | 'rgb_rgb' (frame + paired frame) | 'rgb_of'
+  c.model.motion_mode = 'rgb_of'
   c.model.shared_streams = False           # WS: both inputs through one backbone and FPN
-  c.model.fusion = 'sum_fpn'               # 'sum_fpn' | 'concat_fpn' | 'sum_features' | 'concat_features'
-  c.model.ego_motion = 'none'              # 'planar': the flow stream sees flow minus the camera's motion
+  # 'sum_fpn' | 'concat_fpn' | 'sum_features' | 'concat_features'
+  c.model.fusion = 'sum_fpn'
+  # 'planar': the flow stream sees the flow minus the camera's motion
+  c.model.ego_motion = 'none'
   c.model.heads = ('motion',)              # subset of HEADS, in training order
   c.model.fpn_channels = 256
   c.model.num_prototypes = 32
   c.model.protonet_channels = 256
   c.model.protonet_upsample = 2            # prototypes at 2x P3 (YOLACT, stride 4) or 4x (stride 2)
   c.model.head_channels = 256
-  c.model.segm_aux = True                  # semantic-segmentation auxiliary conv on P3 (training only)
+  c.model.segm_aux = True                  # semantic-segmentation auxiliary conv on P3 (training)
   c.model.frozen_bn = True                 # BatchNorm keeps its pretrained statistics and affine
   c.model.freeze_stages = 0                # backbone stages (from the stem) excluded from training
   c.model.drop_path_rate = 0.0             # EfficientNet stochastic depth (torchvision: 0.2)
-  c.model.layer_impl = 'auto'              # 'slices' (XLA:CPU: shifted slices, 1x1 matmuls) | 'xla' | 'auto'
-  c.model.dtype = 'float32'                # 'float32' | 'bfloat16' compute; params, BN stats, losses f32
-  c.model.pretrained = ''                  # torchvision ImageNet weights (.pth/.npz) for every backbone; '' = random
+  # 'slices' (XLA:CPU: shifted slices, 1x1 matmuls) | 'xla' | 'auto'
+  c.model.layer_impl = 'auto'
+  # 'float32' | 'bfloat16' compute; the parameters, BatchNorm statistics and losses stay float32
+  c.model.dtype = 'float32'
+  # torchvision ImageNet weights (.pth/.npz) for every backbone; '' = random initialisation
+  c.model.pretrained = ''
   c.model.anchors = ml_collections.ConfigDict()
   c.model.anchors.scales = (24, 48, 96, 192, 384)   # px at the reference size, P3..P7
   c.model.anchors.reference_size = 550              # scales are relative to this input size
@@ -356,7 +364,8 @@ def with_defaults(values: dict) -> ml_collections.ConfigDict:
       if isinstance(value, dict) and isinstance(current, ml_collections.ConfigDict):
         merge(current, value)
       else:
-        node[key] = tuple(value) if isinstance(current, tuple) and isinstance(value, list) else value
+        as_tuple = isinstance(current, tuple) and isinstance(value, list)
+        node[key] = tuple(value) if as_tuple else value
 
   cfg = base_config()
   merge(cfg, values)

@@ -384,7 +384,7 @@ def test_benchmark_op_sources_and_parts():
 }
 %body.5 (t: f32[4]) -> f32[4] {
   %t = f32[4]{0} parameter(0)
-  ROOT %b.6 = f32[4]{0} exp(%t), metadata={op_name="Yolact/motion_backbone/stage3_0/depthwise/conv/while/body/exp"}
+  ROOT %b.6 = f32[4]{0} exp(%t), metadata={op_name="Yolact/motion_backbone/dw/while/body/exp"}
 }
 %cond.7 (u: f32[4]) -> pred[] {
   %u = f32[4]{0} parameter(0)
@@ -394,7 +394,7 @@ ENTRY %main.2 (a: f32[4]) -> f32[4] {
   %a = f32[4]{0} parameter(0)
   %fusion.1 = f32[4]{0} fusion(%a), kind=kLoop, calls=%fused_computation.1
   %c.3 = f32[4]{0} copy(%fusion.1)
-  %while.4 = f32[4]{0} while(%c.3), condition=%cond.7, body=%body.5, metadata={op_name="Yolact/motion_backbone/stage3_0/depthwise/conv/while"}
+  %while.4 = f32[4]{0} while(%c.3), condition=%cond.7, body=%body.5, metadata={op_name="x"}
   ROOT %w = f32[4] add(%while.4, %a), metadata={op_name="Yolact/backbone/stage2_0/depthwise/conv/while"}
 }
 """
@@ -402,7 +402,7 @@ ENTRY %main.2 (a: f32[4]) -> f32[4] {
   assert sources['fusion.1'].endswith('protonet/conv3/neg') and sources['c.3'] == ''
   assert 'n' not in sources and 'p' not in sources          # fused computations' instructions
   assert 'while.4' not in sources                           # the loop: its body's ops count
-  assert benchmark._op_part(sources['b.6']) == ('forward', 'motion_backbone', 'depthwise/conv')
+  assert benchmark._op_part(sources['b.6']) == ('forward', 'motion_backbone', 'dw')
   assert benchmark._op_part(sources['fusion.1']) == ('backward', 'protonet', 'conv3')
   assert benchmark._op_part(sources['w']) == ('forward', 'backbone', 'depthwise/conv')
   assert benchmark._op_part('') == ('?', '(no source)', '')
