@@ -66,8 +66,9 @@ def synthetic_default(motion_mode: str | None = None) -> ml_collections.ConfigDi
   scenes (`datasets.main.synthetic.realism = 1.0`: fixed, pole-mounted and slow cameras, walkers
   with swinging limbs, camera effects), the RGB+OF model's motion stream seeing the flow minus
   its robust planar fit (`model.ego_motion = 'planar'`) and every sample given camouflaged
-  movers and decoys (`data.augment.paste_prob = 1.0`), anchors matched at IoU 0.3 for its small
-  movers and prototypes at stride 2 (`model.protonet_upsample = 4`) for its thin ones. Against
+  movers and decoys (`data.augment.paste_prob = 1.0`; movers from 0.5 px a frame, `paste_speed
+  = (0.5, 6.0)`), anchors matched at IoU 0.3 for its small movers and prototypes at stride 2
+  (`model.protonet_upsample = 4`) for its thin ones. Against
   `road_scenes` it keeps more of its AP off its renderer and finds movers in real video
   (docs/real_footage.md).
   `motion_mode` 'rgb' or 'rgb_rgb' gives the baselines on the same scenes and budget.
@@ -83,6 +84,11 @@ def synthetic_default(motion_mode: str | None = None) -> ml_collections.ConfigDi
     # every sample, with the matching and prototypes below, in two seeds against half: the unseen
     # animal 43-56% -> 52-57%, vtest's walkers at the training size 28.5-30.7% -> 32.3-34.2%.
     c.data.augment.paste_prob = 1.0
+    # Pasted movers from 0.5 input px a frame, not 1: vtest's walkers move a median 0.7 px a frame
+    # at 160 px width. In two seeds against (1, 6): vtest's walkers at the training size 32.3-34.2%
+    # -> 38.0-39.4% (moving IoU 41.3-42.2 -> 43.6-44.8), the unseen animal 52-57% -> 57-61%, own
+    # val 50.37-50.63 -> 49.18-51.74, held-out 20.31-21.19 -> 19.56-20.35 (docs/real_footage.md).
+    c.data.augment.paste_speed = (0.5, 6.0)
   # Anchors match at IoU 0.3 (neutral from 0.2) instead of YOLACT's 0.5 / 0.4: at 128x160 half
   # the movers have no anchor at IoU 0.5 (the 12 px P3 anchors sit 8 px apart) and trained on
   # the one anchor the matching forces on them. With more positives the default's scores on

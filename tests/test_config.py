@@ -108,6 +108,8 @@ def test_the_default_is_the_road_scenes_config_with_realism_ego_motion_paste_and
     config_lib.check_config(cfg)
     assert cfg.datasets.main.synthetic.realism == 1.0 and cfg.model.ego_motion == ego
     assert cfg.data.augment.paste_prob == paste and road.data.augment.paste_prob == 0.0
+    assert cfg.data.augment.paste_speed == ((0.5, 6.0) if paste else (1.0, 6.0))
+    assert road.data.augment.paste_speed == (1.0, 6.0)
     assert (cfg.loss.pos_iou, cfg.loss.neg_iou) == (0.3, 0.2)
     assert (cfg.model.protonet_upsample, road.model.protonet_upsample) == (4, 2)
     assert road.datasets.main.synthetic.realism == 0.0 and road.model.ego_motion == 'none'
@@ -115,6 +117,7 @@ def test_the_default_is_the_road_scenes_config_with_realism_ego_motion_paste_and
     cfg.datasets.main.synthetic.realism = 0.0
     cfg.model.ego_motion = 'none'
     cfg.data.augment.paste_prob = 0.0
+    cfg.data.augment.paste_speed = (1.0, 6.0)
     cfg.loss.pos_iou, cfg.loss.neg_iou = 0.5, 0.4
     cfg.model.protonet_upsample = 2
     assert cfg.to_dict() == road.to_dict()
