@@ -259,11 +259,11 @@ def _op_sources(hlo_text: str) -> dict[str, str]:
       fused.add(called.group(1))
     if inst.group(1):
       roots[current] = name
-    control = re.search(r' (while|conditional|call)\(', line)
-    insts[inst.group(2)] = (current, called.group(1) if called else None, name, bool(control))
+    if not re.search(r' (while|conditional|call)\(', line):
+      insts[inst.group(2)] = (current, called.group(1) if called else None, name)
+  # Fused computations come before their callers in the text, so they are dropped at the end.
   return {inst: roots.get(called, '') if called else name
-          for inst, (computation, called, name, control) in insts.items()
-          if computation not in fused and not control}
+          for inst, (computation, called, name) in insts.items() if computation not in fused}
 
 
 def _op_part(op_name: str) -> tuple[str, str, str]:
