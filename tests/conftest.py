@@ -1,7 +1,8 @@
 """Test-wide settings: a persistent XLA compilation cache shared by every test (and the
-subprocesses tests start), so identical computations compile once per CI run on the 2-core CPU;
-full-precision float32 matmuls and convolutions, so tight tolerances also hold on GPUs (whose
-default precision rounds float32 operands to TF32 or bfloat16)."""
+subprocesses tests start), so identical computations compile once per CI run on the 2-core CPU,
+and one folder for the CPU kernel's build; full-precision float32 matmuls and convolutions, so
+tight tolerances also hold on GPUs (whose default precision rounds float32 operands to TF32 or
+bfloat16)."""
 
 import os
 import pathlib
@@ -12,6 +13,10 @@ import pytest
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 CACHE = os.environ.setdefault('JAX_COMPILATION_CACHE_DIR',
                               os.path.join(tempfile.gettempdir(), 'imseg_jax_test_xla_cache'))
+# The CPU kernel (imseg_jax/models/cpu_kernels.py) is built once for every test and subprocess,
+# whatever $IMSEG_JAX_CACHE a test sets.
+os.environ.setdefault('IMSEG_JAX_KERNEL_DIR',
+                      os.path.join(tempfile.gettempdir(), 'imseg_jax_test_kernels'))
 os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS', '0')
 os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES', '0')
 os.environ.setdefault('TF_CPP_MIN_LOG_LEVEL', '3')

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from imseg_jax.models import layers
+from imseg_jax.models import cpu_kernels, layers
 
 
 def _reference_conv(x, kernel, strides, padding, groups=1):
@@ -39,18 +39,24 @@ def _assert_same(fast, reference, x, kernel):
   return out.shape
 
 
-@pytest.fixture
-def small_grad_blocks(monkeypatch):
-  """Row blocks of a few rows in the depthwise kernel gradient, so several blocks (and a padded
-  last one) are exercised on small inputs."""
-  monkeypatch.setattr(layers, '_GRAD_BLOCK_BYTES', 1000)
+@pytest.fixture(params=['cpu_kernel', 'xla'])
+def kernel_grad(request, monkeypatch):
+  """The depthwise kernel gradient by the project's CPU kernel (cpu_kernels.py), or as XLA ops
+  in row blocks of a few rows, so several blocks (and a padded last one) are exercised on small
+  inputs."""
+  if request.param == 'xla':
+    monkeypatch.setattr(cpu_kernels, 'available', lambda: False)
+    monkeypatch.setattr(layers, '_GRAD_BLOCK_BYTES', 1000)
+  else:
+    assert cpu_kernels.available(), 'the CPU kernel did not build (see the warning)'
+  return request.param
 
 
 @pytest.mark.parametrize('size', [(11, 8), (10, 13)])
 @pytest.mark.parametrize('kernel_size', [3, 5])
 @pytest.mark.parametrize('strides', [1, 2])
-def test_depthwise_matches_grouped_conv(size, kernel_size, strides, small_grad_blocks):
-  channels = 6
+def test_depthwise_matches_grouped_conv(size, kernel_size, strides, kernel_grad):
+  channels = 11      # one block of 8 channels in the CPU kernel and 3 left over
   x = _normal((2, *size, channels))
   kernel = _normal((kernel_size, kernel_size, 1, channels), seed=1)
   pad = kernel_size // 2
@@ -64,6 +70,46 @@ def test_depthwise_explicit_padding():
   kernel = _normal((3, 3, 1, 4), seed=1)
   _assert_same(lambda a, b: layers.depthwise_conv(a, b, 2, padding=0),
                lambda a, b: _reference_conv(a, b, 2, 0, 4), x, kernel)
+
+
+@pytest.mark.parametrize('kernel_size, strides, padding', [(1, 1, 0), (7, 2, 3), (3, 2, 0)])
+def test_cpu_kernel_grad_equals_the_float64_sum(kernel_size, strides, padding):
+  """cpu_kernels.depthwise_kernel_grad against the definition: per tap, the sum over B, H, W of
+  the padded input that tap sees times g, in float64."""
+  assert cpu_kernels.available(), 'the CPU kernel did not build (see the warning)'
+  x = _normal((2, 13, 10, 17))
+  xp = np.pad(x, ((0, 0), (padding,) * 2, (padding,) * 2, (0, 0)))
+  ho, wo = ((n - kernel_size) // strides + 1 for n in xp.shape[1:3])
+  g = _normal((2, ho, wo, 17), seed=1)
+  want = np.stack([(xp[:, i:i + strides * (ho - 1) + 1:strides,
+                       j:j + strides * (wo - 1) + 1:strides].astype(np.float64) * g).sum((0, 1, 2))
+                   for i in range(kernel_size) for j in range(kernel_size)])
+  got = jax.jit(cpu_kernels.depthwise_kernel_grad, static_argnums=(2, 3))(
+      xp, g, kernel_size, strides)
+  assert got.shape == (kernel_size ** 2, 17) and got.dtype == jnp.float32
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+  with pytest.raises(ValueError, match='kernel size 4'):
+    cpu_kernels.depthwise_kernel_grad(xp, g, 4, strides)
+
+
+def test_cpu_kernel_falls_back_with_a_reason(monkeypatch, tmp_path):
+  """Switched off, without a compiler or with a failing one, `available()` is False, says why
+  (but not when switched off) and leaves no file behind; the library's path follows
+  $IMSEG_JAX_KERNEL_DIR and the compiler."""
+  build = cpu_kernels.available.__wrapped__
+  monkeypatch.setenv('IMSEG_JAX_KERNEL_DIR', str(tmp_path))
+  monkeypatch.setenv('IMSEG_JAX_CPU_KERNELS', '0')
+  assert build() is False
+  monkeypatch.delenv('IMSEG_JAX_CPU_KERNELS')
+  monkeypatch.setattr(cpu_kernels, '_compiler', lambda: None)
+  with pytest.warns(UserWarning, match='no C\\+\\+ compiler'):
+    assert build() is False
+  monkeypatch.setattr(cpu_kernels, '_compiler', lambda: '/bin/false')
+  with pytest.warns(UserWarning, match='could not build.*/bin/false'):
+    assert build() is False
+  assert list(tmp_path.iterdir()) == []
+  assert cpu_kernels.library_path('/bin/false').parent == tmp_path
+  assert cpu_kernels.library_path('/bin/false') != cpu_kernels.library_path('/usr/bin/g++')
 
 
 @pytest.mark.parametrize('strides', [1, 2])

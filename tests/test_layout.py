@@ -109,7 +109,8 @@ def test_installed_wheel_trains_the_embedded_default(tmp_path):
   """`pip install .` (not editable) into a folder, then the default config trains 2 steps from
   another directory: the embedded default is found inside the installed package. RGB-only (one
   stream, no ego-motion fit, no pasted movers) with one backbone block per stage, which compiles
-  faster than the default model: what is tested is the installation, not the model."""
+  faster than the default model: what is tested is the installation, not the model. The CPU
+kernel's source is in the wheel and builds."""
   wheels, target, work = tmp_path / 'wheels', tmp_path / 'site', tmp_path / 'elsewhere'
   work.mkdir()
   pip = [sys.executable, '-m', 'pip', '--disable-pip-version-check', '-q']
@@ -131,3 +132,6 @@ def test_installed_wheel_trains_the_embedded_default(tmp_path):
   assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
   assert 'final validation metrics' in result.stdout
   assert (work / 'run' / 'final_metrics.json').is_file()
+  # The CPU kernel's source ships in the wheel and was built or loaded without a warning.
+  assert (target / 'imseg_jax' / 'models' / 'depthwise_grad.cc').is_file()
+  assert 'cpu_kernels' not in result.stderr, result.stderr[-3000:]

@@ -40,6 +40,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from imseg_jax.models import cpu_kernels
+
 # torchvision's conv init: kaiming_normal_(mode='fan_out', nonlinearity='relu').
 KERNEL_INIT = nn.initializers.variance_scaling(2.0, 'fan_out', 'normal')
 # Size of the row blocks of g in the depthwise kernel gradient (fastest of 64 KiB..4 MiB measured).
@@ -162,11 +164,21 @@ def _depthwise_forward(x: jax.Array, kernel: jax.Array, strides: int,
 
 def _depthwise_kernel_grad(x: jax.Array, g: jax.Array, kernel_size: int, strides: int,
                            padding: int) -> jax.Array:
-  """Gradient w.r.t. the kernel: per tap, the sum of input window times g over B, H, W.
+  """Gradient w.r.t. the kernel [k, k, 1, C]: per tap, the sum of input window times g over B,
+  H, W. On the CPU, the project's kernel (cpu_kernels.py) where it is built, else
+  `_depthwise_kernel_grad_xla`."""
+  if (jax.default_backend() == 'cpu' and kernel_size in cpu_kernels.KERNEL_SIZES
+      and cpu_kernels.available()):
+    grad = cpu_kernels.depthwise_kernel_grad(_pad_hw(x, padding), g, kernel_size, strides)
+    return grad.reshape(kernel_size, kernel_size, 1, g.shape[-1])
+  return _depthwise_kernel_grad_xla(x, g, kernel_size, strides, padding)
 
-  On the CPU this runs in blocks of output rows so each block's windows stay in cache: as k*k
-  whole-image reductions (what autodiff gives) XLA:CPU copies every window out first, 3-4x
-  slower. Other backends take the whole image as one block.
+
+def _depthwise_kernel_grad_xla(x: jax.Array, g: jax.Array, kernel_size: int, strides: int,
+                               padding: int) -> jax.Array:
+  """`_depthwise_kernel_grad` as XLA ops. On the CPU it runs in blocks of output rows so each
+  block's windows stay in cache: as k*k whole-image reductions (what autodiff gives) XLA:CPU
+  copies every window out first, 3-4x slower. Other backends take the whole image as one block.
   """
   b, ho, wo, c = g.shape
   rows = ho
