@@ -7,7 +7,9 @@ On XLA:CPU a grouped `conv_general_dilated` is very slow for depthwise convoluti
 stay on `conv_general_dilated`, which runs near the machine's peak. The depthwise and 1x1 layers
 have custom gradients (`jax.custom_vjp`, so reverse mode only) for the kernel, and the depthwise
 layer for its input too: autodiff's formulations of those are 3-10x slower on XLA:CPU than the
-forward pass warrants. `compiler_options()` is what the model's jits compile with.
+forward pass warrants. On XLA:CPU the depthwise kernel gradient is the project's own C++ kernel
+(cpu_kernels.py; 2-9x faster than the XLA ops, which remain where it cannot be built).
+`compiler_options()` is what the model's jits compile with.
 
 Those formulations pay off on XLA:CPU only; on GPU/TPU the library convolutions are faster. The
 formulation is chosen at trace time by `layer_impl` (`model.layer_impl`, which `Yolact` sets
