@@ -355,7 +355,10 @@ def train_parts(cfg, batch: int) -> tuple[str, dict]:
   forward_backward: the network's VJP of a fixed cotangent w.r.t. the trained parameters (no loss);
   loss: `losses.head_loss` on fixed network outputs; loss_grad: its value and gradient w.r.t.
   those outputs; optimizer: the update of the trained parts from fixed gradients (as in
-  `trainer.train_step`); step: `trainer.train_step` itself. Every part takes the state, the
+  `trainer.train_step`); optimizer_call: a function of the optimizer's arguments that returns
+  arrays of its results' structure without computing (the parameters and optimiser states
+  passed through), the cost of calling a jitted function with that many arrays, which the step
+  pays once for the whole state; step: `trainer.train_step` itself. Every part takes the state, the
   batch and the cotangent as arguments, as the step does: as compile-time constants XLA folds
   what depends on them alone (the loss's anchor matching) out of the timed part.
   """
@@ -385,6 +388,9 @@ def train_parts(cfg, batch: int) -> tuple[str, dict]:
   def optimizer(grads, state):
     return trainer.update_parts(setup, state, grads, trained)
 
+  def optimizer_call(grads, state):
+    return dict(state.params), dict(state.opt_state), jnp.zeros((), jnp.float32)
+
   trained_params = {k: state.params[k] for k in trained}
   network_args = (trained_params, state, data)
   outputs = _jit(network)(*network_args)
@@ -398,6 +404,7 @@ def train_parts(cfg, batch: int) -> tuple[str, dict]:
       'loss': (loss, (outputs, data, rng)),
       'loss_grad': (jax.value_and_grad(loss, has_aux=True), (outputs, data, rng)),
       'optimizer': (optimizer, (grads, state)),
+      'optimizer_call': (optimizer_call, (grads, state)),
       'step': (functools.partial(trainer.train_step, setup, task=task), (state, data, rng)),
   }
 
@@ -427,6 +434,8 @@ def run_train_benchmark(cfg, batch: int, repeats: int, profile: bool = False) ->
       'median_ms': ms,
       'backward_over_forward': ms['backward'] / ms['forward'],
       'loss_optimizer_share': (ms['loss_grad'] + ms['optimizer']) / ms['step'],
+      'loss_optimizer_share_beyond_call': (
+          ms['loss_grad'] + ms['optimizer'] - ms['optimizer_call']) / ms['step'],
       'images_per_s': batch * 1e3 / ms['step'],
       **extra,
   }
@@ -505,11 +514,12 @@ def format_train_report(spec: str, r: dict) -> str:
            f'input             {i["batch"]} x {i["height"]} x {i["width"]} (motion channels '
            f'{i["motion_channels"]}) on {r["device"]}']
   for key in ('forward', 'forward_backward', 'backward', 'loss', 'loss_grad', 'optimizer',
-              'step'):
+              'optimizer_call', 'step'):
     extra = f', min {r["times"][key]["min_ms"]:.1f} ms' if key in r['times'] else ''
     lines.append(f'{key:<17} median {ms[key]:.1f} ms{extra}')
   lines += [f'backward/forward  {r["backward_over_forward"]:.2f}',
-            f'loss+optimizer    {100 * r["loss_optimizer_share"]:.1f}% of the step',
+            f'loss+optimizer    {100 * r["loss_optimizer_share"]:.1f}% of the step '
+            f'({100 * r["loss_optimizer_share_beyond_call"]:.1f}% beyond optimizer_call)',
             f'throughput        {r["images_per_s"]:.1f} images/s (batch / step median)']
   if 'profile' in r:
     lines.append(format_profile_report(r['profile']))

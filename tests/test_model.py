@@ -366,11 +366,14 @@ def test_train_benchmark_cli_prints_json(capsys, cache):
   assert 'by model part' in report and 'protonet' in report
   ms = result['median_ms']
   assert result['task'] == 'motion' and result['input']['height'] == 32
-  for key in ('forward', 'forward_backward', 'loss', 'loss_grad', 'optimizer', 'step'):
+  for key in ('forward', 'forward_backward', 'loss', 'loss_grad', 'optimizer', 'optimizer_call',
+              'step'):
     assert ms[key] > 0 and result['times'][key]['min_ms'] <= ms[key]
   assert ms['backward'] == pytest.approx(ms['forward_backward'] - ms['forward'])
   assert result['backward_over_forward'] == pytest.approx(ms['backward'] / ms['forward'])
   assert 0 < result['loss_optimizer_share']
+  assert result['loss_optimizer_share_beyond_call'] == pytest.approx(
+      (ms['loss_grad'] + ms['optimizer'] - ms['optimizer_call']) / ms['step'])
 
 
 def test_benchmark_op_sources_and_parts():
@@ -447,7 +450,11 @@ def test_train_parts_take_the_batch_as_arguments():
   cfg.data.height = cfg.data.width = 32
   task, parts = benchmark.train_parts(cfg, 2)
   assert task == 'motion' and set(parts) == {'forward', 'forward_backward', 'loss', 'loss_grad',
-                                             'optimizer', 'step'}
+                                             'optimizer', 'optimizer_call', 'step'}
+  # optimizer_call gives arrays of the optimizer's results' structure, shapes and dtypes.
+  shapes = {name: jax.eval_shape(parts[name][0], *parts[name][1])
+            for name in ('optimizer', 'optimizer_call')}
+  assert shapes['optimizer'] == shapes['optimizer_call']
   anchors = anchors_lib.make_anchors(cfg.model, 32, 32)
   for name, (fn, args) in parts.items():
     consts = jax.make_jaxpr(fn)(*args).consts
