@@ -6,9 +6,9 @@ computes them with the accumulators in registers. It is compiled on first use wi
 C++ compiler (`$CXX`, else `c++`, `g++` or `clang++`, `-O3 -march=native`, against the XLA FFI
 headers that jaxlib ships; about 3 s) into `$IMSEG_JAX_KERNEL_DIR`, default
 `config.cache_dir()/kernels/`, keyed by the source, the compiler, jaxlib's version and the CPU's
-features, and registered as an FFI target. Where it cannot be built (no
-compiler, a failed compile, `IMSEG_JAX_CPU_KERNELS=0`) `available()` says why once, as a warning,
-and the layers use the XLA formulation: same function, slower.
+features, and registered as an FFI target. Where it cannot be built (no compiler, a failed
+compile) `available()` says why once, as a warning, and the layers use the XLA formulation: the
+same function, slower. `IMSEG_JAX_CPU_KERNELS=0` chooses the XLA formulation without a warning.
 """
 
 from __future__ import annotations
@@ -92,8 +92,8 @@ def available() -> bool:
   compiler = _compiler()
   if compiler is None:
     warnings.warn('imseg_jax/models/cpu_kernels.py: no C++ compiler found ($CXX, c++, g++, '
-                  'clang++): the depthwise kernel gradient runs as XLA ops, 2-3x slower '
-                  'training on the CPU', stacklevel=2)
+                  'clang++): the depthwise kernel gradient runs as XLA ops (about 4x slower; '
+                  'the embedded default\'s train step 1.1-1.2x)', stacklevel=2)
     return False
   path = library_path(compiler)
   try:
