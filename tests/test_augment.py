@@ -570,28 +570,27 @@ def test_zoom_off_is_the_default_and_draws_nothing():
 
 
 def test_flow_degradation_blurs_and_adds_noise_and_is_off_by_default():
-  s = make_sample()
   cfg = config_lib.base_config().data.augment
   assert cfg.flow_blur_prob == 0.0
   base = dict(photometric_prob=0.5, crop_prob=1.0, mirror_prob=0.5)
   for seed in range(4):
+    plain = augment_lib.augment(make_sample(), np.random.default_rng(seed), aug_cfg(**base), (H, W))
+    # Off: the sample itself, no draw.
     a, b = np.random.default_rng(seed), np.random.default_rng(seed)
-    plain = augment_lib.augment(s, a, aug_cfg(**base), (H, W))
-    # Off: the same samples and draws as without the keys.
-    assert_samples_equal(plain, augment_lib.augment(
-        s, b, aug_cfg(**base, flow_blur_sigma=(1.0, 3.0), flow_noise=1.0), (H, W)))
+    assert augment_lib.degrade_flow(plain, a, aug_cfg(flow_blur_sigma=(1.0, 3.0),
+                                                      flow_noise=1.0)) is plain
     assert a.random() == b.random()
-    # On, without noise: the flow is the Gaussian blur of the same sample's flow, nothing else
+    # On, without noise: the flow is the Gaussian blur of the sample's flow, nothing else
     # changes.
-    blurred = augment_lib.augment(s, np.random.default_rng(seed), aug_cfg(
-        **base, flow_blur_prob=1.0, flow_blur_sigma=(1.5, 1.5), flow_noise=0.0), (H, W))
+    blurred = augment_lib.degrade_flow(plain, np.random.default_rng(seed), aug_cfg(
+        flow_blur_prob=1.0, flow_blur_sigma=(1.5, 1.5), flow_noise=0.0))
     np.testing.assert_allclose(blurred['flow'], cv2.GaussianBlur(plain['flow'], (0, 0), 1.5),
                                atol=1e-6)
     assert_samples_equal({k: v for k, v in plain.items() if k != 'flow'},
                          {k: v for k, v in blurred.items() if k != 'flow'})
     # With noise: what is added has zero mean and a std below the largest one allowed.
-    noisy = augment_lib.augment(s, np.random.default_rng(seed), aug_cfg(
-        **base, flow_blur_prob=1.0, flow_blur_sigma=(1.5, 1.5), flow_noise=0.5), (H, W))
+    noisy = augment_lib.degrade_flow(plain, np.random.default_rng(seed), aug_cfg(
+        flow_blur_prob=1.0, flow_blur_sigma=(1.5, 1.5), flow_noise=0.5))
     added = noisy['flow'] - blurred['flow']
     assert 0 < added.std() < 0.55 and abs(added.mean()) < 0.05
 

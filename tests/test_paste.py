@@ -1,11 +1,12 @@
 """Camouflaged movers: pasted patches move in the flow only, with true labels, or draw nothing."""
 
+import cv2
 import numpy as np
 import pytest
 
 from imseg_jax import config as config_lib
 from imseg_jax import presets
-from imseg_jax.data import paste
+from imseg_jax.data import paste, pipeline
 
 H, W = 64, 80
 BACKGROUND_FLOW = np.array([1.5, -0.5], np.float32)
@@ -102,3 +103,24 @@ def test_paste_needs_flow():
   cfg.data.augment.paste_prob = 0.5
   with pytest.raises(ValueError, match="paste_prob is 0.5 but model.motion_mode is 'rgb_rgb'"):
     config_lib.check_config(cfg)
+
+
+def test_flow_degradation_comes_after_the_pasted_movers():
+  """A training sample's flow blur (`augment.degrade_flow`) is its last step: with the same
+  draws before it, the blurred sample's flow is the blur of the unblurred one, pasted movers
+  included, as an estimator would smooth them."""
+  data_cfg = config_lib.base_config().data
+  data_cfg.update(dict(height=H, width=W, max_instances=8))
+  data_cfg.augment.update(dict(paste_prob=1.0, paste_max=3, flow_blur_sigma=(1.5, 1.5),
+                               flow_noise=0.0))
+  prepared = {}
+  for blur in (0.0, 1.0):
+    data_cfg.augment.flow_blur_prob = blur
+    prepared[blur] = pipeline._prepare(0, 0, source=[sample()], data_cfg=data_cfg,
+                                       motion_mode='rgb_of', train=True, seed=0, epoch_length=1,
+                                       mask_sizes=None)
+  off, on = prepared[0.0], prepared[1.0]
+  assert off['moving'].sum() > 0                                 # a mover was pasted
+  np.testing.assert_array_equal(off['image'], on['image'])
+  np.testing.assert_allclose(on['motion'], cv2.GaussianBlur(off['motion'], (0, 0), 1.5),
+                             atol=1e-6)

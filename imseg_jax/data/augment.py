@@ -49,10 +49,9 @@ def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, 
   default 4/550 px does the same; 4.0 drops boxes under 4 px as intended. An instance whose mask
   vanished in the resize is always dropped (YOLACT would keep it with an empty mask target).
   With probability `flow_speed_prob` the flow is multiplied by v, log-uniform in
-  `flow_speed_range` (a frame-rate change: every motion v times as far per frame); with
-  probability `flow_blur_prob` the resized flow is then blurred and made noisy
-  (`_degrade_flow`); with 0 they draw nothing. With `aug_cfg.enabled` False this is
-  `resize_sample` alone.
+  `flow_speed_range` (a frame-rate change: every motion v times as far per frame); with 0 it
+  draws nothing. The flow's blur and noise come later (`degrade_flow`). With `aug_cfg.enabled`
+  False this is `resize_sample` alone.
 
   The random draws come first and only move boxes: the expand and the zoom define a canvas (mean
   colour, zero flow and masks around the frame; each side up to `expand_max_ratio` /
@@ -116,8 +115,6 @@ def augment(sample: dict, rng: np.random.Generator, aug_cfg, out_hw: tuple[int, 
       speed = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
     s['flow'] = _scale_flow(_render(s['flow'], view, out_hw, (0, 0)),
                             (-sx if mirror else sx) * speed, sy * speed)
-    if aug_cfg.flow_blur_prob and rng.random() < aug_cfg.flow_blur_prob:
-      s['flow'] = _degrade_flow(s['flow'], rng, aug_cfg.flow_blur_sigma, aug_cfg.flow_noise)
   s['masks'] = _render_masks(sample['masks'], kept, view, out_hw)
   s['boxes'] = boxes * np.array([sx, sy, sx, sy], np.float32)
   wh = s['boxes'][:, 2:] - s['boxes'][:, :2]                       # [N, 2]
@@ -235,13 +232,18 @@ def _scale_flow(flow: np.ndarray, sx: float, sy: float) -> np.ndarray:
   return cv2.multiply(flow, (float(np.float32(sx)), float(np.float32(sy)), 0, 0), dst=flow)
 
 
-def _degrade_flow(flow: np.ndarray, rng: np.random.Generator, sigma_range, noise_max: float):
-  """`flow` [H, W, 2] (px) smoothed by a Gaussian of sigma uniform in `sigma_range` plus
-  per-pixel Gaussian noise of std uniform in [0, `noise_max`]: the config's flow degradation."""
-  sigma = rng.uniform(*sigma_range)
-  noise = rng.uniform(0.0, noise_max)
-  blurred = cv2.GaussianBlur(flow, (0, 0), sigma)
-  return blurred + rng.normal(0.0, noise, blurred.shape).astype(np.float32)
+def degrade_flow(s: dict, rng: np.random.Generator, aug_cfg) -> dict:
+  """With probability `aug_cfg.flow_blur_prob`, sample `s` with its flow [H, W, 2] (output px)
+  smoothed by a Gaussian of sigma uniform in `flow_blur_sigma` plus per-pixel Gaussian noise of
+  std uniform in [0, `flow_noise`], as an estimator (DIS) smooths and perturbs a flow field; with
+  0, `s` itself and no draw. The last step of a training sample (after `augment` and the pasted
+  movers, so their flow is degraded as the rest is)."""
+  if not aug_cfg.flow_blur_prob or rng.random() >= aug_cfg.flow_blur_prob:
+    return s
+  sigma = rng.uniform(*aug_cfg.flow_blur_sigma)
+  noise = rng.uniform(0.0, aug_cfg.flow_noise)
+  blurred = cv2.GaussianBlur(s['flow'], (0, 0), sigma)
+  return {**s, 'flow': blurred + rng.normal(0.0, noise, blurred.shape).astype(np.float32)}
 
 
 def resize_binary_masks(masks: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:

@@ -251,6 +251,7 @@ def _prepare(position: int, index: int, *, source, data_cfg, motion_mode: str, t
     sample = augment_lib.augment(raw, rng, data_cfg.augment, out_hw)
     if motion_mode == 'rgb_of':
       sample = paste.paste_movers(sample, rng, data_cfg.augment, data_cfg.max_instances)
+      sample = augment_lib.degrade_flow(sample, rng, data_cfg.augment)
   else:
     sample = augment_lib.resize_sample(raw, out_hw)
   return _fixed_sample(sample, data_cfg, motion_mode, mask_sizes)
