@@ -67,8 +67,9 @@ def synthetic_default(motion_mode: str | None = None) -> ml_collections.ConfigDi
   with swinging limbs, camera effects), the RGB+OF model's motion stream seeing the flow minus
   its robust planar fit (`model.ego_motion = 'planar'`) and every sample given camouflaged
   movers and decoys (`data.augment.paste_prob = 1.0`; movers from 0.5 px a frame, `paste_speed
-  = (0.5, 6.0)`), anchors matched at IoU 0.3 for its small movers and prototypes at stride 2
-  (`model.protonet_upsample = 4`) for its thin ones. Against
+  = (0.5, 6.0)`), the flow blurred and noisy on half the samples as estimated flow is
+  (`data.augment.flow_blur_prob = 0.5`), anchors matched at IoU 0.3 for its small movers and
+  prototypes at stride 2 (`model.protonet_upsample = 4`) for its thin ones. Against
   `road_scenes` it keeps more of its AP off its renderer and finds movers in real video
   (docs/real_footage.md).
   `motion_mode` 'rgb' or 'rgb_rgb' gives the baselines on the same scenes and budget.
@@ -89,6 +90,12 @@ def synthetic_default(motion_mode: str | None = None) -> ml_collections.ConfigDi
     # -> 38.0-39.4% (moving IoU 41.3-42.2 -> 43.6-44.8), the unseen animal 52-57% -> 57-61%, own
     # val 50.37-50.63 -> 49.18-51.74, held-out 20.31-21.19 -> 19.56-20.35 (docs/real_footage.md).
     c.data.augment.paste_speed = (0.5, 6.0)
+    # The flow blurred (sigma 0.5-2 px) and noisy (std up to 0.3 px) on half the samples, after
+    # the pasted movers, as DIS smooths and perturbs it. In two seeds against three runs without:
+    # held-out AP 19.56-21.67 -> 22.99-23.79 (38-42% -> 47-48% of its own), vtest's walkers at
+    # the training size 38.0-42.4% -> 41.3-44.3% (moving IoU 43.6-44.8 -> 44.1-45.7), own val
+    # 49.18-51.74 -> 48.79-49.67 (docs/real_footage.md).
+    c.data.augment.flow_blur_prob = 0.5
   # Anchors match at IoU 0.3 (neutral from 0.2) instead of YOLACT's 0.5 / 0.4: at 128x160 half
   # the movers have no anchor at IoU 0.5 (the 12 px P3 anchors sit 8 px apart) and trained on
   # the one anchor the matching forces on them. With more positives the default's scores on

@@ -99,7 +99,7 @@ def test_check_config_refuses_frozen_batch_norm_without_weights():
                                                      'default.py')))
 
 
-def test_the_default_is_the_road_scenes_config_with_realism_ego_motion_paste_and_looser_matching():
+def test_the_default_is_the_road_scenes_config_with_realism_ego_motion_paste_blur_and_matching():
   synthetic = ROOT / 'configs' / 'synthetic'
   for arg, ego, paste in ((None, 'planar', 1.0), ('rgb', 'none', 0.0), ('rgb_rgb', 'none', 0.0)):
     spec = '' if arg is None else f':{arg}'
@@ -110,6 +110,7 @@ def test_the_default_is_the_road_scenes_config_with_realism_ego_motion_paste_and
     assert cfg.data.augment.paste_prob == paste and road.data.augment.paste_prob == 0.0
     assert cfg.data.augment.paste_speed == ((0.5, 6.0) if paste else (1.0, 6.0))
     assert road.data.augment.paste_speed == (1.0, 6.0)
+    assert cfg.data.augment.flow_blur_prob == paste / 2 and road.data.augment.flow_blur_prob == 0
     assert (cfg.loss.pos_iou, cfg.loss.neg_iou) == (0.3, 0.2)
     assert (cfg.model.protonet_upsample, road.model.protonet_upsample) == (4, 2)
     assert road.datasets.main.synthetic.realism == 0.0 and road.model.ego_motion == 'none'
@@ -118,6 +119,7 @@ def test_the_default_is_the_road_scenes_config_with_realism_ego_motion_paste_and
     cfg.model.ego_motion = 'none'
     cfg.data.augment.paste_prob = 0.0
     cfg.data.augment.paste_speed = (1.0, 6.0)
+    cfg.data.augment.flow_blur_prob = 0.0
     cfg.loss.pos_iou, cfg.loss.neg_iou = 0.5, 0.4
     cfg.model.protonet_upsample = 2
     assert cfg.to_dict() == road.to_dict()

@@ -9,10 +9,12 @@ driving cameras, walkers and riders with swinging limbs, camera effects. Only mo
 from static objects, so the RGB-only variant shows what motion input is worth; the RGB+OF model's
 motion stream sees the flow minus a robust fit of the camera's planar motion, every sample gets
 camouflaged movers (patches of the frame's own background that move in the flow, from 0.5 px a
-frame, beside decoys that do not), anchors match at IoU 0.3 rather than YOLACT's 0.5 (its movers
-are a few pixels) and its prototypes are at stride 2 rather than 4 (its thin movers). Sized for 2
-CPU cores: training, evaluation and overlays took 27-30 minutes on a 2-core Xeon without AMX (with
-stride-4 prototypes 12 minutes on one with AMX and 22-25 without; README, Results). Trained from
+frame, beside decoys that do not), half the samples' flow is blurred and noisy as estimated flow
+is, anchors match at IoU 0.3 rather than YOLACT's 0.5 (its movers are a few pixels) and its
+prototypes are at stride 2 rather than 4 (its thin movers). Sized for 2 CPU cores: data,
+training, evaluation and overlays took 11-12 minutes on a 2-core AMD EPYC (AVX2) with the
+depthwise layers' CPU kernel, 27-30 minutes on a 2-core Xeon without AMX before it (README,
+Results). Trained from
 scratch (no ImageNet weights), so unlike the paper's KITTI configs it uses trainable BatchNorm and
 AdamW, and movers whose flow differs from the static world's by at least 3 px (at 256 px width).
 `configs/synthetic/road_scenes.py` is the same model on the original scenes, without the
