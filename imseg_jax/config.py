@@ -147,9 +147,10 @@ def base_config() -> ml_collections.ConfigDict:
   c.data.augment.scale_range = (1.0, 1.0)  # (lo, hi), 0 < lo <= hi
   c.data.augment.scale_prob = 0.0
   # Flow degradation (motion input 'rgb_of'; not YOLACT's): with probability flow_blur_prob a
-  # training sample's final flow (resized, with its pasted movers) is smoothed by a Gaussian of sigma uniform in flow_blur_sigma (output px) and
-  # gets per-pixel Gaussian noise of std uniform in [0, flow_noise] px, as estimated flow (DIS)
-  # smooths small movers into their surroundings and is noisy where the frame lacks texture.
+  # training sample's final flow (resized, with its pasted movers) is smoothed by a Gaussian of
+  # sigma uniform in flow_blur_sigma (output px) and gets per-pixel Gaussian noise of std uniform
+  # in [0, flow_noise] px, as estimated flow (DIS) smooths small movers into their surroundings
+  # and is noisy where the frame lacks texture.
   # Off by default (prob 0 draws nothing: the same samples).
   c.data.augment.flow_blur_prob = 0.0
   c.data.augment.flow_blur_sigma = (0.5, 2.0)  # (lo, hi), 0 < lo <= hi

@@ -110,7 +110,7 @@ def test_installed_wheel_trains_the_embedded_default(tmp_path):
   another directory: the embedded default is found inside the installed package. RGB-only (one
   stream, no ego-motion fit, no pasted movers) with one backbone block per stage, which compiles
   faster than the default model: what is tested is the installation, not the model. The CPU
-kernel's source is in the wheel and builds."""
+  kernel's source is in the wheel and builds."""
   wheels, target, work = tmp_path / 'wheels', tmp_path / 'site', tmp_path / 'elsewhere'
   work.mkdir()
   pip = [sys.executable, '-m', 'pip', '--disable-pip-version-check', '-q']

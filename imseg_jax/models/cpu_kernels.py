@@ -39,9 +39,10 @@ _FLAGS = ('-O3', '-march=native', '-std=c++17', '-shared', '-fPIC')
 
 
 def _compiler() -> str | None:
+  """The C++ compiler's path: $CXX, else the first of c++, g++, clang++ on the PATH."""
   for name in (os.environ.get('CXX'), 'c++', 'g++', 'clang++'):
-    if name and shutil.which(name):
-      return shutil.which(name)
+    if name and (path := shutil.which(name)):
+      return path
   return None
 
 

@@ -9,6 +9,7 @@
 // rounding near that of a pairwise sum. One thread, a fixed order: deterministic.
 // Built and loaded by imseg_jax/models/cpu_kernels.py with the machine's C++ compiler.
 
+#include <algorithm>
 #include <cstdint>
 #include <cstring>
 #include <vector>
